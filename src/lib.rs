@@ -1,0 +1,12 @@
+//! overlapd: LiDAR place recognition with OverlapTransformer (Ma et al., "OverlapTransformer: An
+//! Efficient and Yaw-Angle-Invariant Transformer Network for LiDAR-Based Place Recognition",
+//! RA-L 2022).
+//!
+//! The data path: bytes -> [`scan::decode`] -> [`scan::project`] -> [`model::Model`] ->
+//! 256-float descriptors. See ARCHITECTURE.md for the whole service.
+
+pub mod error;
+pub mod model;
+pub mod scan;
+
+pub use error::{Error, Result};

@@ -1,0 +1,489 @@
+//! The OverlapTransformer forward pass (Ma et al., RA-L 2022), one struct per layer, keyed by the
+//! reference `state_dict` names and shape-checked at load (see `variant.rs`).
+//!
+//! ```text
+//! range image B x 1 x H x W
+//!   -> encoder: (k x 1) convs + ReLU, vertical axis only      -> 128 x 1 x W   (per image)
+//!   -> convLast1 (1x1, 128->256) + ReLU                         = F  (W tokens x 256)
+//!   -> one post-norm transformer encoder layer over the W tokens = A
+//!   -> convLast2 on concat(F, A) (512->1024) + ReLU, L2 over channels
+//!   -> NetVLAD (64 clusters) -> 256, context gating, L2        = descriptor
+//! ```
+//!
+//! Layouts. The encoder keeps activations as `H x C x N` row-major, with `N = B * W` columns (all
+//! images side by side): a `(k x 1)` convolution's output row `ho` is then one matrix product
+//! `W (cout x k*cin) @ X[ho*s .. ho*s+k] (k*cin x N)` over a contiguous block, with no im2col.
+//! After the encoder every activation is token-major (`N x C` row-major), so per-image work
+//! (attention, NetVLAD) is a block of rows. Products run on faer, parallel work on rayon.
+//!
+//! Each layer's `forward` is a pure function of its inputs into a caller-owned buffer, so a
+//! training tape can keep the inputs it needs for the backward pass.
+
+use super::kernels;
+use super::variant::{ConvSpec, Variant, TRANSFORMER};
+use super::weights::Weights;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// Descriptor length.
+pub const DESC_DIM: usize = 256;
+const D_MODEL: usize = 256;
+const HEADS: usize = 4;
+const HEAD_DIM: usize = D_MODEL / HEADS;
+const D_FF: usize = 1024;
+const VLAD_FEATURES: usize = 1024;
+const CLUSTERS: usize = 64;
+const LN_EPS: f32 = 1e-5;
+
+/// A row-major `rows x cols` view.
+#[inline]
+pub(crate) fn rm(s: &[f32], rows: usize, cols: usize) -> MatRef<'_, f32> {
+    MatRef::from_row_major_slice(&s[..rows * cols], rows, cols)
+}
+
+/// A mutable row-major `rows x cols` view.
+#[inline]
+pub(crate) fn rm_mut(s: &mut [f32], rows: usize, cols: usize) -> MatMut<'_, f32> {
+    MatMut::from_row_major_slice_mut(&mut s[..rows * cols], rows, cols)
+}
+
+fn par() -> Par {
+    Par::rayon(0)
+}
+
+/// A raw pointer that parallel tasks use to write disjoint blocks of one buffer.
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+/// A `(k x 1)` convolution without bias, followed by ReLU; weights stored `cout x (k * cin)`
+/// with the kernel row outermost, matching the `H x C x N` activation layout.
+pub struct Conv {
+    pub spec: ConvSpec,
+    w: Vec<f32>,
+}
+
+impl Conv {
+    fn new(spec: ConvSpec, weights: &Weights) -> Conv {
+        let src = weights.get(&format!("{}.weight", spec.name)); // cout x cin x k x 1
+        let (ci, k) = (spec.cin, spec.k);
+        let mut w = vec![0f32; spec.cout * k * ci];
+        for o in 0..spec.cout {
+            for c in 0..ci {
+                for kk in 0..k {
+                    w[o * k * ci + kk * ci + c] = src[(o * ci + c) * k + kk];
+                }
+            }
+        }
+        Conv { spec, w }
+    }
+
+    /// Output height for an input of `h` rows.
+    pub fn out_height(&self, h: usize) -> usize {
+        (h - self.spec.k) / self.spec.stride + 1
+    }
+
+    /// `x`: `h x cin x n`; `y`: `out_height(h) x cout x n`, ReLU applied.
+    pub fn forward(&self, x: &[f32], h: usize, n: usize, y: &mut [f32]) {
+        let ConvSpec { cin, cout, k, stride, .. } = self.spec;
+        let ho = self.out_height(h);
+        let kc = k * cin;
+        let wmat = rm(&self.w, cout, kc);
+        // split the work into (output row, column block) tasks, enough to keep every thread busy
+        let threads = rayon::current_num_threads().max(1);
+        let want = (4 * threads).div_ceil(ho);
+        let block = n.div_ceil(want).max(64).min(n);
+        let blocks = n.div_ceil(block);
+        let yp = SendPtr(y.as_mut_ptr());
+        assert!(y.len() >= ho * cout * n);
+        (0..ho * blocks).into_par_iter().for_each(|t| {
+            let (r, b) = (t / blocks, t % blocks);
+            let c0 = b * block;
+            let cols = block.min(n - c0);
+            let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n).subcols(c0, cols);
+            let yp = yp;
+            // SAFETY: each task writes the disjoint block (row r, columns c0..c0+cols) of y.
+            let dst = unsafe {
+                MatMut::from_raw_parts_mut(yp.0.add(r * cout * n + c0), cout, cols, n as isize, 1)
+            };
+            matmul(dst, Accum::Replace, wmat, xin, 1.0, Par::Seq);
+            for i in 0..cout {
+                // SAFETY: as above, row i of this task's block.
+                let row = unsafe { std::slice::from_raw_parts_mut(yp.0.add(r * cout * n + i * n + c0), cols) };
+                kernels::relu(row);
+            }
+        });
+    }
+}
+
+/// A dense layer `y = x W^T (+ b)`, `W` stored `out x in` as in PyTorch (also 1x1 convolutions).
+pub struct Linear {
+    pub w: Vec<f32>,
+    pub b: Option<Vec<f32>>,
+    pub out: usize,
+    pub inp: usize,
+}
+
+impl Linear {
+    fn new(weights: &Weights, w: &str, b: Option<&str>, out: usize, inp: usize) -> Linear {
+        Linear { w: weights.get(w).to_vec(), b: b.map(|b| weights.get(b).to_vec()), out, inp }
+    }
+
+    /// `x`: `n x inp` row-major (or any view); `y`: `n x out` row-major. `accum` adds into `y`.
+    pub fn forward_view(&self, x: MatRef<'_, f32>, y: &mut [f32], accum: bool) {
+        let n = x.nrows();
+        let acc = if accum { Accum::Add } else { Accum::Replace };
+        matmul(rm_mut(y, n, self.out), acc, x, rm(&self.w, self.out, self.inp).transpose(), 1.0, par());
+        if let Some(b) = &self.b {
+            kernels::add_bias_rows(&mut y[..n * self.out], b);
+        }
+    }
+
+    /// `x`: `n x inp` row-major; `y`: `n x out` row-major.
+    pub fn forward(&self, x: &[f32], n: usize, y: &mut [f32]) {
+        self.forward_view(rm(x, n, self.inp), y, false)
+    }
+}
+
+/// LayerNorm over the last dimension.
+pub struct LayerNorm {
+    pub g: Vec<f32>,
+    pub b: Vec<f32>,
+}
+
+impl LayerNorm {
+    fn new(weights: &Weights, prefix: &str) -> LayerNorm {
+        LayerNorm { g: weights.get(&format!("{prefix}.weight")).to_vec(), b: weights.get(&format!("{prefix}.bias")).to_vec() }
+    }
+
+    pub fn forward(&self, x: &mut [f32]) {
+        kernels::layer_norm_rows(x, &self.g, &self.b, LN_EPS);
+    }
+}
+
+/// `nn.TransformerEncoderLayer(256, 4, 1024, dropout=0, activation="relu")`, post-norm:
+/// `x = norm1(x + attn(x)); x = norm2(x + ffn(x))`.
+pub struct EncoderLayer {
+    pub in_proj: Linear,
+    pub out_proj: Linear,
+    pub linear1: Linear,
+    pub linear2: Linear,
+    pub norm1: LayerNorm,
+    pub norm2: LayerNorm,
+}
+
+/// Buffers of the transformer layer, reused across calls.
+#[derive(Default)]
+pub struct EncoderBuffers {
+    qkv: Vec<f32>,
+    attn: Vec<f32>,
+    proj: Vec<f32>,
+    hidden: Vec<f32>,
+}
+
+thread_local! {
+    static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl EncoderLayer {
+    fn new(weights: &Weights) -> EncoderLayer {
+        let p = TRANSFORMER;
+        EncoderLayer {
+            in_proj: Linear::new(weights, &format!("{p}.self_attn.in_proj_weight"), Some(&format!("{p}.self_attn.in_proj_bias")), 3 * D_MODEL, D_MODEL),
+            out_proj: Linear::new(weights, &format!("{p}.self_attn.out_proj.weight"), Some(&format!("{p}.self_attn.out_proj.bias")), D_MODEL, D_MODEL),
+            linear1: Linear::new(weights, &format!("{p}.linear1.weight"), Some(&format!("{p}.linear1.bias")), D_FF, D_MODEL),
+            linear2: Linear::new(weights, &format!("{p}.linear2.weight"), Some(&format!("{p}.linear2.bias")), D_MODEL, D_FF),
+            norm1: LayerNorm::new(weights, &format!("{p}.norm1")),
+            norm2: LayerNorm::new(weights, &format!("{p}.norm2")),
+        }
+    }
+
+    /// `x`: `B*W x 256` token-major, the sequences are consecutive blocks of `w` rows.
+    /// Writes the layer's output to `y` (same shape).
+    pub fn forward(&self, x: &[f32], b: usize, w: usize, y: &mut [f32], bufs: &mut EncoderBuffers) {
+        let n = b * w;
+        bufs.qkv.resize(n * 3 * D_MODEL, 0.0);
+        bufs.attn.resize(n * D_MODEL, 0.0);
+        bufs.proj.resize(n * D_MODEL, 0.0);
+        bufs.hidden.resize(n * D_FF, 0.0);
+        self.in_proj.forward(x, n, &mut bufs.qkv);
+        self.attention(&bufs.qkv, b, w, &mut bufs.attn);
+        // x1 = norm1(x + out_proj(attn)), kept in proj
+        self.out_proj.forward(&bufs.attn, n, &mut bufs.proj);
+        for (p, xi) in bufs.proj.iter_mut().zip(&x[..n * D_MODEL]) {
+            *p += xi;
+        }
+        self.norm1.forward(&mut bufs.proj);
+        // y = norm2(x1 + linear2(relu(linear1(x1))))
+        matmul(rm_mut(&mut bufs.hidden, n, D_FF), Accum::Replace, rm(&bufs.proj, n, D_MODEL), rm(&self.linear1.w, D_FF, D_MODEL).transpose(), 1.0, par());
+        kernels::add_bias_relu_rows(&mut bufs.hidden, self.linear1.b.as_ref().unwrap());
+        self.linear2.forward(&bufs.hidden, n, y);
+        for (yi, p) in y[..n * D_MODEL].iter_mut().zip(&bufs.proj) {
+            *yi += p;
+        }
+        self.norm2.forward(&mut y[..n * D_MODEL]);
+    }
+
+    /// Scaled dot-product attention per (sequence, head); `qkv` is `N x 768` (q | k | v).
+    pub fn attention(&self, qkv: &[f32], b: usize, w: usize, out: &mut [f32]) {
+        let n = b * w;
+        let qkv = rm(qkv, n, 3 * D_MODEL);
+        let scale = 1.0 / (HEAD_DIM as f32).sqrt();
+        let op = SendPtr(out.as_mut_ptr());
+        assert!(out.len() >= n * D_MODEL);
+        (0..b * HEADS).into_par_iter().for_each(|t| {
+            let (s, h) = (t / HEADS, t % HEADS);
+            let q = qkv.submatrix(s * w, h * HEAD_DIM, w, HEAD_DIM);
+            let k = qkv.submatrix(s * w, D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
+            let v = qkv.submatrix(s * w, 2 * D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
+            SCORES.with(|sc| {
+                let mut sc = sc.borrow_mut();
+                sc.resize(w * w, 0.0);
+                matmul(rm_mut(&mut sc, w, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
+                kernels::softmax_rows(&mut sc, w, 1.0);
+                let op = op;
+                // SAFETY: each task writes the disjoint block (rows of sequence s, columns of head h).
+                let dst = unsafe { MatMut::from_raw_parts_mut(op.0.add(s * w * D_MODEL + h * HEAD_DIM), w, HEAD_DIM, D_MODEL as isize, 1) };
+                matmul(dst, Accum::Replace, rm(&sc, w, w), v, 1.0, Par::Seq);
+            });
+        });
+    }
+}
+
+/// NetVLAD with context gating, as the reference `NetVLADLoupe` (no batch norm).
+pub struct NetVlad {
+    pub cluster_w: Vec<f32>,
+    pub cluster_b: Vec<f32>,
+    pub cluster_w2: Vec<f32>,
+    pub hidden1: Vec<f32>,
+    pub gating_w: Vec<f32>,
+    pub gating_b: Vec<f32>,
+}
+
+/// Buffers of NetVLAD, reused across calls.
+#[derive(Default)]
+pub struct VladBuffers {
+    act: Vec<f32>,
+    vlad: Vec<f32>,
+    out: Vec<f32>,
+    gates: Vec<f32>,
+}
+
+impl NetVlad {
+    fn new(weights: &Weights) -> NetVlad {
+        let g = |n: &str| weights.get(&format!("net_vlad.{n}")).to_vec();
+        NetVlad {
+            cluster_w: g("cluster_weights"),
+            cluster_b: g("cluster_biases"),
+            cluster_w2: g("cluster_weights2"),
+            hidden1: g("hidden1_weights"),
+            gating_w: g("context_gating.gating_weights"),
+            gating_b: g("context_gating.gating_biases"),
+        }
+    }
+
+    /// `x`: `B*W x 1024` token-major, L2-normalized rows. Writes `B x 256` descriptors.
+    pub fn forward(&self, x: &[f32], b: usize, w: usize, out: &mut [f32], bufs: &mut VladBuffers) {
+        let flat = VLAD_FEATURES * CLUSTERS;
+        bufs.act.resize(w * CLUSTERS, 0.0);
+        bufs.vlad.resize(b * flat, 0.0);
+        for s in 0..b {
+            let xs = rm(&x[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES], w, VLAD_FEATURES);
+            // soft assignment: softmax(x W + b) over clusters
+            matmul(rm_mut(&mut bufs.act, w, CLUSTERS), Accum::Replace, xs, rm(&self.cluster_w, VLAD_FEATURES, CLUSTERS), 1.0, par());
+            kernels::add_bias_rows(&mut bufs.act, &self.cluster_b);
+            kernels::softmax_rows(&mut bufs.act, CLUSTERS, 1.0);
+            // vlad (features x clusters) = x^T a - sum(a) * W2
+            let vlad = &mut bufs.vlad[s * flat..(s + 1) * flat];
+            matmul(rm_mut(vlad, VLAD_FEATURES, CLUSTERS), Accum::Replace, xs.transpose(), rm(&bufs.act, w, CLUSTERS), 1.0, par());
+            let mut asum = [0f32; CLUSTERS];
+            for row in bufs.act.chunks_exact(CLUSTERS) {
+                for (a, r) in asum.iter_mut().zip(row) {
+                    *a += r;
+                }
+            }
+            for (vrow, w2row) in vlad.chunks_exact_mut(CLUSTERS).zip(self.cluster_w2.chunks_exact(CLUSTERS)) {
+                for ((v, a), w2) in vrow.iter_mut().zip(&asum).zip(w2row) {
+                    *v -= a * w2;
+                }
+            }
+            // normalize each cluster's column over the features, then the flattened whole
+            let mut norms = [0f32; CLUSTERS];
+            for vrow in vlad.chunks_exact(CLUSTERS) {
+                for (nrm, v) in norms.iter_mut().zip(vrow) {
+                    *nrm += v * v;
+                }
+            }
+            let inv: Vec<f32> = norms.iter().map(|n| 1.0 / n.sqrt().max(1e-12)).collect();
+            for vrow in vlad.chunks_exact_mut(CLUSTERS) {
+                for (v, i) in vrow.iter_mut().zip(&inv) {
+                    *v *= i;
+                }
+            }
+            kernels::l2_normalize_rows(vlad, flat);
+        }
+        // hidden1: B x 65536 @ 65536 x 256. The 67 MB matrix is read once for the whole batch;
+        // the reduction dimension is split across threads so they stream it in parallel.
+        bufs.out.resize(b * DESC_DIM, 0.0);
+        let threads = rayon::current_num_threads().max(1);
+        let chunk = flat.div_ceil(threads);
+        let partials: Vec<Vec<f32>> = (0..threads)
+            .into_par_iter()
+            .map(|t| {
+                let k0 = t * chunk;
+                let len = chunk.min(flat.saturating_sub(k0));
+                let mut part = vec![0f32; b * DESC_DIM];
+                if len > 0 {
+                    let lhs = rm(&bufs.vlad, b, flat).subcols(k0, len);
+                    let rhs = rm(&self.hidden1, flat, DESC_DIM).subrows(k0, len);
+                    matmul(rm_mut(&mut part, b, DESC_DIM), Accum::Replace, lhs, rhs, 1.0, Par::Seq);
+                }
+                part
+            })
+            .collect();
+        bufs.out.iter_mut().for_each(|v| *v = 0.0);
+        for p in &partials {
+            for (o, v) in bufs.out.iter_mut().zip(p) {
+                *o += v;
+            }
+        }
+        // context gating: v * sigmoid(v G + g)
+        bufs.gates.resize(b * DESC_DIM, 0.0);
+        matmul(rm_mut(&mut bufs.gates, b, DESC_DIM), Accum::Replace, rm(&bufs.out, b, DESC_DIM), rm(&self.gating_w, DESC_DIM, DESC_DIM), 1.0, Par::Seq);
+        kernels::add_bias_rows(&mut bufs.gates, &self.gating_b);
+        for ((o, g), v) in out[..b * DESC_DIM].iter_mut().zip(&bufs.gates).zip(&bufs.out) {
+            *o = v * (1.0 / (1.0 + (-g).exp()));
+        }
+    }
+}
+
+/// The whole network.
+pub struct Network {
+    pub variant: Variant,
+    pub encoder: Vec<Conv>,
+    pub conv_last1: Linear,
+    pub transformer: EncoderLayer,
+    pub conv_last2: Linear,
+    pub net_vlad: NetVlad,
+}
+
+/// All buffers one forward pass needs; keep one per worker and reuse it.
+#[derive(Default)]
+pub struct Workspace {
+    a: Vec<f32>,
+    b: Vec<f32>,
+    f: Vec<f32>,
+    t: Vec<f32>,
+    g: Vec<f32>,
+    enc: EncoderBuffers,
+    vlad: VladBuffers,
+}
+
+/// Receives intermediate activations in the reference layout (`C x H x W` or `C x W`, first
+/// image of the batch), for parity tests against the reference's own activations.
+pub type Tracer<'a> = &'a mut dyn FnMut(&str, Vec<usize>, Vec<f32>);
+
+impl Network {
+    /// Builds the network from loaded (and shape-checked) weights.
+    pub fn new(weights: &Weights) -> Network {
+        Network {
+            variant: weights.variant,
+            encoder: weights.variant.encoder().iter().map(|s| Conv::new(*s, weights)).collect(),
+            conv_last1: Linear::new(weights, "convLast1.weight", None, D_MODEL, 128),
+            transformer: EncoderLayer::new(weights),
+            conv_last2: Linear::new(weights, "convLast2.weight", None, VLAD_FEATURES, 2 * D_MODEL),
+            net_vlad: NetVlad::new(weights),
+        }
+    }
+
+    /// Bytes of weights held in memory.
+    pub fn resident_bytes(&self) -> usize {
+        let lin = |l: &Linear| l.w.len() + l.b.as_ref().map_or(0, |b| b.len());
+        let t = &self.transformer;
+        let v = &self.net_vlad;
+        4 * (self.encoder.iter().map(|c| c.w.len()).sum::<usize>()
+            + lin(&self.conv_last1)
+            + lin(&self.conv_last2)
+            + lin(&t.in_proj)
+            + lin(&t.out_proj)
+            + lin(&t.linear1)
+            + lin(&t.linear2)
+            + 4 * D_MODEL
+            + v.cluster_w.len()
+            + v.cluster_b.len()
+            + v.cluster_w2.len()
+            + v.hidden1.len()
+            + v.gating_w.len()
+            + v.gating_b.len())
+    }
+
+    /// Descriptors of `b` images of `h x w` stored back to back in `images`; writes `b x 256`.
+    pub fn forward(&self, images: &[f32], b: usize, h: usize, w: usize, out: &mut [f32], ws: &mut Workspace, mut tracer: Option<Tracer<'_>>) {
+        let n = b * w;
+        assert_eq!(images.len(), b * h * w, "batch buffer size");
+        // H x 1 x N: row r of every image side by side
+        ws.a.resize(h * n, 0.0);
+        for s in 0..b {
+            for r in 0..h {
+                ws.a[r * n + s * w..r * n + (s + 1) * w].copy_from_slice(&images[(s * h + r) * w..(s * h + r + 1) * w]);
+            }
+        }
+        let mut height = h;
+        for conv in &self.encoder {
+            let ho = conv.out_height(height);
+            ws.b.resize(ho * conv.spec.cout * n, 0.0);
+            conv.forward(&ws.a, height, n, &mut ws.b);
+            std::mem::swap(&mut ws.a, &mut ws.b);
+            height = ho;
+            if let Some(t) = tracer.as_mut() {
+                let c = conv.spec.cout;
+                let mut v = vec![0f32; c * ho * w];
+                for ch in 0..c {
+                    for r in 0..ho {
+                        v[(ch * ho + r) * w..(ch * ho + r + 1) * w].copy_from_slice(&ws.a[(r * c + ch) * n..(r * c + ch) * n + w]);
+                    }
+                }
+                t(&format!("act.{}", conv.spec.name), vec![c, ho, w], v);
+            }
+        }
+        assert_eq!(height, 1, "encoder output height (checked when the model was built)");
+        // encoder output: 128 x N channel-major = N x 128 token-major view
+        let tokens = rm(&ws.a, 128, n).transpose();
+        ws.f.resize(n * D_MODEL, 0.0);
+        self.conv_last1.forward_view(tokens, &mut ws.f, false);
+        kernels::relu(&mut ws.f);
+        trace_tokens(&mut tracer, "act.convLast1", &ws.f, D_MODEL, w);
+        ws.t.resize(n * D_MODEL, 0.0);
+        self.transformer.forward(&ws.f, b, w, &mut ws.t, &mut ws.enc);
+        trace_tokens(&mut tracer, "act.transformer", &ws.t, D_MODEL, w);
+        // convLast2 on concat(F, A) as two products into one buffer
+        ws.g.resize(n * VLAD_FEATURES, 0.0);
+        let wl = rm(&self.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
+        matmul(rm_mut(&mut ws.g, n, VLAD_FEATURES), Accum::Replace, rm(&ws.f, n, D_MODEL), wl.subcols(0, D_MODEL).transpose(), 1.0, par());
+        matmul(rm_mut(&mut ws.g, n, VLAD_FEATURES), Accum::Add, rm(&ws.t, n, D_MODEL), wl.subcols(D_MODEL, D_MODEL).transpose(), 1.0, par());
+        kernels::relu(&mut ws.g);
+        trace_tokens(&mut tracer, "act.convLast2", &ws.g, VLAD_FEATURES, w);
+        kernels::l2_normalize_rows(&mut ws.g, VLAD_FEATURES);
+        trace_tokens(&mut tracer, "act.netvlad_in", &ws.g, VLAD_FEATURES, w);
+        self.net_vlad.forward(&ws.g, b, w, out, &mut ws.vlad);
+        kernels::l2_normalize_rows(&mut out[..b * DESC_DIM], DESC_DIM);
+        if let Some(t) = tracer.as_mut() {
+            t("act.descriptor", vec![DESC_DIM], out[..DESC_DIM].to_vec());
+        }
+    }
+}
+
+/// Hands the first image's token-major activation to the tracer as `C x W`.
+fn trace_tokens(tracer: &mut Option<Tracer<'_>>, name: &str, x: &[f32], c: usize, w: usize) {
+    if let Some(t) = tracer.as_mut() {
+        let mut v = vec![0f32; c * w];
+        for tok in 0..w {
+            for ch in 0..c {
+                v[ch * w + tok] = x[tok * c + ch];
+            }
+        }
+        t(name, vec![c, w], v);
+    }
+}

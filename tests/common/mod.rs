@@ -1,0 +1,45 @@
+//! Shared helpers for the integration tests: the golden data, loaded loudly.
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+/// `../shared/golden`, relative to the crate; panics (never skips) when it is missing.
+pub fn golden_dir() -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("shared").join("golden");
+    assert!(
+        dir.join("golden.safetensors").is_file(),
+        "golden data missing: expected {} (the tests compare against the reference outputs there and never skip)",
+        dir.display()
+    );
+    dir
+}
+
+/// Every tensor of a golden safetensors file as (shape, f32 values).
+pub fn load_safetensors(name: &str) -> HashMap<String, (Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(golden_dir().join(name)).expect("read golden safetensors");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("parse golden safetensors");
+    st.tensors()
+        .into_iter()
+        .map(|(k, v)| {
+            assert_eq!(v.dtype(), safetensors::Dtype::F32, "{k}");
+            let data = v.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            (k, (v.shape().to_vec(), data))
+        })
+        .collect()
+}
+
+pub fn golden() -> HashMap<String, (Vec<usize>, Vec<f32>)> {
+    load_safetensors("golden.safetensors")
+}
+
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+pub const FRAMES: [&str; 4] = ["000000", "000001", "000005", "000015"];
+
+pub fn scan_path(frame: &str) -> PathBuf {
+    golden_dir().join("kitti00").join("velodyne").join(format!("{frame}.bin"))
+}
