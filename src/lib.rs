@@ -8,5 +8,6 @@
 pub mod error;
 pub mod model;
 pub mod scan;
+pub mod simd;
 
 pub use error::{Error, Result};

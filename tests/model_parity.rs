@@ -40,7 +40,10 @@ fn random_weights_match_the_spot_values() {
 fn kitti_models() -> Vec<(String, Model)> {
     let ckpt = golden_dir().join("weights").join("kitti64_seed7.pth.tar");
     vec![
-        ("random:7".into(), Model::load(&WeightsSpec::parse("random:7").unwrap(), pre(SensorProfile::kitti64())).unwrap()),
+        (
+            "random:7".into(),
+            Model::load(&WeightsSpec::parse("random:7").unwrap(), pre(SensorProfile::kitti64())).unwrap(),
+        ),
         ("pth.tar".into(), Model::load(&WeightsSpec::File(ckpt), pre(SensorProfile::kitti64())).unwrap()),
     ]
 }
@@ -69,7 +72,11 @@ fn checkpoint_and_random_weights_have_the_same_fingerprint() {
     assert!(m[0].1.untrained && !m[1].1.untrained);
     let other = Model::load(&WeightsSpec::parse("random:8").unwrap(), pre(SensorProfile::kitti64())).unwrap();
     assert_ne!(other.fingerprint.id(), m[0].1.fingerprint.id());
-    let raw = Model::load(&WeightsSpec::parse("random:7").unwrap(), Preprocess { png8: false, ..pre(SensorProfile::kitti64()) }).unwrap();
+    let raw = Model::load(
+        &WeightsSpec::parse("random:7").unwrap(),
+        Preprocess { png8: false, ..pre(SensorProfile::kitti64()) },
+    )
+    .unwrap();
     assert_ne!(raw.fingerprint.id(), m[0].1.fingerprint.id());
 }
 
@@ -114,7 +121,15 @@ fn activations_match_within_1e4_relative() {
     let mut tracer = |name: &str, shape: Vec<usize>, data: Vec<f32>| {
         acts.insert(name.to_string(), (shape, data));
     };
-    model.network.forward(&g["png8_max80.000000"].1, 1, 64, 900, &mut out, &mut Workspace::default(), Some(&mut tracer));
+    model.network.forward(
+        &g["png8_max80.000000"].1,
+        1,
+        64,
+        900,
+        &mut out,
+        &mut Workspace::default(),
+        Some(&mut tracer),
+    );
     let mut checked = 0;
     for (name, (shape, want)) in g.iter().filter(|(k, _)| k.starts_with("act.")) {
         let (ours_shape, ours) = acts.get(name).unwrap_or_else(|| panic!("no activation {name}"));

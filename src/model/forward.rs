@@ -58,6 +58,16 @@ struct SendPtr(*mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
+impl SendPtr {
+    /// The pointer `k` elements on. A method, so closures capture the whole `SendPtr`.
+    ///
+    /// # Safety
+    /// As `pointer::add`.
+    unsafe fn at(self, k: usize) -> *mut f32 {
+        self.0.add(k)
+    }
+}
+
 /// A `(k x 1)` convolution without bias, followed by ReLU; weights stored `cout x (k * cin)`
 /// with the kernel row outermost, matching the `H x C x N` activation layout.
 pub struct Conv {
@@ -85,10 +95,16 @@ impl Conv {
         (h - self.spec.k) / self.spec.stride + 1
     }
 
-    /// `x`: `h x cin x n`; `y`: `out_height(h) x cout x n`, ReLU applied.
-    pub fn forward(&self, x: &[f32], h: usize, n: usize, y: &mut [f32]) {
+    /// Input rows that output rows `0..rows` read.
+    pub fn rows_needed(&self, rows: usize) -> usize {
+        (rows - 1) * self.spec.stride + self.spec.k
+    }
+
+    /// `x`: `h x cin x n`; `y`: the first `rows` output rows, `rows x cout x n`, ReLU applied.
+    pub fn forward(&self, x: &[f32], h: usize, n: usize, rows: usize, y: &mut [f32]) {
         let ConvSpec { cin, cout, k, stride, .. } = self.spec;
-        let ho = self.out_height(h);
+        assert!(rows >= 1 && rows <= self.out_height(h) && self.rows_needed(rows) <= h);
+        let ho = rows;
         let kc = k * cin;
         let wmat = rm(&self.w, cout, kc);
         // split the work into (output row, column block) tasks, enough to keep every thread busy
@@ -103,15 +119,12 @@ impl Conv {
             let c0 = b * block;
             let cols = block.min(n - c0);
             let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n).subcols(c0, cols);
-            let yp = yp;
             // SAFETY: each task writes the disjoint block (row r, columns c0..c0+cols) of y.
-            let dst = unsafe {
-                MatMut::from_raw_parts_mut(yp.0.add(r * cout * n + c0), cout, cols, n as isize, 1)
-            };
+            let dst = unsafe { MatMut::from_raw_parts_mut(yp.at(r * cout * n + c0), cout, cols, n as isize, 1) };
             matmul(dst, Accum::Replace, wmat, xin, 1.0, Par::Seq);
             for i in 0..cout {
                 // SAFETY: as above, row i of this task's block.
-                let row = unsafe { std::slice::from_raw_parts_mut(yp.0.add(r * cout * n + i * n + c0), cols) };
+                let row = unsafe { std::slice::from_raw_parts_mut(yp.at(r * cout * n + i * n + c0), cols) };
                 kernels::relu(row);
             }
         });
@@ -155,7 +168,10 @@ pub struct LayerNorm {
 
 impl LayerNorm {
     fn new(weights: &Weights, prefix: &str) -> LayerNorm {
-        LayerNorm { g: weights.get(&format!("{prefix}.weight")).to_vec(), b: weights.get(&format!("{prefix}.bias")).to_vec() }
+        LayerNorm {
+            g: weights.get(&format!("{prefix}.weight")).to_vec(),
+            b: weights.get(&format!("{prefix}.bias")).to_vec(),
+        }
     }
 
     pub fn forward(&self, x: &mut [f32]) {
@@ -191,10 +207,34 @@ impl EncoderLayer {
     fn new(weights: &Weights) -> EncoderLayer {
         let p = TRANSFORMER;
         EncoderLayer {
-            in_proj: Linear::new(weights, &format!("{p}.self_attn.in_proj_weight"), Some(&format!("{p}.self_attn.in_proj_bias")), 3 * D_MODEL, D_MODEL),
-            out_proj: Linear::new(weights, &format!("{p}.self_attn.out_proj.weight"), Some(&format!("{p}.self_attn.out_proj.bias")), D_MODEL, D_MODEL),
-            linear1: Linear::new(weights, &format!("{p}.linear1.weight"), Some(&format!("{p}.linear1.bias")), D_FF, D_MODEL),
-            linear2: Linear::new(weights, &format!("{p}.linear2.weight"), Some(&format!("{p}.linear2.bias")), D_MODEL, D_FF),
+            in_proj: Linear::new(
+                weights,
+                &format!("{p}.self_attn.in_proj_weight"),
+                Some(&format!("{p}.self_attn.in_proj_bias")),
+                3 * D_MODEL,
+                D_MODEL,
+            ),
+            out_proj: Linear::new(
+                weights,
+                &format!("{p}.self_attn.out_proj.weight"),
+                Some(&format!("{p}.self_attn.out_proj.bias")),
+                D_MODEL,
+                D_MODEL,
+            ),
+            linear1: Linear::new(
+                weights,
+                &format!("{p}.linear1.weight"),
+                Some(&format!("{p}.linear1.bias")),
+                D_FF,
+                D_MODEL,
+            ),
+            linear2: Linear::new(
+                weights,
+                &format!("{p}.linear2.weight"),
+                Some(&format!("{p}.linear2.bias")),
+                D_MODEL,
+                D_FF,
+            ),
             norm1: LayerNorm::new(weights, &format!("{p}.norm1")),
             norm2: LayerNorm::new(weights, &format!("{p}.norm2")),
         }
@@ -217,7 +257,14 @@ impl EncoderLayer {
         }
         self.norm1.forward(&mut bufs.proj);
         // y = norm2(x1 + linear2(relu(linear1(x1))))
-        matmul(rm_mut(&mut bufs.hidden, n, D_FF), Accum::Replace, rm(&bufs.proj, n, D_MODEL), rm(&self.linear1.w, D_FF, D_MODEL).transpose(), 1.0, par());
+        matmul(
+            rm_mut(&mut bufs.hidden, n, D_FF),
+            Accum::Replace,
+            rm(&bufs.proj, n, D_MODEL),
+            rm(&self.linear1.w, D_FF, D_MODEL).transpose(),
+            1.0,
+            par(),
+        );
         kernels::add_bias_relu_rows(&mut bufs.hidden, self.linear1.b.as_ref().unwrap());
         self.linear2.forward(&bufs.hidden, n, y);
         for (yi, p) in y[..n * D_MODEL].iter_mut().zip(&bufs.proj) {
@@ -243,9 +290,10 @@ impl EncoderLayer {
                 sc.resize(w * w, 0.0);
                 matmul(rm_mut(&mut sc, w, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
                 kernels::softmax_rows(&mut sc, w, 1.0);
-                let op = op;
                 // SAFETY: each task writes the disjoint block (rows of sequence s, columns of head h).
-                let dst = unsafe { MatMut::from_raw_parts_mut(op.0.add(s * w * D_MODEL + h * HEAD_DIM), w, HEAD_DIM, D_MODEL as isize, 1) };
+                let dst = unsafe {
+                    MatMut::from_raw_parts_mut(op.at(s * w * D_MODEL + h * HEAD_DIM), w, HEAD_DIM, D_MODEL as isize, 1)
+                };
                 matmul(dst, Accum::Replace, rm(&sc, w, w), v, 1.0, Par::Seq);
             });
         });
@@ -292,12 +340,26 @@ impl NetVlad {
         for s in 0..b {
             let xs = rm(&x[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES], w, VLAD_FEATURES);
             // soft assignment: softmax(x W + b) over clusters
-            matmul(rm_mut(&mut bufs.act, w, CLUSTERS), Accum::Replace, xs, rm(&self.cluster_w, VLAD_FEATURES, CLUSTERS), 1.0, par());
+            matmul(
+                rm_mut(&mut bufs.act, w, CLUSTERS),
+                Accum::Replace,
+                xs,
+                rm(&self.cluster_w, VLAD_FEATURES, CLUSTERS),
+                1.0,
+                par(),
+            );
             kernels::add_bias_rows(&mut bufs.act, &self.cluster_b);
             kernels::softmax_rows(&mut bufs.act, CLUSTERS, 1.0);
             // vlad (features x clusters) = x^T a - sum(a) * W2
             let vlad = &mut bufs.vlad[s * flat..(s + 1) * flat];
-            matmul(rm_mut(vlad, VLAD_FEATURES, CLUSTERS), Accum::Replace, xs.transpose(), rm(&bufs.act, w, CLUSTERS), 1.0, par());
+            matmul(
+                rm_mut(vlad, VLAD_FEATURES, CLUSTERS),
+                Accum::Replace,
+                xs.transpose(),
+                rm(&bufs.act, w, CLUSTERS),
+                1.0,
+                par(),
+            );
             let mut asum = [0f32; CLUSTERS];
             for row in bufs.act.chunks_exact(CLUSTERS) {
                 for (a, r) in asum.iter_mut().zip(row) {
@@ -332,14 +394,10 @@ impl NetVlad {
         let partials: Vec<Vec<f32>> = (0..threads)
             .into_par_iter()
             .map(|t| {
-                let k0 = t * chunk;
-                let len = chunk.min(flat.saturating_sub(k0));
+                let k0 = (t * chunk).min(flat);
+                let k1 = ((t + 1) * chunk).min(flat);
                 let mut part = vec![0f32; b * DESC_DIM];
-                if len > 0 {
-                    let lhs = rm(&bufs.vlad, b, flat).subcols(k0, len);
-                    let rhs = rm(&self.hidden1, flat, DESC_DIM).subrows(k0, len);
-                    matmul(rm_mut(&mut part, b, DESC_DIM), Accum::Replace, lhs, rhs, 1.0, Par::Seq);
-                }
+                kernels::vec_mat_rows(&bufs.vlad, flat, b, &self.hidden1, k0, k1, &mut part);
                 part
             })
             .collect();
@@ -351,7 +409,14 @@ impl NetVlad {
         }
         // context gating: v * sigmoid(v G + g)
         bufs.gates.resize(b * DESC_DIM, 0.0);
-        matmul(rm_mut(&mut bufs.gates, b, DESC_DIM), Accum::Replace, rm(&bufs.out, b, DESC_DIM), rm(&self.gating_w, DESC_DIM, DESC_DIM), 1.0, Par::Seq);
+        matmul(
+            rm_mut(&mut bufs.gates, b, DESC_DIM),
+            Accum::Replace,
+            rm(&bufs.out, b, DESC_DIM),
+            rm(&self.gating_w, DESC_DIM, DESC_DIM),
+            1.0,
+            Par::Seq,
+        );
         kernels::add_bias_rows(&mut bufs.gates, &self.gating_b);
         for ((o, g), v) in out[..b * DESC_DIM].iter_mut().zip(&bufs.gates).zip(&bufs.out) {
             *o = v * (1.0 / (1.0 + (-g).exp()));
@@ -420,7 +485,17 @@ impl Network {
     }
 
     /// Descriptors of `b` images of `h x w` stored back to back in `images`; writes `b x 256`.
-    pub fn forward(&self, images: &[f32], b: usize, h: usize, w: usize, out: &mut [f32], ws: &mut Workspace, mut tracer: Option<Tracer<'_>>) {
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        images: &[f32],
+        b: usize,
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        ws: &mut Workspace,
+        mut tracer: Option<Tracer<'_>>,
+    ) {
         let n = b * w;
         assert_eq!(images.len(), b * h * w, "batch buffer size");
         // H x 1 x N: row r of every image side by side
@@ -430,11 +505,20 @@ impl Network {
                 ws.a[r * n + s * w..r * n + (s + 1) * w].copy_from_slice(&images[(s * h + r) * w..(s * h + r + 1) * w]);
             }
         }
+        // Output row 0 of the encoder depends only on a prefix of each layer's rows (strided
+        // 1x1 convolutions skip rows: the kitti64 encoder reads only the top 27 of 64 image
+        // rows). Compute just those, unless tracing asks for every activation.
+        let mut rows = vec![0usize; self.encoder.len()];
+        let mut need = 1;
+        for (i, conv) in self.encoder.iter().enumerate().rev() {
+            rows[i] = need;
+            need = conv.rows_needed(need);
+        }
         let mut height = h;
-        for conv in &self.encoder {
-            let ho = conv.out_height(height);
+        for (i, conv) in self.encoder.iter().enumerate() {
+            let ho = if tracer.is_some() { conv.out_height(height) } else { rows[i] };
             ws.b.resize(ho * conv.spec.cout * n, 0.0);
-            conv.forward(&ws.a, height, n, &mut ws.b);
+            conv.forward(&ws.a, height, n, ho, &mut ws.b);
             std::mem::swap(&mut ws.a, &mut ws.b);
             height = ho;
             if let Some(t) = tracer.as_mut() {
@@ -442,7 +526,8 @@ impl Network {
                 let mut v = vec![0f32; c * ho * w];
                 for ch in 0..c {
                     for r in 0..ho {
-                        v[(ch * ho + r) * w..(ch * ho + r + 1) * w].copy_from_slice(&ws.a[(r * c + ch) * n..(r * c + ch) * n + w]);
+                        v[(ch * ho + r) * w..(ch * ho + r + 1) * w]
+                            .copy_from_slice(&ws.a[(r * c + ch) * n..(r * c + ch) * n + w]);
                     }
                 }
                 t(&format!("act.{}", conv.spec.name), vec![c, ho, w], v);
@@ -461,8 +546,22 @@ impl Network {
         // convLast2 on concat(F, A) as two products into one buffer
         ws.g.resize(n * VLAD_FEATURES, 0.0);
         let wl = rm(&self.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
-        matmul(rm_mut(&mut ws.g, n, VLAD_FEATURES), Accum::Replace, rm(&ws.f, n, D_MODEL), wl.subcols(0, D_MODEL).transpose(), 1.0, par());
-        matmul(rm_mut(&mut ws.g, n, VLAD_FEATURES), Accum::Add, rm(&ws.t, n, D_MODEL), wl.subcols(D_MODEL, D_MODEL).transpose(), 1.0, par());
+        matmul(
+            rm_mut(&mut ws.g, n, VLAD_FEATURES),
+            Accum::Replace,
+            rm(&ws.f, n, D_MODEL),
+            wl.subcols(0, D_MODEL).transpose(),
+            1.0,
+            par(),
+        );
+        matmul(
+            rm_mut(&mut ws.g, n, VLAD_FEATURES),
+            Accum::Add,
+            rm(&ws.t, n, D_MODEL),
+            wl.subcols(D_MODEL, D_MODEL).transpose(),
+            1.0,
+            par(),
+        );
         kernels::relu(&mut ws.g);
         trace_tokens(&mut tracer, "act.convLast2", &ws.g, VLAD_FEATURES, w);
         kernels::l2_normalize_rows(&mut ws.g, VLAD_FEATURES);

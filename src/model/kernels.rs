@@ -10,7 +10,10 @@ pub fn exp_f32(x: f32) -> f32 {
     const C1: f32 = 0.693_359_4;
     const C2: f32 = -2.121_944_4e-4;
     let x = x.clamp(-87.3, 88.3);
-    let n = (x * LOG2E + 0.5).floor();
+    // floor without a libm call: truncate, then step down for negative non-integers
+    let v = x * LOG2E + 0.5;
+    let t = (v as i32) as f32;
+    let n = if t > v { t - 1.0 } else { t };
     let r = x - n * C1 - n * C2;
     let z = r * r;
     let mut y = 1.987_569_1e-4f32;
@@ -18,7 +21,7 @@ pub fn exp_f32(x: f32) -> f32 {
     y = y * r + 8.333_452e-3;
     y = y * r + 4.166_579_6e-2;
     y = y * r + 1.666_666_5e-1;
-    y = y * r + 5.000_000_1e-1;
+    y = y * r + 0.5;
     let p = y * z + r + 1.0;
     p * f32::from_bits(((n as i32 + 127) << 23) as u32)
 }
@@ -114,44 +117,28 @@ fn relu_impl(x: &mut [f32]) {
     }
 }
 
-macro_rules! dispatch {
-    ($(#[$doc:meta])* pub fn $name:ident($($arg:ident: $ty:ty),*) => $imp:ident) => {
-        $(#[$doc])*
-        pub fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($arg: $ty),*) {
-                    $imp($($arg),*)
-                }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU supports the features this copy was compiled for.
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            $imp($($arg),*)
-        }
-    };
-}
-
+#[inline(always)]
 fn softmax_rows_impl(data: &mut [f32], width: usize, scale: f32) {
     for row in data.chunks_exact_mut(width) {
         softmax_row_impl(row, scale);
     }
 }
 
+#[inline(always)]
 fn layer_norm_rows_impl(data: &mut [f32], g: &[f32], b: &[f32], eps: f32) {
     for row in data.chunks_exact_mut(g.len()) {
         layer_norm_row_impl(row, g, b, eps);
     }
 }
 
+#[inline(always)]
 fn l2_normalize_rows_impl(data: &mut [f32], width: usize) {
     for row in data.chunks_exact_mut(width) {
         l2_normalize_impl(row);
     }
 }
 
+#[inline(always)]
 fn add_bias_rows_impl(data: &mut [f32], bias: &[f32]) {
     for row in data.chunks_exact_mut(bias.len()) {
         for (v, b) in row.iter_mut().zip(bias) {
@@ -160,6 +147,7 @@ fn add_bias_rows_impl(data: &mut [f32], bias: &[f32]) {
     }
 }
 
+#[inline(always)]
 fn add_bias_relu_rows_impl(data: &mut [f32], bias: &[f32]) {
     for row in data.chunks_exact_mut(bias.len()) {
         for (v, b) in row.iter_mut().zip(bias) {
@@ -169,27 +157,167 @@ fn add_bias_relu_rows_impl(data: &mut [f32], bias: &[f32]) {
     }
 }
 
-dispatch!(
-    /// Row-wise `softmax(scale * x)` over rows of `width`.
-    pub fn softmax_rows(data: &mut [f32], width: usize, scale: f32) => softmax_rows_impl
-);
-dispatch!(
+/// Row-wise `softmax(scale * x)` over rows of `width`: explicit AVX2 when available (the
+/// compiler leaves exp's float-to-int step scalar), else the portable loop.
+pub fn softmax_rows(data: &mut [f32], width: usize, scale: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        for row in data.chunks_exact_mut(width) {
+            // SAFETY: the CPU has the features the function is compiled for.
+            unsafe { avx2::softmax_row(row, scale) };
+        }
+        return;
+    }
+    softmax_rows_impl(data, width, scale)
+}
+
+/// `out (b x 256) += x[:, k0..k1] @ m[k0..k1, :]` for `x` of `b` rows of `stride` and `m` with
+/// 256 columns: the batch-1..16 product with NetVLAD's 67 MB `hidden1_weights`, which is
+/// memory-bound. Each block of `m` rows is read from memory once and reused from L2 for every
+/// batch row; accumulators live in registers.
+pub fn vec_mat_rows(x: &[f32], stride: usize, b: usize, m: &[f32], k0: usize, k1: usize, out: &mut [f32]) {
+    const N: usize = 256;
+    assert!(x.len() >= b * stride && m.len() >= k1 * N && out.len() >= b * N && k1 <= stride);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features; the bounds are asserted above.
+        unsafe { avx2::vec_mat_rows(x, stride, b, m, k0, k1, out) };
+        return;
+    }
+    for r in 0..b {
+        let o = &mut out[r * N..(r + 1) * N];
+        for k in k0..k1 {
+            let a = x[r * stride + k];
+            for (ov, mv) in o.iter_mut().zip(&m[k * N..(k + 1) * N]) {
+                *ov += a * mv;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    /// Eight lanes of [`super::exp_f32`], same polynomial and reduction.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    pub unsafe fn exp8(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.3)), _mm256_set1_ps(88.3));
+        let n = _mm256_floor_ps(_mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), _mm256_set1_ps(0.5)));
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693_359_4), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.121_944_4e-4), r);
+        let z = _mm256_mul_ps(r, r);
+        let mut y = _mm256_set1_ps(1.987_569_1e-4);
+        for c in [1.398_199_9e-3f32, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5] {
+            y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(c));
+        }
+        let p = _mm256_add_ps(_mm256_fmadd_ps(y, z, r), _mm256_set1_ps(1.0));
+        let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
+        _mm256_mul_ps(p, _mm256_castsi256_ps(e))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn hmax(v: __m256) -> f32 {
+        let m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+        let m = _mm_max_ss(m, _mm_shuffle_ps::<1>(m, m));
+        _mm_cvtss_f32(m)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_shuffle_ps::<1>(s, s));
+        _mm_cvtss_f32(s)
+    }
+
+    /// See [`super::vec_mat_rows`]; bounds checked by the caller.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn vec_mat_rows(x: &[f32], stride: usize, b: usize, m: &[f32], k0: usize, k1: usize, out: &mut [f32]) {
+        const N: usize = 256;
+        const HALF: usize = 128;
+        const KB: usize = 256; // 256 rows of m = 256 KB, kept in L2 across the batch rows
+        let mut kb = k0;
+        while kb < k1 {
+            let ke = (kb + KB).min(k1);
+            for r in 0..b {
+                let xr = x.as_ptr().add(r * stride);
+                for half in 0..2 {
+                    let op = out.as_mut_ptr().add(r * N + half * HALF);
+                    let mut acc = [_mm256_setzero_ps(); 16];
+                    for (j, a) in acc.iter_mut().enumerate() {
+                        *a = _mm256_loadu_ps(op.add(8 * j));
+                    }
+                    for k in kb..ke {
+                        let a = _mm256_set1_ps(*xr.add(k));
+                        let mp = m.as_ptr().add(k * N + half * HALF);
+                        for (j, acc) in acc.iter_mut().enumerate() {
+                            *acc = _mm256_fmadd_ps(a, _mm256_loadu_ps(mp.add(8 * j)), *acc);
+                        }
+                    }
+                    for (j, a) in acc.iter().enumerate() {
+                        _mm256_storeu_ps(op.add(8 * j), *a);
+                    }
+                }
+            }
+            kb = ke;
+        }
+    }
+
+    /// `softmax(scale * row)` in place.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn softmax_row(row: &mut [f32], scale: f32) {
+        let n8 = row.len() / 8 * 8;
+        let p = row.as_mut_ptr();
+        let mut m = _mm256_set1_ps(f32::NEG_INFINITY);
+        for i in (0..n8).step_by(8) {
+            m = _mm256_max_ps(m, _mm256_loadu_ps(p.add(i)));
+        }
+        let mut mx = hmax(m);
+        for &v in &row[n8..] {
+            mx = mx.max(v);
+        }
+        let (mv, sv) = (_mm256_set1_ps(mx), _mm256_set1_ps(scale));
+        let mut acc = _mm256_setzero_ps();
+        for i in (0..n8).step_by(8) {
+            let e = exp8(_mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(p.add(i)), mv), sv));
+            _mm256_storeu_ps(p.add(i), e);
+            acc = _mm256_add_ps(acc, e);
+        }
+        let mut sum = hsum(acc);
+        for v in &mut row[n8..] {
+            *v = super::exp_f32((*v - mx) * scale);
+            sum += *v;
+        }
+        let inv = _mm256_set1_ps(1.0 / sum);
+        for i in (0..n8).step_by(8) {
+            _mm256_storeu_ps(p.add(i), _mm256_mul_ps(_mm256_loadu_ps(p.add(i)), inv));
+        }
+        let inv = 1.0 / sum;
+        for v in &mut row[n8..] {
+            *v *= inv;
+        }
+    }
+}
+crate::simd_dispatch!(
     /// Row-wise LayerNorm (biased variance) with gain `g` and bias `b`; rows are `g.len()` wide.
     pub fn layer_norm_rows(data: &mut [f32], g: &[f32], b: &[f32], eps: f32) => layer_norm_rows_impl
 );
-dispatch!(
+crate::simd_dispatch!(
     /// Row-wise L2 normalization as `F.normalize` (eps 1e-12).
     pub fn l2_normalize_rows(data: &mut [f32], width: usize) => l2_normalize_rows_impl
 );
-dispatch!(
+crate::simd_dispatch!(
     /// In-place ReLU.
     pub fn relu(data: &mut [f32]) => relu_impl
 );
-dispatch!(
+crate::simd_dispatch!(
     /// Adds `bias` to every row.
     pub fn add_bias_rows(data: &mut [f32], bias: &[f32]) => add_bias_rows_impl
 );
-dispatch!(
+crate::simd_dispatch!(
     /// Adds `bias` to every row, then ReLU.
     pub fn add_bias_relu_rows(data: &mut [f32], bias: &[f32]) => add_bias_relu_rows_impl
 );

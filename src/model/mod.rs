@@ -80,7 +80,10 @@ impl Model {
         let (h, w) = (self.preprocess.sensor.height, self.preprocess.sensor.width);
         for img in images {
             if img.h != h || img.w != w {
-                return Err(Error::invalid("range image", format!("is {} x {}, the model expects {h} x {w}", img.h, img.w)));
+                return Err(Error::invalid(
+                    "range image",
+                    format!("is {} x {}, the model expects {h} x {w}", img.h, img.w),
+                ));
             }
         }
         let mut out = Vec::with_capacity(images.len());

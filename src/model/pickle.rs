@@ -24,7 +24,10 @@ pub enum Value {
     /// An allowed global, by module and name.
     Global(String, String),
     /// A storage reference from a persistent id.
-    Storage { dtype: String, key: String },
+    Storage {
+        dtype: String,
+        key: String,
+    },
     /// A tensor view of a storage.
     Tensor(TensorRef),
 }

@@ -27,10 +27,13 @@ impl WeightsSpec {
             let seed = seed_s
                 .parse::<u64>()
                 .map_err(|_| Error::weights(s, format!("seed {seed_s:?} is not an unsigned integer (random:SEED)")))?;
-            let variant = match parts.next() {
-                None => None,
-                Some(v) => Some(Variant::parse(v).ok_or_else(|| Error::weights(s, format!("unknown variant {v:?}: expected kitti64 or haomo32")))?),
-            };
+            let variant =
+                match parts.next() {
+                    None => None,
+                    Some(v) => Some(Variant::parse(v).ok_or_else(|| {
+                        Error::weights(s, format!("unknown variant {v:?}: expected kitti64 or haomo32"))
+                    })?),
+                };
             Ok(WeightsSpec::Random { seed, variant })
         } else {
             Ok(WeightsSpec::File(PathBuf::from(s)))
@@ -106,10 +109,16 @@ impl Weights {
         let mut tensors = HashMap::new();
         for (tname, shape) in variant.tensors() {
             let (found_shape, data) = reader.read(&tname)?.ok_or_else(|| {
-                Error::weights(&name, format!("tensor {tname} is missing (expected shape {shape:?} for the {} model)", variant.name()))
+                Error::weights(
+                    &name,
+                    format!("tensor {tname} is missing (expected shape {shape:?} for the {} model)", variant.name()),
+                )
             })?;
             if found_shape != shape {
-                return Err(Error::weights(&name, format!("tensor {tname} has shape {found_shape:?}, expected {shape:?}")));
+                return Err(Error::weights(
+                    &name,
+                    format!("tensor {tname} has shape {found_shape:?}, expected {shape:?}"),
+                ));
             }
             if let Some(k) = data.iter().position(|v| !v.is_finite()) {
                 return Err(Error::weights(&name, format!("tensor {tname} holds a non-finite value at index {k}")));
@@ -137,9 +146,12 @@ impl Weights {
             .collect();
         let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
             .iter()
-            .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap()))
+            .map(|(n, s, b)| {
+                (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap())
+            })
             .collect();
-        safetensors::serialize_to_file(views, None, path).map_err(|e| Error::weights(path.display().to_string(), e.to_string()))
+        safetensors::serialize_to_file(views, None, path)
+            .map_err(|e| Error::weights(path.display().to_string(), e.to_string()))
     }
 }
 
@@ -204,7 +216,9 @@ fn decode_elements(src: &str, tname: &str, dtype: &str, bytes: &[u8]) -> Result<
     Ok(match dtype {
         "F32" | "Float" => bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
         "F16" | "Half" => bytes.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-        "BF16" | "BFloat16" => bytes.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+        "BF16" | "BFloat16" => {
+            bytes.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+        }
         "F64" | "Double" => bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
         other => return Err(bad(format!("dtype {other} is not a float type (f32, f16, bf16, f64)"))),
     })
@@ -300,7 +314,11 @@ impl TensorReader for PthReader {
         let mut idx = vec![0usize; t.shape.len()];
         for _ in 0..n {
             let off = t.offset + idx.iter().zip(&t.stride).map(|(i, s)| i * s).sum::<usize>();
-            out.push(*storage.get(off).ok_or_else(|| bad(format!("view reaches element {off}, storage holds {}", storage.len())))?);
+            out.push(
+                *storage
+                    .get(off)
+                    .ok_or_else(|| bad(format!("view reaches element {off}, storage holds {}", storage.len())))?,
+            );
             for d in (0..idx.len()).rev() {
                 idx[d] += 1;
                 if idx[d] < t.shape[d] {
@@ -330,7 +348,8 @@ impl SafetensorsReader {
         let n = u64::from_le_bytes(len);
         let mut h = vec![0u8; n as usize];
         f.read_exact(&mut h).map_err(|e| bad(format!("reading safetensors header ({n} bytes): {e}")))?;
-        let json: serde_json::Value = serde_json::from_slice(&h).map_err(|e| bad(format!("safetensors header is not JSON: {e}")))?;
+        let json: serde_json::Value =
+            serde_json::from_slice(&h).map_err(|e| bad(format!("safetensors header is not JSON: {e}")))?;
         let obj = json.as_object().ok_or_else(|| bad("safetensors header is not an object".into()))?;
         let mut header = HashMap::new();
         for (k, v) in obj {

@@ -114,7 +114,10 @@ fn check_count(input: &str, n: usize, limits: &DecodeLimits) -> Result<()> {
 
 fn check_not_all_dropped(input: &str, cloud: &PointCloud) -> Result<()> {
     if cloud.xyz.is_empty() {
-        return Err(Error::invalid(input, format!("no finite points ({} non-finite dropped)", cloud.dropped_non_finite)));
+        return Err(Error::invalid(
+            input,
+            format!("no finite points ({} non-finite dropped)", cloud.dropped_non_finite),
+        ));
     }
     Ok(())
 }
@@ -155,7 +158,10 @@ pub fn decode_pcd(input: &str, bytes: &[u8], limits: &DecodeLimits) -> Result<Po
     let ii = find("intensity").or_else(|| find("i"));
     for &k in [Some(ix), Some(iy), Some(iz), ii].iter().flatten() {
         if meta.field_defs.fields[k].count != 1 {
-            return Err(bad(format!("PCD field {} has COUNT {}, expected 1", names[k], meta.field_defs.fields[k].count)));
+            return Err(bad(format!(
+                "PCD field {} has COUNT {}, expected 1",
+                names[k], meta.field_defs.fields[k].count
+            )));
         }
     }
     check_count(input, meta.num_points as usize, limits)?;
@@ -214,7 +220,12 @@ pub fn decode_npy(input: &str, bytes: &[u8]) -> Result<RangeImage> {
     let descr = dtype.descr().trim_matches(|c| c == '\'' || c == '"').to_string();
     let mut data: Vec<f32> = match descr.as_str() {
         "<f4" | "|f4" => npy.into_vec::<f32>().map_err(|e| bad(format!("reading .npy data: {e}")))?,
-        "<f8" => npy.into_vec::<f64>().map_err(|e| bad(format!("reading .npy data: {e}")))?.into_iter().map(|v| v as f32).collect(),
+        "<f8" => npy
+            .into_vec::<f64>()
+            .map_err(|e| bad(format!("reading .npy data: {e}")))?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
         other => return Err(bad(format!("range image dtype {other} is not supported; expected float32 (<f4)"))),
     };
     if data.len() != h * w {
@@ -277,7 +288,12 @@ mod tests {
 
     #[test]
     fn non_finite_points_are_dropped_and_counted() {
-        let b = bin(&[[1.0, 2.0, 3.0, 0.5], [f32::NAN, 0.0, 0.0, 0.0], [0.0, f32::INFINITY, 1.0, 0.0], [4.0, 5.0, 6.0, 0.25]]);
+        let b = bin(&[
+            [1.0, 2.0, 3.0, 0.5],
+            [f32::NAN, 0.0, 0.0, 0.0],
+            [0.0, f32::INFINITY, 1.0, 0.0],
+            [4.0, 5.0, 6.0, 0.25],
+        ]);
         let c = decode_bin("a.bin", &b, &DecodeLimits::default()).unwrap();
         assert_eq!(c.xyz, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
         assert_eq!(c.intensity, vec![0.5, 0.25]);
@@ -307,7 +323,9 @@ mod tests {
 
     #[test]
     fn malformed_pcd_header_is_named() {
-        let e = decode_pcd("c.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4\n", &DecodeLimits::default()).unwrap_err().to_string();
+        let e = decode_pcd("c.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4\n", &DecodeLimits::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("c.pcd: malformed PCD header"), "{e}");
         let no_z = "VERSION 0.7\nFIELDS x y\nSIZE 4 4\nTYPE F F\nCOUNT 1 1\nWIDTH 1\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1 2\n";
         let e = decode_pcd("d.pcd", no_z.as_bytes(), &DecodeLimits::default()).unwrap_err().to_string();

@@ -87,8 +87,15 @@ impl SensorProfile {
         if self.width == 0 || self.width > 16384 {
             return bad(format!("width must be 1..=16384, got {}", self.width));
         }
-        if !self.fov_up.is_finite() || !self.fov_down.is_finite() || self.fov_up.abs() > 90.0 || self.fov_down.abs() > 90.0 {
-            return bad(format!("fov_up and fov_down must be finite degrees in -90..=90, got {} and {}", self.fov_up, self.fov_down));
+        if !self.fov_up.is_finite()
+            || !self.fov_down.is_finite()
+            || self.fov_up.abs() > 90.0
+            || self.fov_down.abs() > 90.0
+        {
+            return bad(format!(
+                "fov_up and fov_down must be finite degrees in -90..=90, got {} and {}",
+                self.fov_up, self.fov_down
+            ));
         }
         if self.fov_up <= self.fov_down {
             return bad(format!("fov_up ({}) must be above fov_down ({})", self.fov_up, self.fov_down));
@@ -108,11 +115,15 @@ mod tests {
 
     #[test]
     fn toml_profile_parses_and_validates() {
-        let p = SensorProfile::from_toml_str("os1.toml", "beams = 128\nwidth = 1024\nfov_up = 22.5\nfov_down = -22.5\n").unwrap();
+        let p =
+            SensorProfile::from_toml_str("os1.toml", "beams = 128\nwidth = 1024\nfov_up = 22.5\nfov_down = -22.5\n")
+                .unwrap();
         assert_eq!((p.height, p.width, p.name.as_str()), (128, 1024, "os1"));
-        let e = SensorProfile::from_toml_str("x.toml", "beams = 0\nwidth = 900\nfov_up = 3\nfov_down = -25\n").unwrap_err();
+        let e =
+            SensorProfile::from_toml_str("x.toml", "beams = 0\nwidth = 900\nfov_up = 3\nfov_down = -25\n").unwrap_err();
         assert!(e.to_string().contains("beams"), "{e}");
-        let e = SensorProfile::from_toml_str("x.toml", "beams = 64\nwidth = 900\nfov_up = -30\nfov_down = -25\n").unwrap_err();
+        let e = SensorProfile::from_toml_str("x.toml", "beams = 64\nwidth = 900\nfov_up = -30\nfov_down = -25\n")
+            .unwrap_err();
         assert!(e.to_string().contains("above"), "{e}");
         let e = SensorProfile::from_toml_str("x.toml", "beams = 64\n").unwrap_err();
         assert!(e.to_string().starts_with("x.toml: bad sensor profile"), "{e}");

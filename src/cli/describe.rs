@@ -1,0 +1,50 @@
+//! `overlapd describe`: scans to descriptors.
+
+use super::common::PreprocessArgs;
+use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM, MAX_BATCH};
+use rayon::prelude::*;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Weights: a .pth/.pth.tar/.safetensors checkpoint, or random:SEED (untrained).
+    #[arg(long, env = "OVERLAPD_WEIGHTS")]
+    pub weights: String,
+    #[command(flatten)]
+    pub pre: PreprocessArgs,
+    /// Output `.npy`: N x 256 float32, rows in argument order.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Scans: KITTI .bin, .pcd, or .npy range images.
+    #[arg(required = true)]
+    pub scans: Vec<PathBuf>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    super::common::init_threads(a.threads);
+    let pre = a.pre.preprocess()?;
+    let limits = a.pre.limits();
+    let model = Model::load(&WeightsSpec::parse(&a.weights)?, pre)?;
+    tracing::info!(fingerprint = %model.fingerprint, "model loaded");
+    let pb = super::common::progress(a.scans.len() as u64, "describe");
+    let mut ws = Workspace::default();
+    let mut out = Vec::with_capacity(a.scans.len() * DESC_DIM);
+    // decode and project a batch in parallel, then run it through the network
+    for chunk in a.scans.chunks(MAX_BATCH) {
+        let images = chunk
+            .par_iter()
+            .map(|p| model.preprocess.image_from_file(p, &limits))
+            .collect::<overlapd::Result<Vec<_>>>()?;
+        let refs: Vec<_> = images.iter().collect();
+        for d in model.describe(&refs, &mut ws)? {
+            out.extend_from_slice(&d);
+        }
+        pb.inc(chunk.len() as u64);
+    }
+    pb.finish_and_clear();
+    overlapd::scan::decode::write_npy_f32(&a.out, &[a.scans.len(), DESC_DIM], &out)?;
+    Ok(())
+}

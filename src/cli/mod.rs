@@ -1,0 +1,35 @@
+//! The command line: one file per subcommand; `main.rs` only dispatches.
+
+pub mod bench;
+pub mod common;
+pub mod describe;
+pub mod project;
+
+use clap::{Parser, Subcommand};
+
+/// overlapd: LiDAR place recognition with OverlapTransformer.
+#[derive(Parser, Debug)]
+#[command(name = "overlapd", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Project scans to range images (`DIR/<stem>.npy`, float32 H x W).
+    Project(project::Args),
+    /// Describe scans with the network: an N x 256 float32 `.npy`, rows in argument order.
+    Describe(describe::Args),
+    /// Time projection and inference (and search, training) on this machine.
+    Bench(bench::Args),
+}
+
+/// Runs the parsed command.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Project(a) => project::run(a),
+        Command::Describe(a) => describe::run(a),
+        Command::Bench(a) => bench::run(a),
+    }
+}
