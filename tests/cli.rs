@@ -1,0 +1,149 @@
+//! The `overlapd` binary's project / describe / bench commands, run as a user runs them.
+
+mod common;
+use common::*;
+use std::path::Path;
+use std::process::Command;
+
+fn overlapd() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_overlapd"))
+}
+
+fn read_npy(path: &Path) -> (Vec<u64>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap();
+    let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+    let shape = npy.shape().to_vec();
+    (shape, npy.into_vec::<f32>().unwrap())
+}
+
+#[test]
+fn project_writes_the_reference_png8_images() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = overlapd()
+        .args(["project", "--out"])
+        .arg(dir.path())
+        .args(FRAMES.map(scan_path))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let g = golden();
+    for f in FRAMES {
+        let (shape, data) = read_npy(&dir.path().join(format!("{f}.npy")));
+        assert_eq!(shape, vec![64, 900]);
+        let want = &g[&format!("png8_max80.{f}")].1;
+        assert!(data.iter().zip(want).filter(|(a, b)| a != b).count() <= 2, "{f}");
+    }
+    // raw ranges at 50 m, haomo32
+    let out = overlapd()
+        .args(["project", "--no-png8", "--max-range", "50", "--out"])
+        .arg(dir.path().join("raw"))
+        .arg(scan_path("000005"))
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let (_, data) = read_npy(&dir.path().join("raw").join("000005.npy"));
+    assert!(data.iter().zip(&g["range_max50.000005"].1).filter(|(a, b)| a != b).count() <= 2);
+    let out = overlapd()
+        .args(["project", "--sensor", "haomo32", "--out"])
+        .arg(dir.path().join("haomo"))
+        .arg(scan_path("000000"))
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let (shape, _) = read_npy(&dir.path().join("haomo").join("000000.npy"));
+    assert_eq!(shape, vec![32, 900]);
+}
+
+#[test]
+fn describe_matches_the_reference_in_argument_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = golden();
+    // the golden network inputs as .npy range images: exact parity, order 15, 0, 5
+    let order = ["000015", "000000", "000005"];
+    let mut paths = Vec::new();
+    for f in order {
+        let p = dir.path().join(format!("in_{f}.npy"));
+        overlapd::scan::decode::write_npy_f32(&p, &[64, 900], &g[&format!("png8_max80.{f}")].1).unwrap();
+        paths.push(p);
+    }
+    let ckpt = golden_dir().join("weights").join("kitti64_seed7.pth.tar");
+    let out_path = dir.path().join("d.npy");
+    let out = overlapd().arg("describe").arg("--weights").arg(&ckpt).arg("--out").arg(&out_path).args(&paths).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (shape, data) = read_npy(&out_path);
+    assert_eq!(shape, vec![3, 256]);
+    for (i, f) in order.iter().enumerate() {
+        let want = &g[&format!("desc_kitti64_seed7.{f}")].1;
+        let d = max_abs_diff(&data[i * 256..(i + 1) * 256], want);
+        assert!(d <= 1e-5, "row {i} ({f}): {d:e}");
+    }
+    // straight from the .bin scans with random:7: each row is nearest its own frame's golden descriptor
+    let out = overlapd()
+        .args(["describe", "--weights", "random:7", "--out"])
+        .arg(&out_path)
+        .args(FRAMES.map(scan_path))
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("UNTRAINED"), "random weights are announced loudly: {stderr}");
+    let (_, data) = read_npy(&out_path);
+    for (i, f) in FRAMES.iter().enumerate() {
+        let want = &g[&format!("desc_kitti64_seed7.{f}")].1;
+        assert!(max_abs_diff(&data[i * 256..(i + 1) * 256], want) <= 1e-4, "{f}");
+    }
+}
+
+#[test]
+fn bench_json_has_the_documented_fields() {
+    let out = overlapd().args(["bench", "--json", "--threads", "2", "--reps", "1"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for k in ["threads", "projection_ms", "inference_ms_b1", "inference_ms_b8", "model_resident_mb"] {
+        assert!(v[k].as_f64().is_some_and(|x| x > 0.0), "{k} in {v}");
+    }
+    assert_eq!(v["threads"], 2);
+    assert!(v["model_resident_mb"].as_f64().unwrap() <= 100.0);
+}
+
+#[test]
+fn bad_inputs_fail_with_the_input_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("broken.bin");
+    std::fs::write(&bad, [0u8; 20]).unwrap();
+    let empty = dir.path().join("empty.bin");
+    std::fs::write(&empty, []).unwrap();
+    let pcd = dir.path().join("bad.pcd");
+    std::fs::write(&pcd, "VERSION 0.7\nFIELDS x y z\nSIZE 4 4\n").unwrap();
+    let cases: Vec<(Vec<std::ffi::OsString>, &str)> = vec![
+        (vec!["project".into(), "--out".into(), dir.path().into(), bad.clone().into()], "not a multiple of 16"),
+        (vec!["project".into(), "--out".into(), dir.path().into(), empty.clone().into()], "empty scan"),
+        (vec!["project".into(), "--out".into(), dir.path().into(), pcd.clone().into()], "malformed PCD header"),
+        (vec!["project".into(), "--sensor".into(), "lidar9".into(), "--out".into(), dir.path().into(), bad.clone().into()], "kitti64, haomo32 or a TOML file"),
+        (
+            vec!["describe".into(), "--weights".into(), dir.path().join("nope.pth").into(), "--out".into(), dir.path().join("o.npy").into(), bad.clone().into()],
+            "nope.pth",
+        ),
+        (vec!["describe".into(), "--weights".into(), "random:abc".into(), "--out".into(), dir.path().join("o.npy").into(), bad.clone().into()], "random:SEED"),
+    ];
+    for (args, want) in cases {
+        let out = overlapd().args(&args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} should fail");
+        assert!(stderr.contains(want), "{args:?}: {stderr}");
+        if want.contains("16") || want.contains("empty") || want.contains("PCD") {
+            assert!(stderr.contains(".bin") || stderr.contains(".pcd"), "names the file: {stderr}");
+        }
+    }
+}
+
+#[test]
+fn custom_sensor_profile_from_toml() {
+    let dir = tempfile::tempdir().unwrap();
+    let prof = dir.path().join("vlp16.toml");
+    std::fs::write(&prof, "name = \"vlp16\"\nbeams = 16\nwidth = 1800\nfov_up = 15.0\nfov_down = -15.0\n").unwrap();
+    let out = overlapd().arg("project").arg("--sensor").arg(&prof).arg("--out").arg(dir.path()).arg(scan_path("000000")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (shape, _) = read_npy(&dir.path().join("000000.npy"));
+    assert_eq!(shape, vec![16, 1800]);
+}
