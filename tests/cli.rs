@@ -19,12 +19,7 @@ fn read_npy(path: &Path) -> (Vec<u64>, Vec<f32>) {
 #[test]
 fn project_writes_the_reference_png8_images() {
     let dir = tempfile::tempdir().unwrap();
-    let out = overlapd()
-        .args(["project", "--out"])
-        .arg(dir.path())
-        .args(FRAMES.map(scan_path))
-        .output()
-        .unwrap();
+    let out = overlapd().args(["project", "--out"]).arg(dir.path()).args(FRAMES.map(scan_path)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let g = golden();
     for f in FRAMES {
@@ -68,7 +63,15 @@ fn describe_matches_the_reference_in_argument_order() {
     }
     let ckpt = golden_dir().join("weights").join("kitti64_seed7.pth.tar");
     let out_path = dir.path().join("d.npy");
-    let out = overlapd().arg("describe").arg("--weights").arg(&ckpt).arg("--out").arg(&out_path).args(&paths).output().unwrap();
+    let out = overlapd()
+        .arg("describe")
+        .arg("--weights")
+        .arg(&ckpt)
+        .arg("--out")
+        .arg(&out_path)
+        .args(&paths)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let (shape, data) = read_npy(&out_path);
     assert_eq!(shape, vec![3, 256]);
@@ -119,12 +122,39 @@ fn bad_inputs_fail_with_the_input_named() {
         (vec!["project".into(), "--out".into(), dir.path().into(), bad.clone().into()], "not a multiple of 16"),
         (vec!["project".into(), "--out".into(), dir.path().into(), empty.clone().into()], "empty scan"),
         (vec!["project".into(), "--out".into(), dir.path().into(), pcd.clone().into()], "malformed PCD header"),
-        (vec!["project".into(), "--sensor".into(), "lidar9".into(), "--out".into(), dir.path().into(), bad.clone().into()], "kitti64, haomo32 or a TOML file"),
         (
-            vec!["describe".into(), "--weights".into(), dir.path().join("nope.pth").into(), "--out".into(), dir.path().join("o.npy").into(), bad.clone().into()],
+            vec![
+                "project".into(),
+                "--sensor".into(),
+                "lidar9".into(),
+                "--out".into(),
+                dir.path().into(),
+                bad.clone().into(),
+            ],
+            "kitti64, haomo32 or a TOML file",
+        ),
+        (
+            vec![
+                "describe".into(),
+                "--weights".into(),
+                dir.path().join("nope.pth").into(),
+                "--out".into(),
+                dir.path().join("o.npy").into(),
+                bad.clone().into(),
+            ],
             "nope.pth",
         ),
-        (vec!["describe".into(), "--weights".into(), "random:abc".into(), "--out".into(), dir.path().join("o.npy").into(), bad.clone().into()], "random:SEED"),
+        (
+            vec![
+                "describe".into(),
+                "--weights".into(),
+                "random:abc".into(),
+                "--out".into(),
+                dir.path().join("o.npy").into(),
+                bad.clone().into(),
+            ],
+            "random:SEED",
+        ),
     ];
     for (args, want) in cases {
         let out = overlapd().args(&args).output().unwrap();
@@ -142,7 +172,15 @@ fn custom_sensor_profile_from_toml() {
     let dir = tempfile::tempdir().unwrap();
     let prof = dir.path().join("vlp16.toml");
     std::fs::write(&prof, "name = \"vlp16\"\nbeams = 16\nwidth = 1800\nfov_up = 15.0\nfov_down = -15.0\n").unwrap();
-    let out = overlapd().arg("project").arg("--sensor").arg(&prof).arg("--out").arg(dir.path()).arg(scan_path("000000")).output().unwrap();
+    let out = overlapd()
+        .arg("project")
+        .arg("--sensor")
+        .arg(&prof)
+        .arg("--out")
+        .arg(dir.path())
+        .arg(scan_path("000000"))
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let (shape, _) = read_npy(&dir.path().join("000000.npy"));
     assert_eq!(shape, vec![16, 1800]);
