@@ -6,6 +6,8 @@
 //! 256-float descriptors. See ARCHITECTURE.md for the whole service.
 
 pub mod error;
+pub mod eval;
+pub mod index;
 pub mod model;
 pub mod scan;
 pub mod simd;

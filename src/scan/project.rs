@@ -402,6 +402,13 @@ pub fn project_exact(cloud: &PointCloud, sensor: &SensorProfile, max_range: f32)
     RangeImage { h: sensor.height, w: sensor.width, data }
 }
 
+/// Projects f64 points in f64, as the reference overlap computation does; ranges in f64.
+pub fn project_f64(points: &[[f64; 3]], sensor: &SensorProfile, max_range: f64) -> Vec<f64> {
+    let mut data = vec![0f64; sensor.height * sensor.width];
+    project_into(points.iter().copied(), sensor, max_range, &mut data);
+    data
+}
+
 const TAN_PI_8: f64 = 0.414_213_562_373_095_03;
 const TAN_3PI_8: f64 = 2.414_213_562_373_095;
 /// `(-1)^k / (2k + 1)`: the Taylor coefficients of atan.

@@ -1,0 +1,115 @@
+//! The paper's metrics, computed exactly as the reference evaluation does (see the `protocol`
+//! of `../shared/golden/metrics_loop_closure.json`).
+//!
+//! Loop closure over frames `0..N`: a query `i` searches the frames more than 100 back; its
+//! top-1 candidate `(j, d)` (squared L2) is accepted at threshold `t` when `d <= t`. The PR curve
+//! sweeps `t = 0, 0.0001, .., 0.9999` over queries `150..=N-2`; precision is 1 when there is no
+//! false positive, recall 1 when there is no false negative. AUC integrates the (recall,
+//! precision) points sorted by recall descending (ties by precision descending) with the
+//! trapezoidal rule. F1max = max `2pr / (p + r + 1e-10)`. Recall@N over queries `0..=N-2` with a
+//! non-empty ground truth: the fraction whose top N contain a true loop. Recall@1% is Recall@N
+//! with N = max(1, floor(N_frames / 100)).
+
+use serde::Serialize;
+use std::collections::{BTreeMap, HashSet};
+
+/// One query's ranked candidates: (frame, squared L2 distance), nearest first.
+pub type Candidates = Vec<(usize, f32)>;
+
+/// The loop-closure figures of the paper's table.
+#[derive(Clone, Debug, Serialize)]
+pub struct LoopClosure {
+    pub auc: f64,
+    pub f1_max: f64,
+    pub recall_at_1: f64,
+    pub recall_at_1_percent: f64,
+    pub recall_at_1_percent_n: usize,
+    /// Recall@N for N = 1..=K.
+    pub recall_at: BTreeMap<usize, f64>,
+    /// Queries with at least one true loop.
+    pub num_queries: usize,
+    /// (threshold, precision, recall) at every threshold.
+    pub pr_curve: Vec<(f64, f64, f64)>,
+}
+
+/// Number of PR thresholds, `t = k * 0.0001`.
+pub const THRESHOLDS: usize = 10_000;
+
+/// Loop-closure metrics from ground truth and candidates (by query frame; missing = no database).
+pub fn loop_closure(
+    num_frames: usize,
+    gt: &[Vec<usize>],
+    candidates: &BTreeMap<usize, Candidates>,
+    k: usize,
+) -> LoopClosure {
+    let gts: Vec<HashSet<usize>> = gt.iter().map(|g| g.iter().copied().collect()).collect();
+    let last = num_frames.saturating_sub(2);
+    // PR curve from each query's top-1
+    let tops: Vec<(usize, f32, usize)> =
+        (150..=last).filter_map(|i| candidates.get(&i).and_then(|c| c.first()).map(|&(j, d)| (i, d, j))).collect();
+    let no_candidate: Vec<usize> = (150..=last).filter(|i| candidates.get(i).is_none_or(|c| c.is_empty())).collect();
+    let mut pr_curve = Vec::with_capacity(THRESHOLDS);
+    for step in 0..THRESHOLDS {
+        let t = step as f64 * 0.0001;
+        let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);
+        for &(i, d, j) in &tops {
+            let has_loop = !gts[i].is_empty();
+            if (d as f64) > t {
+                if has_loop {
+                    fneg += 1;
+                }
+            } else if gts[i].contains(&j) {
+                tp += 1;
+            } else {
+                fp += 1;
+            }
+        }
+        // a query with no database at all can only be rejected
+        fneg += no_candidate.iter().filter(|&&i| !gts[i].is_empty()).count();
+        let precision = if fp == 0 { 1.0 } else { tp as f64 / (tp + fp) as f64 };
+        let recall = if fneg == 0 { 1.0 } else { tp as f64 / (tp + fneg) as f64 };
+        pr_curve.push((t, precision, recall));
+    }
+    let f1_max = pr_curve.iter().map(|&(_, p, r)| 2.0 * p * r / (p + r + 1e-10)).fold(0.0, f64::max);
+    let mut pts: Vec<(f64, f64)> = pr_curve.iter().map(|&(_, p, r)| (r, p)).collect();
+    pts.sort_by(|a, b| b.0.total_cmp(&a.0).then(b.1.total_cmp(&a.1)));
+    let auc: f64 = pts.windows(2).map(|w| (w[0].0 - w[1].0) * (w[0].1 + w[1].1) / 2.0).sum();
+    // Recall@N
+    let queries: Vec<usize> = (0..=last).filter(|&i| i < gts.len() && !gts[i].is_empty()).collect();
+    let num_queries = queries.len();
+    let n_percent = ((num_frames as f64 * 0.01).floor() as usize).max(1);
+    let recall_n = |n: usize| -> f64 {
+        if num_queries == 0 {
+            return 0.0;
+        }
+        let hits = queries
+            .iter()
+            .filter(|&&i| candidates.get(&i).is_some_and(|c| c.iter().take(n).any(|(j, _)| gts[i].contains(j))))
+            .count();
+        hits as f64 / num_queries as f64
+    };
+    let recall_at: BTreeMap<usize, f64> = (1..=k).map(|n| (n, recall_n(n))).collect();
+    LoopClosure {
+        auc,
+        f1_max,
+        recall_at_1: recall_n(1),
+        recall_at_1_percent: recall_n(n_percent),
+        recall_at_1_percent_n: n_percent,
+        recall_at,
+        num_queries,
+        pr_curve,
+    }
+}
+
+/// Place recognition between sequences: the fraction of queries (with at least one true
+/// reference) whose top N contain a true reference, for N = 1..=k.
+pub fn recall_at_n(truth: &[Vec<usize>], candidates: &[Candidates], k: usize) -> (BTreeMap<usize, f64>, usize) {
+    let qs: Vec<usize> = (0..truth.len()).filter(|&q| !truth[q].is_empty()).collect();
+    let map = (1..=k)
+        .map(|n| {
+            let hits = qs.iter().filter(|&&q| candidates[q].iter().take(n).any(|(j, _)| truth[q].contains(j))).count();
+            (n, if qs.is_empty() { 0.0 } else { hits as f64 / qs.len() as f64 })
+        })
+        .collect();
+    (map, qs.len())
+}

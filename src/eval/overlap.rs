@@ -1,0 +1,136 @@
+//! Overlap ground truth, as the reference `com_overlap` (OverlapNet): the reference scan's points
+//! moved into the query's frame, both projected (kitti64, max range 50 by default), the count of
+//! reference-valid pixels where the two ranges differ by less than `tau`, divided by the query's
+//! valid pixel count ([`Normalization::Query`], the reference code) or by the smaller of the two
+//! valid counts ([`Normalization::Min`], the paper's Eq. 7). The whole computation runs in f64,
+//! as the reference's `load_vertex` yields float64 points.
+
+use super::dataset::{apply, inv_rigid, mul, Pose, Sequence};
+use crate::error::Result;
+use crate::scan::{decode_file, project::project_f64, DecodeLimits, Decoded, SensorProfile};
+use rayon::prelude::*;
+
+/// What the inlier count is divided by.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Normalization {
+    /// The query's valid pixels (the reference implementation).
+    Query,
+    /// The smaller of the two images' valid pixels (the paper's Eq. 7).
+    Min,
+}
+
+/// Parameters of the overlap computation.
+#[derive(Clone, Debug)]
+pub struct OverlapParams {
+    pub sensor: SensorProfile,
+    pub max_range: f64,
+    pub tau: f64,
+    pub normalization: Normalization,
+}
+
+impl Default for OverlapParams {
+    fn default() -> Self {
+        OverlapParams {
+            sensor: SensorProfile::kitti64(),
+            max_range: 50.0,
+            tau: 1.2,
+            normalization: Normalization::Query,
+        }
+    }
+}
+
+/// Loads a scan's points as f64.
+pub fn load_points(path: &std::path::Path) -> Result<Vec<[f64; 3]>> {
+    match decode_file(path, &DecodeLimits { max_points: usize::MAX })? {
+        Decoded::Cloud(c) => Ok(c.xyz.iter().map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect()),
+        Decoded::Image(_) => {
+            Err(crate::Error::invalid(path.display().to_string(), "overlap needs point clouds, not range images"))
+        }
+    }
+}
+
+/// The query's own range image, projected once and reused against many references.
+pub struct QueryImage {
+    pub range: Vec<f64>,
+    pub valid: usize,
+}
+
+/// Projects the query scan.
+pub fn query_image(points: &[[f64; 3]], p: &OverlapParams) -> QueryImage {
+    let range = project_f64(points, &p.sensor, p.max_range);
+    let valid = range.iter().filter(|&&r| r > 0.0).count();
+    QueryImage { range, valid }
+}
+
+/// Overlap of a reference scan (points in its own frame, pose `ref_pose`) with a query (pose `query_pose`).
+pub fn overlap(
+    query: &QueryImage,
+    query_pose: &Pose,
+    ref_points: &[[f64; 3]],
+    ref_pose: &Pose,
+    p: &OverlapParams,
+) -> f64 {
+    let t = mul(&inv_rigid(query_pose), ref_pose);
+    let moved: Vec<[f64; 3]> = ref_points.iter().map(|x| apply(&t, *x)).collect();
+    let reference = project_f64(&moved, &p.sensor, p.max_range);
+    let mut inliers = 0usize;
+    let mut ref_valid = 0usize;
+    for (r, q) in reference.iter().zip(&query.range) {
+        if *r > 0.0 {
+            ref_valid += 1;
+            if (r - q).abs() < p.tau {
+                inliers += 1;
+            }
+        }
+    }
+    let denom = match p.normalization {
+        Normalization::Query => query.valid,
+        Normalization::Min => query.valid.min(ref_valid),
+    };
+    if denom == 0 {
+        0.0
+    } else {
+        inliers as f64 / denom as f64
+    }
+}
+
+/// Loop ground truth of a sequence: for each frame (by position in `seq.frames`), the earlier
+/// frames more than `exclude_recent` back whose overlap exceeds `threshold`. Candidates farther
+/// apart than `radius` metres are skipped (two scans share no point beyond 2 x max range; a
+/// smaller radius is a speed-up that assumes overlap needs proximity). `progress` is called once
+/// per query.
+pub fn loop_ground_truth(
+    seq: &Sequence,
+    p: &OverlapParams,
+    exclude_recent: usize,
+    threshold: f64,
+    radius: f64,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<Vec<usize>>> {
+    let n = seq.frames.len();
+    let pos: Vec<[f64; 3]> = seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]).collect();
+    (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let cands: Vec<usize> = (0..i.saturating_sub(exclude_recent))
+                .filter(|&j| {
+                    let d = (0..3).map(|k| (pos[i][k] - pos[j][k]).powi(2)).sum::<f64>().sqrt();
+                    d <= radius
+                })
+                .collect();
+            let mut gt = Vec::new();
+            if !cands.is_empty() {
+                let q = query_image(&load_points(&seq.frames[i].path)?, p);
+                for j in cands {
+                    let pts = load_points(&seq.frames[j].path)?;
+                    if overlap(&q, &seq.frames[i].pose, &pts, &seq.frames[j].pose, p) > threshold {
+                        gt.push(j);
+                    }
+                }
+            }
+            progress();
+            Ok(gt)
+        })
+        .collect()
+}
