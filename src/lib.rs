@@ -10,6 +10,7 @@ pub mod eval;
 pub mod index;
 pub mod model;
 pub mod scan;
+pub mod sim;
 pub mod simd;
 
 pub use error::{Error, Result};

@@ -3,7 +3,9 @@
 pub mod bench;
 pub mod common;
 pub mod describe;
+pub mod eval;
 pub mod project;
+pub mod simulate;
 
 use clap::{Parser, Subcommand};
 
@@ -23,6 +25,10 @@ pub enum Command {
     Describe(describe::Args),
     /// Time projection and inference (and search, training) on this machine.
     Bench(bench::Args),
+    /// Evaluate recognition with the paper's protocol (loop closure, or place recognition across drives).
+    Eval(eval::Args),
+    /// Simulate a drive through a procedural town, in the KITTI layout.
+    Simulate(simulate::Args),
 }
 
 /// Runs the parsed command.
@@ -31,5 +37,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Project(a) => project::run(a),
         Command::Describe(a) => describe::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Simulate(a) => simulate::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }

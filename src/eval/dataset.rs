@@ -34,8 +34,8 @@ pub fn inv_rigid(p: &Pose) -> Pose {
             r[i][j] = p[j][i];
         }
     }
-    for i in 0..3 {
-        r[i][3] = -(0..3).map(|k| r[i][k] * p[k][3]).sum::<f64>();
+    for row in r.iter_mut().take(3) {
+        row[3] = -(0..3).map(|k| row[k] * p[k][3]).sum::<f64>();
     }
     r
 }

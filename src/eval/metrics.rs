@@ -44,36 +44,8 @@ pub fn loop_closure(
 ) -> LoopClosure {
     let gts: Vec<HashSet<usize>> = gt.iter().map(|g| g.iter().copied().collect()).collect();
     let last = num_frames.saturating_sub(2);
-    // PR curve from each query's top-1
-    let tops: Vec<(usize, f32, usize)> =
-        (150..=last).filter_map(|i| candidates.get(&i).and_then(|c| c.first()).map(|&(j, d)| (i, d, j))).collect();
-    let no_candidate: Vec<usize> = (150..=last).filter(|i| candidates.get(i).is_none_or(|c| c.is_empty())).collect();
-    let mut pr_curve = Vec::with_capacity(THRESHOLDS);
-    for step in 0..THRESHOLDS {
-        let t = step as f64 * 0.0001;
-        let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);
-        for &(i, d, j) in &tops {
-            let has_loop = !gts[i].is_empty();
-            if (d as f64) > t {
-                if has_loop {
-                    fneg += 1;
-                }
-            } else if gts[i].contains(&j) {
-                tp += 1;
-            } else {
-                fp += 1;
-            }
-        }
-        // a query with no database at all can only be rejected
-        fneg += no_candidate.iter().filter(|&&i| !gts[i].is_empty()).count();
-        let precision = if fp == 0 { 1.0 } else { tp as f64 / (tp + fp) as f64 };
-        let recall = if fneg == 0 { 1.0 } else { tp as f64 / (tp + fneg) as f64 };
-        pr_curve.push((t, precision, recall));
-    }
-    let f1_max = pr_curve.iter().map(|&(_, p, r)| 2.0 * p * r / (p + r + 1e-10)).fold(0.0, f64::max);
-    let mut pts: Vec<(f64, f64)> = pr_curve.iter().map(|&(_, p, r)| (r, p)).collect();
-    pts.sort_by(|a, b| b.0.total_cmp(&a.0).then(b.1.total_cmp(&a.1)));
-    let auc: f64 = pts.windows(2).map(|w| (w[0].0 - w[1].0) * (w[0].1 + w[1].1) / 2.0).sum();
+    let (pr_curve, auc, f1_max) =
+        precision_recall((150..=last).filter(|&i| i < gts.len()), &gts, |i| candidates.get(&i));
     // Recall@N
     let queries: Vec<usize> = (0..=last).filter(|&i| i < gts.len() && !gts[i].is_empty()).collect();
     let num_queries = queries.len();
@@ -101,15 +73,71 @@ pub fn loop_closure(
     }
 }
 
-/// Place recognition between sequences: the fraction of queries (with at least one true
-/// reference) whose top N contain a true reference, for N = 1..=k.
-pub fn recall_at_n(truth: &[Vec<usize>], candidates: &[Candidates], k: usize) -> (BTreeMap<usize, f64>, usize) {
-    let qs: Vec<usize> = (0..truth.len()).filter(|&q| !truth[q].is_empty()).collect();
-    let map = (1..=k)
-        .map(|n| {
-            let hits = qs.iter().filter(|&&q| candidates[q].iter().take(n).any(|(j, _)| truth[q].contains(j))).count();
-            (n, if qs.is_empty() { 0.0 } else { hits as f64 / qs.len() as f64 })
+/// The PR curve over `queries` (each judged by its top-1 candidate), its AUC and F1max.
+pub fn precision_recall<'a>(
+    queries: impl Iterator<Item = usize>,
+    gts: &[HashSet<usize>],
+    candidates: impl Fn(usize) -> Option<&'a Candidates>,
+) -> (Vec<(f64, f64, f64)>, f64, f64) {
+    // (top-1 distance, whether it is a true loop, whether the query has any) per query
+    let tops: Vec<(Option<f32>, bool, bool)> = queries
+        .map(|i| {
+            let top = candidates(i).and_then(|c| c.first());
+            (top.map(|t| t.1), top.is_some_and(|t| gts[i].contains(&t.0)), !gts[i].is_empty())
         })
         .collect();
-    (map, qs.len())
+    let mut pr_curve = Vec::with_capacity(THRESHOLDS);
+    for step in 0..THRESHOLDS {
+        let t = step as f64 * 0.0001;
+        let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);
+        for &(d, correct, has_loop) in &tops {
+            match d {
+                // rejected (or no database at all): a miss if there was a loop
+                Some(d) if (d as f64) <= t => {
+                    if correct {
+                        tp += 1
+                    } else {
+                        fp += 1
+                    }
+                }
+                _ => fneg += has_loop as usize,
+            }
+        }
+        let precision = if fp == 0 { 1.0 } else { tp as f64 / (tp + fp) as f64 };
+        let recall = if fneg == 0 { 1.0 } else { tp as f64 / (tp + fneg) as f64 };
+        pr_curve.push((t, precision, recall));
+    }
+    let f1_max = pr_curve.iter().map(|&(_, p, r)| 2.0 * p * r / (p + r + 1e-10)).fold(0.0, f64::max);
+    let mut pts: Vec<(f64, f64)> = pr_curve.iter().map(|&(_, p, r)| (r, p)).collect();
+    pts.sort_by(|a, b| b.0.total_cmp(&a.0).then(b.1.total_cmp(&a.1)));
+    let auc: f64 = pts.windows(2).map(|w| (w[0].0 - w[1].0) * (w[0].1 + w[1].1) / 2.0).sum();
+    (pr_curve, auc, f1_max)
+}
+
+/// Place recognition between a database and a query sequence (the paper's Haomo protocol):
+/// Recall@N over queries with at least one true reference, Recall@1% of the database size, and
+/// the PR curve of the top-1 candidates over all queries.
+pub fn place_recognition(db_size: usize, truth: &[Vec<usize>], candidates: &[Candidates], k: usize) -> LoopClosure {
+    let gts: Vec<HashSet<usize>> = truth.iter().map(|g| g.iter().copied().collect()).collect();
+    let (pr_curve, auc, f1_max) = precision_recall(0..truth.len(), &gts, |q| candidates.get(q));
+    let qs: Vec<usize> = (0..truth.len()).filter(|&q| !truth[q].is_empty()).collect();
+    let recall_n = |n: usize| -> f64 {
+        let hits = qs.iter().filter(|&&q| candidates[q].iter().take(n).any(|(j, _)| gts[q].contains(j))).count();
+        if qs.is_empty() {
+            0.0
+        } else {
+            hits as f64 / qs.len() as f64
+        }
+    };
+    let n_percent = ((db_size as f64 * 0.01).floor() as usize).max(1);
+    LoopClosure {
+        auc,
+        f1_max,
+        recall_at_1: recall_n(1),
+        recall_at_1_percent: recall_n(n_percent),
+        recall_at_1_percent_n: n_percent,
+        recall_at: (1..=k).map(|n| (n, recall_n(n))).collect(),
+        num_queries: qs.len(),
+        pr_curve,
+    }
 }

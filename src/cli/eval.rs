@@ -1,0 +1,311 @@
+//! `overlapd eval`: the paper's evaluation on a sequence (loop closure) or between two
+//! sequences (place recognition), with the same index the server uses.
+
+use super::common::PreprocessArgs;
+use anyhow::Context;
+use overlapd::eval::dataset::{PoseFrame, Sequence};
+use overlapd::eval::metrics::{self, Candidates, LoopClosure};
+use overlapd::eval::overlap::{self, Normalization, OverlapParams};
+use overlapd::eval::report;
+use overlapd::index::{Filter, Index};
+use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM, MAX_BATCH};
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Weights: a checkpoint or random:SEED (not needed with --descriptors).
+    #[arg(long, env = "OVERLAPD_WEIGHTS")]
+    pub weights: Option<String>,
+    #[command(flatten)]
+    pub pre: PreprocessArgs,
+    /// The sequence (KITTI layout). Alone: loop closure within it. With --query-seq: the database.
+    pub seq_dir: PathBuf,
+    /// A second sequence whose every 10th scan is a query (place recognition across drives).
+    #[arg(long)]
+    pub query_seq: Option<PathBuf>,
+    /// Descriptors of SEQ_DIR's scans from `overlapd describe` (N x 256 .npy), instead of --weights.
+    #[arg(long)]
+    pub descriptors: Option<PathBuf>,
+    /// Ground truth JSON (a list per query of true frame positions) instead of computing overlaps.
+    #[arg(long)]
+    pub gt: Option<PathBuf>,
+    /// Output directory for report.json, pr_curve.png, recall_at_n.png.
+    #[arg(long, default_value = "eval-report")]
+    pub out: PathBuf,
+    /// Overlap inlier threshold in metres (the reference code uses 1.2; the paper's text says 1).
+    #[arg(long, default_value_t = 1.2)]
+    pub tau: f64,
+    /// Overlap normalization: query (the reference code) or min (the paper's Eq. 7).
+    #[arg(long, default_value = "query", value_parser = ["query", "min"])]
+    pub normalization: String,
+    /// A true loop / reference has overlap above this.
+    #[arg(long, default_value_t = 0.3)]
+    pub overlap_threshold: f64,
+    /// Max range of the overlap projection, metres.
+    #[arg(long, default_value_t = 50.0)]
+    pub overlap_max_range: f64,
+    /// Only pairs closer than this (metres) are checked for overlap (100 = 2 x max range is exact).
+    #[arg(long, default_value_t = 30.0)]
+    pub gt_radius: f64,
+    /// Place recognition: true references by pose distance under this many metres instead of overlap.
+    #[arg(long)]
+    pub distance_threshold: Option<f64>,
+    /// Frames excluded before a loop-closure query (the paper: the 100 most recent).
+    #[arg(long, default_value_t = 100)]
+    pub exclude_recent: usize,
+    /// Largest N of Recall@N (at least 1% of the database is always computed).
+    #[arg(long, default_value_t = 25)]
+    pub k: usize,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+fn describe_sequence(
+    model: &Model,
+    seq: &Sequence,
+    limits: &overlapd::scan::DecodeLimits,
+    label: &str,
+) -> anyhow::Result<Vec<f32>> {
+    let pb = super::common::progress(seq.frames.len() as u64, label);
+    let mut ws = Workspace::default();
+    let mut out = Vec::with_capacity(seq.frames.len() * DESC_DIM);
+    for chunk in seq.frames.chunks(MAX_BATCH) {
+        let images = chunk
+            .par_iter()
+            .map(|f| model.preprocess.image_from_file(&f.path, limits))
+            .collect::<overlapd::Result<Vec<_>>>()?;
+        let refs: Vec<_> = images.iter().collect();
+        for d in model.describe(&refs, &mut ws)? {
+            out.extend_from_slice(&d);
+        }
+        pb.inc(chunk.len() as u64);
+    }
+    pb.finish_and_clear();
+    Ok(out)
+}
+
+fn read_descriptors(path: &Path, n: usize) -> anyhow::Result<Vec<f32>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let npy = npyz::NpyFile::new(&bytes[..]).with_context(|| format!("{}: not a .npy file", path.display()))?;
+    let shape = npy.shape().to_vec();
+    anyhow::ensure!(
+        shape == [n as u64, DESC_DIM as u64],
+        "{}: shape {shape:?}, expected [{n}, 256] (one row per scan)",
+        path.display()
+    );
+    npy.into_vec::<f32>().with_context(|| format!("{}: expected float32", path.display()))
+}
+
+fn read_gt(path: &Path, n: usize) -> anyhow::Result<Vec<Vec<usize>>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let gt: Vec<Vec<usize>> = serde_json::from_str(&text)
+        .with_context(|| format!("{}: expected a JSON list of lists of frame positions", path.display()))?;
+    anyhow::ensure!(gt.len() == n, "{}: {} entries, the sequence has {n} scans", path.display(), gt.len());
+    Ok(gt)
+}
+
+/// Where computed ground truth is cached: next to the sequence, else in the output directory.
+fn gt_cache(seq_dir: &Path, out: &Path, key: &str) -> PathBuf {
+    let dir = seq_dir.join("overlapd-gt");
+    if std::fs::create_dir_all(&dir).is_ok() && std::fs::metadata(&dir).is_ok_and(|m| !m.permissions().readonly()) {
+        let probe = dir.join(".probe");
+        if std::fs::write(&probe, b"").is_ok() {
+            let _ = std::fs::remove_file(probe);
+            return dir.join(format!("{key}.json"));
+        }
+    }
+    out.join(format!("{key}.json"))
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    super::common::init_threads(a.threads);
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let pre = a.pre.preprocess()?;
+    let limits = a.pre.limits();
+    let frame = if a.query_seq.is_some() { PoseFrame::Absolute } else { PoseFrame::FirstFrame };
+    let seq = Sequence::open(&a.seq_dir, frame, None)?;
+    let params = OverlapParams {
+        sensor: pre.sensor.clone(),
+        max_range: a.overlap_max_range,
+        tau: a.tau,
+        normalization: if a.normalization == "min" { Normalization::Min } else { Normalization::Query },
+    };
+    let mut timings = BTreeMap::new();
+    let model = match (&a.weights, &a.descriptors) {
+        (_, Some(_)) if a.query_seq.is_some() && a.weights.is_none() => {
+            anyhow::bail!("--query-seq needs --weights to describe the query scans")
+        }
+        (Some(w), _) => Some(Model::load(&WeightsSpec::parse(w)?, pre.clone())?),
+        (None, Some(_)) => None,
+        (None, None) => {
+            anyhow::bail!("give --weights FILE|random:SEED, or --descriptors FILE.npy from `overlapd describe`")
+        }
+    };
+    let t = Instant::now();
+    let db = match &a.descriptors {
+        Some(p) => read_descriptors(p, seq.frames.len())?,
+        None => describe_sequence(model.as_ref().unwrap(), &seq, &limits, "describe")?,
+    };
+    timings.insert("describe_s", t.elapsed().as_secs_f64());
+    let index = Index::from_rows(db);
+    let (title, m) = if let Some(qdir) = &a.query_seq {
+        let qseq = Sequence::open(qdir, PoseFrame::Absolute, None)?;
+        let mut q = qseq.clone();
+        q.frames = qseq.frames.iter().step_by(10).cloned().collect();
+        let t = Instant::now();
+        let qd = describe_sequence(model.as_ref().unwrap(), &q, &limits, "queries")?;
+        *timings.get_mut("describe_s").unwrap() += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let truth: Vec<Vec<usize>> = match (&a.gt, a.distance_threshold) {
+            (Some(p), _) => read_gt(p, q.frames.len())?,
+            (None, Some(d)) => q
+                .frames
+                .iter()
+                .map(|f| {
+                    (0..seq.frames.len())
+                        .filter(|&j| {
+                            let p = &seq.frames[j].pose;
+                            ((p[0][3] - f.pose[0][3]).powi(2) + (p[1][3] - f.pose[1][3]).powi(2)).sqrt() < d
+                        })
+                        .collect()
+                })
+                .collect(),
+            (None, None) => {
+                let pb = super::common::progress(q.frames.len() as u64, "overlap");
+                let truth = q
+                    .frames
+                    .par_iter()
+                    .map(|f| -> overlapd::Result<Vec<usize>> {
+                        let qi = overlap::query_image(&overlap::load_points(&f.path)?, &params);
+                        let mut out = Vec::new();
+                        for (j, r) in seq.frames.iter().enumerate() {
+                            let d =
+                                ((r.pose[0][3] - f.pose[0][3]).powi(2) + (r.pose[1][3] - f.pose[1][3]).powi(2)).sqrt();
+                            if d <= a.gt_radius
+                                && overlap::overlap(&qi, &f.pose, &overlap::load_points(&r.path)?, &r.pose, &params)
+                                    > a.overlap_threshold
+                            {
+                                out.push(j);
+                            }
+                        }
+                        pb.inc(1);
+                        Ok(out)
+                    })
+                    .collect::<overlapd::Result<Vec<_>>>()?;
+                pb.finish_and_clear();
+                truth
+            }
+        };
+        timings.insert("ground_truth_s", t.elapsed().as_secs_f64());
+        let k = a.k.max(((seq.frames.len() as f64 * 0.01) as usize).max(1));
+        let t = Instant::now();
+        let hits = index.search_batch(&qd, k, &Filter::all());
+        let cands: Vec<Candidates> =
+            hits.into_iter().map(|h| h.into_iter().map(|h| (h.row, h.dist2)).collect()).collect();
+        timings.insert("search_s", t.elapsed().as_secs_f64());
+        ("place recognition".to_string(), metrics::place_recognition(seq.frames.len(), &truth, &cands, k))
+    } else {
+        let n = seq.frames.len();
+        let t = Instant::now();
+        let gt = match &a.gt {
+            Some(p) => read_gt(p, n)?,
+            None => {
+                let key = format!(
+                    "loop_tau{}_{}_max{}_thr{}_excl{}_r{}_{}",
+                    a.tau,
+                    a.normalization,
+                    a.overlap_max_range,
+                    a.overlap_threshold,
+                    a.exclude_recent,
+                    a.gt_radius,
+                    pre.sensor.describe().replace(':', "_")
+                );
+                let cache = gt_cache(&a.seq_dir, &a.out, &key);
+                match std::fs::read_to_string(&cache)
+                    .ok()
+                    .and_then(|t| serde_json::from_str::<Vec<Vec<usize>>>(&t).ok())
+                    .filter(|g| g.len() == n)
+                {
+                    Some(g) => {
+                        tracing::info!(cache = %cache.display(), "loop ground truth from cache");
+                        g
+                    }
+                    None => {
+                        let pb = super::common::progress(n as u64, "overlap");
+                        let g = overlap::loop_ground_truth(
+                            &seq,
+                            &params,
+                            a.exclude_recent,
+                            a.overlap_threshold,
+                            a.gt_radius,
+                            &|| pb.inc(1),
+                        )?;
+                        pb.finish_and_clear();
+                        std::fs::write(&cache, serde_json::to_vec(&g)?)
+                            .with_context(|| format!("caching ground truth in {}", cache.display()))?;
+                        g
+                    }
+                }
+            }
+        };
+        timings.insert("ground_truth_s", t.elapsed().as_secs_f64());
+        let k = a.k.max(((n as f64 * 0.01) as usize).max(1));
+        let t = Instant::now();
+        let cands: BTreeMap<usize, Candidates> = (0..n)
+            .into_par_iter()
+            .filter_map(|i| {
+                let db = i.checked_sub(a.exclude_recent)?;
+                (db > 0).then(|| {
+                    let q = index.row(i).to_vec();
+                    (i, index.search_seq(&q, k, &Filter::prefix(db)).into_iter().map(|h| (h.row, h.dist2)).collect())
+                })
+            })
+            .collect();
+        timings.insert("search_s", t.elapsed().as_secs_f64());
+        ("loop closure".to_string(), metrics::loop_closure(n, &gt, &cands, k))
+    };
+    let name = a.seq_dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    print!("{}", report::table(&format!("{title} on {name} ({} scans)", seq.frames.len()), &m));
+    for (k, v) in &timings {
+        println!("  {k:<16} {v:.2}");
+    }
+    write_report(&a, &m, &title, &timings, model.as_ref())?;
+    Ok(())
+}
+
+fn write_report(
+    a: &Args,
+    m: &LoopClosure,
+    title: &str,
+    timings: &BTreeMap<&str, f64>,
+    model: Option<&Model>,
+) -> anyhow::Result<()> {
+    let recall_at: serde_json::Map<String, serde_json::Value> =
+        m.recall_at.iter().map(|(n, r)| (n.to_string(), (*r).into())).collect();
+    let report = serde_json::json!({
+        "protocol": title,
+        "sequence": a.seq_dir.display().to_string(),
+        "query_sequence": a.query_seq.as_ref().map(|p| p.display().to_string()),
+        "weights": model.map(|m| m.source.clone()),
+        "untrained": model.map(|m| m.untrained),
+        "fingerprint": model.map(|m| m.fingerprint.canonical()),
+        "auc": m.auc,
+        "f1_max": m.f1_max,
+        "recall_at_1": m.recall_at_1,
+        "recall_at_1_percent": m.recall_at_1_percent,
+        "recall_at_1_percent_n": m.recall_at_1_percent_n,
+        "recall_at": recall_at,
+        "num_queries": m.num_queries,
+        "overlap": {"tau": a.tau, "normalization": a.normalization, "threshold": a.overlap_threshold, "max_range": a.overlap_max_range, "radius": a.gt_radius},
+        "timings_s": timings,
+    });
+    let p = a.out.join("report.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;
+    report::plot_pr(&a.out.join("pr_curve.png"), m, title)?;
+    report::plot_recall(&a.out.join("recall_at_n.png"), m, title)?;
+    Ok(())
+}

@@ -1,0 +1,47 @@
+//! `overlapd simulate`: a procedural drive in the KITTI layout.
+
+use overlapd::scan::SensorProfile;
+use overlapd::sim::{write_sequence, Lidar, SimConfig};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Output directory (velodyne/, poses.txt, calib.txt, times.txt).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Town seed: the same seed gives the same town, drive and scans.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 1000)]
+    pub frames: usize,
+    /// Sensor profile: kitti64, haomo32, or a TOML file.
+    #[arg(long, default_value = "kitti64")]
+    pub sensor: String,
+    /// Session of the town: another drive and other parked cars in the same town.
+    #[arg(long, default_value_t = 1)]
+    pub session: u64,
+    /// Metres between frames.
+    #[arg(long, default_value_t = 1.0)]
+    pub step: f64,
+    /// Azimuth steps per revolution (at least 1800).
+    #[arg(long, default_value_t = 1800)]
+    pub azimuth_steps: usize,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    super::common::init_threads(a.threads);
+    let mut lidar = Lidar::new(SensorProfile::parse(&a.sensor)?);
+    lidar.azimuth_steps = a.azimuth_steps;
+    let cfg = SimConfig { seed: a.seed, session: a.session, frames: a.frames, step: a.step, lidar };
+    let pb = super::common::progress(a.frames as u64, "simulate");
+    let t = Instant::now();
+    write_sequence(&a.out, &cfg, &|| pb.inc(1))?;
+    pb.finish_and_clear();
+    let s = t.elapsed().as_secs_f64();
+    tracing::info!(frames = a.frames, seconds = format!("{s:.1}"), fps = format!("{:.1}", a.frames as f64 / s), out = %a.out.display(), "simulated");
+    Ok(())
+}
