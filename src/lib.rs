@@ -5,6 +5,8 @@
 //! The data path: bytes -> [`scan::decode`] -> [`scan::project`] -> [`model::Model`] ->
 //! 256-float descriptors. See ARCHITECTURE.md for the whole service.
 
+pub mod api;
+pub mod engine;
 pub mod error;
 pub mod eval;
 pub mod index;
@@ -12,5 +14,6 @@ pub mod model;
 pub mod scan;
 pub mod sim;
 pub mod simd;
+pub mod store;
 
 pub use error::{Error, Result};

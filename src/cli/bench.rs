@@ -73,12 +73,33 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         std::hint::black_box(model.describe_raw(&b8, 8, &mut ws));
     }) / 8.0;
     let model_resident_mb = model.network.resident_bytes() as f64 / 1e6;
+    // one profiled pass per batch size: where the time goes, stage by stage
+    let mut stages = |b: usize, input: &[f32]| {
+        let mut runs: Vec<Vec<(&'static str, f64)>> = Vec::new();
+        for _ in 0..a.reps.clamp(1, 5) {
+            ws.profile = Some(Vec::new());
+            std::hint::black_box(model.describe_raw(input, b, &mut ws));
+            runs.push(ws.profile.take().unwrap());
+        }
+        // per-stage median, ms per scan
+        (0..runs[0].len())
+            .map(|i| {
+                let mut v: Vec<f64> = runs.iter().map(|r| r[i].1).collect();
+                v.sort_by(|x, y| x.total_cmp(y));
+                (runs[0][i].0, v[v.len() / 2] / b as f64)
+            })
+            .collect::<Vec<_>>()
+    };
+    let stages_b1 = stages(1, &b1);
+    let stages_b8 = stages(8, &b8);
     let obj = serde_json::json!({
         "threads": threads,
         "projection_ms": projection_ms,
         "inference_ms_b1": inference_ms_b1,
         "inference_ms_b8": inference_ms_b8,
         "model_resident_mb": model_resident_mb,
+        "stages_ms_b1": stages_b1.iter().map(|(n, t)| (n.to_string(), serde_json::Value::from(*t))).collect::<serde_json::Map<String, serde_json::Value>>(),
+        "stages_ms_b8": stages_b8.iter().map(|(n, t)| (n.to_string(), serde_json::Value::from(*t))).collect::<serde_json::Map<String, serde_json::Value>>(),
     });
     if a.json {
         println!("{obj}");
@@ -88,6 +109,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("inference, batch 1    {inference_ms_b1:8.2} ms per scan");
         println!("inference, batch 8    {inference_ms_b8:8.2} ms per scan");
         println!("model resident        {model_resident_mb:8.1} MB");
+        println!("stages (ms per scan)  {:>10} {:>10}", "batch 1", "batch 8");
+        for ((name, t1), (_, t8)) in stages_b1.iter().zip(&stages_b8) {
+            println!("  {name:<19} {t1:10.2} {t8:10.2}");
+        }
     }
     Ok(())
 }

@@ -5,6 +5,7 @@ pub mod common;
 pub mod describe;
 pub mod eval;
 pub mod project;
+pub mod serve;
 pub mod simulate;
 
 use clap::{Parser, Subcommand};
@@ -27,6 +28,8 @@ pub enum Command {
     Bench(bench::Args),
     /// Evaluate recognition with the paper's protocol (loop closure, or place recognition across drives).
     Eval(eval::Args),
+    /// Run the map service: gRPC and REST over a durable store.
+    Serve(serve::Args),
     /// Simulate a drive through a procedural town, in the KITTI layout.
     Simulate(simulate::Args),
 }
@@ -39,5 +42,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(a) => bench::run(a),
         Command::Simulate(a) => simulate::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Serve(a) => serve::run(a),
     }
 }

@@ -1,0 +1,270 @@
+//! gRPC `overlapd.v1`: Maps and Places over the engine.
+
+use super::grpc_status;
+use super::pb::{self, maps_server::Maps, places_server::Places};
+use crate::engine::{Candidate, Engine, LocalizeOptions};
+use crate::error::Error;
+use crate::store::{MapRecord, PlaceMeta, PlaceRecord};
+use std::pin::Pin;
+use std::sync::Arc;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+/// Both services share the engine.
+#[derive(Clone)]
+pub struct Service {
+    pub engine: Arc<Engine>,
+}
+
+/// Runs blocking engine work (store writes wait for flush) off the async runtime.
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> crate::Result<T> + Send + 'static) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f).await.map_err(|e| Status::internal(e.to_string()))?.map_err(|e| grpc_status(&e))
+}
+
+fn map_pb(m: &MapRecord, places: u64) -> pb::Map {
+    pb::Map {
+        name: m.name.clone(),
+        created_ms: m.created_ms,
+        fingerprint: m.fingerprint.clone(),
+        fingerprint_id: m.fingerprint_id.clone(),
+        places,
+    }
+}
+
+pub fn meta_pb(m: &PlaceMeta) -> pb::PlaceMeta {
+    pb::PlaceMeta {
+        session: m.session.clone(),
+        vehicle: m.vehicle.clone(),
+        sequence: m.sequence,
+        timestamp_ms: m.timestamp_ms,
+        pose: m.pose.to_vec(),
+    }
+}
+
+/// A request's meta as the engine's; the pose is checked by the engine.
+fn meta_from(m: Option<pb::PlaceMeta>, what: &str) -> Result<PlaceMeta, Status> {
+    let m = m.ok_or_else(|| Status::invalid_argument(format!("{what}: meta is required (session, sequence, pose)")))?;
+    let pose = crate::engine::validate_pose(what, &m.pose).map_err(|e| grpc_status(&e))?;
+    Ok(PlaceMeta { session: m.session, vehicle: m.vehicle, sequence: m.sequence, timestamp_ms: m.timestamp_ms, pose })
+}
+
+fn place_pb(map: String, p: PlaceRecord, with_descriptor: bool) -> pb::Place {
+    pb::Place {
+        id: p.id,
+        map,
+        meta: Some(meta_pb(&p.meta)),
+        created_ms: p.created_ms,
+        descriptor: if with_descriptor { p.descriptor } else { Vec::new() },
+    }
+}
+
+fn candidates_pb(c: Vec<Candidate>) -> pb::LocalizeResponse {
+    pb::LocalizeResponse {
+        candidates: c
+            .into_iter()
+            .map(|c| pb::Candidate { place_id: c.place_id, distance: c.distance, meta: Some(meta_pb(&c.meta)) })
+            .collect(),
+    }
+}
+
+#[tonic::async_trait]
+impl Maps for Service {
+    async fn create_map(&self, r: Request<pb::CreateMapRequest>) -> Result<Response<pb::Map>, Status> {
+        let r = r.into_inner();
+        let e = self.engine.clone();
+        let (m, n) = blocking(move || e.create_map(&r.name, &r.fingerprint)).await?;
+        Ok(Response::new(map_pb(&m, n)))
+    }
+
+    async fn get_map(&self, r: Request<pb::GetMapRequest>) -> Result<Response<pb::Map>, Status> {
+        let (m, n) = self.engine.get_map(&r.into_inner().name).map_err(|e| grpc_status(&e))?;
+        Ok(Response::new(map_pb(&m, n)))
+    }
+
+    async fn list_maps(&self, _r: Request<pb::ListMapsRequest>) -> Result<Response<pb::ListMapsResponse>, Status> {
+        Ok(Response::new(pb::ListMapsResponse {
+            maps: self.engine.list_maps().iter().map(|(m, n)| map_pb(m, *n)).collect(),
+        }))
+    }
+
+    async fn delete_map(&self, r: Request<pb::DeleteMapRequest>) -> Result<Response<pb::DeleteMapResponse>, Status> {
+        let name = r.into_inner().name;
+        let e = self.engine.clone();
+        let n = blocking(move || e.delete_map(&name)).await?;
+        Ok(Response::new(pb::DeleteMapResponse { places_deleted: n }))
+    }
+}
+
+/// Options of a localize request.
+fn options(r: &pb::LocalizeRequest) -> LocalizeOptions {
+    LocalizeOptions {
+        k: (r.k != 0).then_some(r.k as usize),
+        prior: r.prior.as_ref().map(|p| (p.x, p.y, p.radius_m)),
+        exclude_session: (!r.exclude_session.is_empty()).then(|| r.exclude_session.clone()),
+        loop_exclusion: r.loop_exclusion.as_ref().map(|l| (l.session.clone(), l.sequence, l.within)),
+    }
+}
+
+async fn localize_one(engine: &Arc<Engine>, r: pb::LocalizeRequest) -> Result<pb::LocalizeResponse, Status> {
+    let opts = options(&r);
+    if r.k > crate::engine::MAX_K as u32 {
+        return Err(grpc_status(&Error::invalid("k", format!("must be 1..={}, got {}", crate::engine::MAX_K, r.k))));
+    }
+    let c = match r.query {
+        Some(pb::localize_request::Query::Scan(bytes)) => engine.localize_scan(&r.map, bytes, &opts).await,
+        Some(pb::localize_request::Query::Descriptor(d)) => {
+            engine.localize_descriptor(&r.map, &d.values, &d.fingerprint, &opts)
+        }
+        None => return Err(Status::invalid_argument("localize needs a scan or a descriptor")),
+    }
+    .map_err(|e| grpc_status(&e))?;
+    Ok(candidates_pb(c))
+}
+
+type LocalizeStream = Pin<Box<dyn Stream<Item = Result<pb::LocalizeResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Places for Service {
+    async fn upload_scans(
+        &self,
+        r: Request<Streaming<pb::ScanUpload>>,
+    ) -> Result<Response<pb::UploadScansResponse>, Status> {
+        let mut stream = r.into_inner();
+        let mut map = String::new();
+        let (mut ids, mut skipped) = (Vec::new(), 0u64);
+        // scans are described and stored in small batches as they arrive: a crash loses at
+        // most the batch in flight, and every acknowledged place is durable
+        let mut pending: Vec<(PlaceMeta, Vec<u8>)> = Vec::new();
+        let mut k = 0usize;
+        loop {
+            let msg = stream.next().await;
+            let done = msg.is_none();
+            if let Some(m) = msg {
+                let m = m?;
+                if !m.map.is_empty() {
+                    map = m.map;
+                }
+                if map.is_empty() {
+                    return Err(Status::invalid_argument("the first ScanUpload must name the map"));
+                }
+                if k == 0 {
+                    self.engine.check_scan_map(&map).map_err(|e| grpc_status(&e))?;
+                }
+                pending.push((meta_from(m.meta, &format!("scan {k}"))?, m.scan));
+                k += 1;
+            }
+            if pending.len() >= crate::model::MAX_BATCH || (done && !pending.is_empty()) {
+                let batch = std::mem::take(&mut pending);
+                let e = self.engine.clone();
+                let first = k - batch.len();
+                let images = {
+                    let e = e.clone();
+                    let scans: Vec<(String, Vec<u8>)> = batch
+                        .iter()
+                        .enumerate()
+                        .map(|(i, (_, b))| (format!("scan {}", first + i), b.clone()))
+                        .collect();
+                    blocking(move || {
+                        e.prepare_scans(&scans.iter().map(|(n, b)| (n.clone(), b.as_slice())).collect::<Vec<_>>())
+                    })
+                    .await?
+                };
+                let descs = e.describe(images).await.map_err(|e| grpc_status(&e))?;
+                let metas: Vec<PlaceMeta> = batch.into_iter().map(|(m, _)| m).collect();
+                let mapc = map.clone();
+                let got = blocking(move || e.add_described(&mapc, metas, descs)).await?;
+                for id in got {
+                    match id {
+                        Some(id) => ids.push(id),
+                        None => skipped += 1,
+                    }
+                }
+            }
+            if done {
+                break;
+            }
+        }
+        Ok(Response::new(pb::UploadScansResponse { place_ids: ids, skipped }))
+    }
+
+    async fn add_descriptors(
+        &self,
+        r: Request<pb::AddDescriptorsRequest>,
+    ) -> Result<Response<pb::AddDescriptorsResponse>, Status> {
+        let r = r.into_inner();
+        let entries = r
+            .entries
+            .into_iter()
+            .enumerate()
+            .map(|(i, e)| Ok((meta_from(e.meta, &format!("entry {i}"))?, e.descriptor)))
+            .collect::<Result<Vec<_>, Status>>()?;
+        let e = self.engine.clone();
+        let got = blocking(move || e.add_descriptors(&r.map, &r.fingerprint, entries)).await?;
+        let skipped = got.iter().filter(|i| i.is_none()).count() as u64;
+        Ok(Response::new(pb::AddDescriptorsResponse { place_ids: got.into_iter().flatten().collect(), skipped }))
+    }
+
+    async fn localize(&self, r: Request<pb::LocalizeRequest>) -> Result<Response<pb::LocalizeResponse>, Status> {
+        Ok(Response::new(localize_one(&self.engine, r.into_inner()).await?))
+    }
+
+    type LocalizeStreamStream = LocalizeStream;
+
+    async fn localize_stream(
+        &self,
+        r: Request<Streaming<pb::LocalizeRequest>>,
+    ) -> Result<Response<Self::LocalizeStreamStream>, Status> {
+        let mut input = r.into_inner();
+        let engine = self.engine.clone();
+        let out = async_stream(move |tx| async move {
+            while let Some(req) = input.next().await {
+                let reply = match req {
+                    Ok(req) => localize_one(&engine, req).await,
+                    Err(e) => Err(e),
+                };
+                let stop = reply.is_err();
+                if tx.send(reply).await.is_err() || stop {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(out)))
+    }
+
+    async fn get_place(&self, r: Request<pb::GetPlaceRequest>) -> Result<Response<pb::Place>, Status> {
+        let r = r.into_inner();
+        let (map, p) = self.engine.get_place(r.id).map_err(|e| grpc_status(&e))?;
+        Ok(Response::new(place_pb(map, p, r.include_descriptor)))
+    }
+
+    async fn list_places(&self, r: Request<pb::ListPlacesRequest>) -> Result<Response<pb::ListPlacesResponse>, Status> {
+        let r = r.into_inner();
+        let limit = if r.limit == 0 { 100 } else { r.limit as usize };
+        let (page, next) = self.engine.list_places(&r.map, r.cursor, limit).map_err(|e| grpc_status(&e))?;
+        Ok(Response::new(pb::ListPlacesResponse {
+            places: page.into_iter().map(|p| place_pb(r.map.clone(), p, false)).collect(),
+            next_cursor: next,
+        }))
+    }
+
+    async fn delete_place(
+        &self,
+        r: Request<pb::DeletePlaceRequest>,
+    ) -> Result<Response<pb::DeletePlaceResponse>, Status> {
+        let id = r.into_inner().id;
+        let e = self.engine.clone();
+        blocking(move || e.delete_place(id)).await?;
+        Ok(Response::new(pb::DeletePlaceResponse {}))
+    }
+}
+
+/// A stream fed by a task through a bounded channel.
+fn async_stream<F, Fut>(f: F) -> impl Stream<Item = Result<pb::LocalizeResponse, Status>>
+where
+    F: FnOnce(tokio::sync::mpsc::Sender<Result<pb::LocalizeResponse, Status>>) -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    tokio::spawn(f(tx));
+    tokio_stream::wrappers::ReceiverStream::new(rx)
+}

@@ -1,0 +1,186 @@
+//! `overlapd serve`: the map service, gRPC and REST on their own ports over one engine.
+//! Settings come from flags, then `OVERLAPD_*` environment variables, then `--config FILE`
+//! (TOML with the same names, dashes as underscores), then defaults.
+
+use super::common::init_threads;
+use anyhow::Context;
+use overlapd::api::{grpc, pb, rest};
+use overlapd::engine::{Engine, EngineConfig};
+use overlapd::model::{Model, WeightsSpec};
+use overlapd::scan::{DecodeLimits, Preprocess, SensorProfile};
+use serde::Deserialize;
+use std::path::PathBuf;
+use std::sync::Arc;
+use tonic::codec::CompressionEncoding;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Store directory [default: ./overlapd-data].
+    #[arg(long, env = "OVERLAPD_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// gRPC address [default: 127.0.0.1:50051].
+    #[arg(long, env = "OVERLAPD_GRPC_LISTEN")]
+    pub grpc_listen: Option<String>,
+    /// REST address [default: 127.0.0.1:8080].
+    #[arg(long, env = "OVERLAPD_HTTP_LISTEN")]
+    pub http_listen: Option<String>,
+    /// Weights: a checkpoint or random:SEED. Without them only descriptor endpoints work.
+    #[arg(long, env = "OVERLAPD_WEIGHTS")]
+    pub weights: Option<String>,
+    /// Sensor profile: kitti64, haomo32 or a TOML file [default: kitti64].
+    #[arg(long, env = "OVERLAPD_SENSOR")]
+    pub sensor: Option<String>,
+    /// Max range in metres [default: 80].
+    #[arg(long, env = "OVERLAPD_MAX_RANGE")]
+    pub max_range: Option<f32>,
+    /// png8 preprocessing on (default).
+    #[arg(long, overrides_with = "no_png8")]
+    pub png8: bool,
+    /// png8 preprocessing off.
+    #[arg(long = "no-png8", overrides_with = "png8")]
+    pub no_png8: bool,
+    /// Largest gRPC message, MiB [default: 64].
+    #[arg(long, env = "OVERLAPD_MAX_MESSAGE_MIB")]
+    pub max_message_mib: Option<usize>,
+    /// Largest REST body, MiB [default: 64].
+    #[arg(long, env = "OVERLAPD_BODY_LIMIT_MIB")]
+    pub body_limit_mib: Option<usize>,
+    /// Inference jobs waiting before callers get RESOURCE_EXHAUSTED / 503 [default: 32].
+    #[arg(long, env = "OVERLAPD_QUEUE")]
+    pub queue: Option<usize>,
+    /// Worker threads for inference and search (0: one per core) [default: 0].
+    #[arg(long, env = "OVERLAPD_THREADS")]
+    pub threads: Option<usize>,
+    /// A TOML file with any of the settings above.
+    #[arg(long, env = "OVERLAPD_CONFIG")]
+    pub config: Option<PathBuf>,
+}
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct FileConfig {
+    data_dir: Option<PathBuf>,
+    grpc_listen: Option<String>,
+    http_listen: Option<String>,
+    weights: Option<String>,
+    sensor: Option<String>,
+    max_range: Option<f32>,
+    png8: Option<bool>,
+    max_message_mib: Option<usize>,
+    body_limit_mib: Option<usize>,
+    queue: Option<usize>,
+    threads: Option<usize>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let f: FileConfig = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("config {}", p.display()))?
+        }
+        None => FileConfig::default(),
+    };
+    init_threads(a.threads.or(f.threads).unwrap_or(0));
+    let sensor = SensorProfile::parse(&a.sensor.clone().or(f.sensor).unwrap_or_else(|| "kitti64".into()))?;
+    let png8 = if a.no_png8 {
+        false
+    } else if a.png8 {
+        true
+    } else {
+        f.png8.unwrap_or(true)
+    };
+    let pre = Preprocess { sensor, max_range: a.max_range.or(f.max_range).unwrap_or(80.0), png8 };
+    let model = match a.weights.clone().or(f.weights) {
+        Some(w) => {
+            let m = Model::load(&WeightsSpec::parse(&w)?, pre)?;
+            tracing::info!(fingerprint = %m.fingerprint, "model loaded");
+            Some(m)
+        }
+        None => {
+            tracing::warn!("no --weights: scan endpoints answer FAILED_PRECONDITION; descriptor endpoints work");
+            None
+        }
+    };
+    let data_dir = a.data_dir.clone().or(f.data_dir).unwrap_or_else(|| PathBuf::from("overlapd-data"));
+    let grpc_addr = a.grpc_listen.clone().or(f.grpc_listen).unwrap_or_else(|| "127.0.0.1:50051".into());
+    let http_addr = a.http_listen.clone().or(f.http_listen).unwrap_or_else(|| "127.0.0.1:8080".into());
+    let max_message = a.max_message_mib.or(f.max_message_mib).unwrap_or(64) << 20;
+    let body_limit = a.body_limit_mib.or(f.body_limit_mib).unwrap_or(64) << 20;
+    let queue = a.queue.or(f.queue).unwrap_or(32);
+    let engine = Arc::new(Engine::open(EngineConfig {
+        data_dir: data_dir.clone(),
+        model,
+        queue_capacity: queue,
+        limits: DecodeLimits::default(),
+    })?);
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(serve(engine, grpc_addr, http_addr, max_message, body_limit))
+}
+
+async fn shutdown_signal(mut rx: tokio::sync::watch::Receiver<bool>) {
+    let _ = rx.wait_for(|v| *v).await;
+}
+
+async fn serve(
+    engine: Arc<Engine>,
+    grpc_addr: String,
+    http_addr: String,
+    max_message: usize,
+    body_limit: usize,
+) -> anyhow::Result<()> {
+    let grpc_listener =
+        tokio::net::TcpListener::bind(&grpc_addr).await.with_context(|| format!("binding gRPC address {grpc_addr}"))?;
+    let http_listener =
+        tokio::net::TcpListener::bind(&http_addr).await.with_context(|| format!("binding HTTP address {http_addr}"))?;
+    let (g, h) = (grpc_listener.local_addr()?, http_listener.local_addr()?);
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        let ctrl_c = tokio::signal::ctrl_c();
+        let mut term =
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+        tracing::info!("shutting down: finishing in-flight requests");
+        let _ = tx.send(true);
+    });
+
+    let svc = grpc::Service { engine: engine.clone() };
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter.set_serving::<pb::maps_server::MapsServer<grpc::Service>>().await;
+    reporter.set_serving::<pb::places_server::PlacesServer<grpc::Service>>().await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1a = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+    let maps = pb::maps_server::MapsServer::new(svc.clone())
+        .accept_compressed(CompressionEncoding::Gzip)
+        .send_compressed(CompressionEncoding::Gzip)
+        .max_decoding_message_size(max_message)
+        .max_encoding_message_size(max_message);
+    let places = pb::places_server::PlacesServer::new(svc)
+        .accept_compressed(CompressionEncoding::Gzip)
+        .send_compressed(CompressionEncoding::Gzip)
+        .max_decoding_message_size(max_message)
+        .max_encoding_message_size(max_message);
+    let grpc = tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1a)
+        .add_service(maps)
+        .add_service(places)
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+            shutdown_signal(rx.clone()),
+        );
+    let state = rest::AppState { engine: engine.clone(), metrics: Default::default(), body_limit };
+    let http = axum::serve(http_listener, rest::app(state)).with_graceful_shutdown(shutdown_signal(rx.clone()));
+    tracing::info!(grpc = %g, http = %h, "listening");
+    eprintln!("overlapd listening grpc={g} http={h}");
+    let (a, b) = tokio::join!(grpc, http);
+    a.context("gRPC server")?;
+    b.context("HTTP server")?;
+    engine.flush()?;
+    tracing::info!("store flushed, bye");
+    Ok(())
+}

@@ -1,0 +1,571 @@
+//! The engine: maps, places and localization; the one place where the rules live. The gRPC and
+//! REST adapters only validate shapes, call these methods and convert the replies.
+//!
+//! Writes go to the durable [`Store`] first (acknowledged after flush), then to the in-memory
+//! [`Index`] of their map, which is rebuilt from the store at open. Scans are described on a
+//! bounded inference pool outside the async runtime; when its queue is full, callers get
+//! [`Error::ResourceExhausted`] instead of memory growing.
+
+use crate::error::{Error, Result};
+use crate::index::{Filter, Index};
+use crate::model::{Descriptor, Model, Workspace, DESC_DIM, MAX_BATCH};
+use crate::scan::{self, DecodeLimits, RangeImage, ScanFormat};
+use crate::store::{MapRecord, NewPlace, PlaceMeta, PlaceRecord, Store};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex, RwLock};
+use std::time::Instant;
+
+/// The most candidates a localize returns.
+pub const MAX_K: usize = 1000;
+
+/// How the engine is set up.
+pub struct EngineConfig {
+    pub data_dir: PathBuf,
+    /// Without a model, scan endpoints answer FAILED_PRECONDITION; descriptor paths still work.
+    pub model: Option<Model>,
+    /// Scans waiting for inference before callers are turned away.
+    pub queue_capacity: usize,
+    pub limits: DecodeLimits,
+}
+
+/// A candidate place of a localization.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Candidate {
+    pub place_id: u64,
+    /// L2 distance (not squared).
+    pub distance: f32,
+    pub meta: PlaceMeta,
+}
+
+/// What to localize.
+pub enum Query {
+    /// KITTI .bin bytes.
+    Scan(Vec<u8>),
+    /// A descriptor and the fingerprint it was computed with (empty: assume the map's).
+    Descriptor { values: Vec<f32>, fingerprint: String },
+}
+
+/// Restrictions on the candidates.
+#[derive(Clone, Debug, Default)]
+pub struct LocalizeOptions {
+    pub k: Option<usize>,
+    /// (x, y, radius in metres).
+    pub prior: Option<(f64, f64, f64)>,
+    pub exclude_session: Option<String>,
+    /// (session, sequence, within): loop-closure mode.
+    pub loop_exclusion: Option<(String, u64, u64)>,
+}
+
+/// A map's in-memory state: its record, descriptors and the metadata filters need.
+struct MapState {
+    rec: MapRecord,
+    index: Index,
+    rows: Vec<(u64, PlaceMeta)>,
+    row_of: HashMap<u64, usize>,
+}
+
+impl MapState {
+    fn push(&mut self, p: &PlaceRecord) {
+        let row = self.index.push(&p.descriptor);
+        self.rows.push((p.id, p.meta.clone()));
+        self.row_of.insert(p.id, row);
+    }
+
+    fn remove(&mut self, id: u64) {
+        if let Some(row) = self.row_of.remove(&id) {
+            self.index.swap_remove(row);
+            self.rows.swap_remove(row);
+            if row < self.rows.len() {
+                self.row_of.insert(self.rows[row].0, row);
+            }
+        }
+    }
+}
+
+/// Counters for /metrics.
+#[derive(Default)]
+pub struct EngineStats {
+    pub inference_scans: AtomicU64,
+    pub inference_micros: AtomicU64,
+    pub rejected_busy: AtomicU64,
+}
+
+type Job = (Vec<RangeImage>, tokio::sync::oneshot::Sender<Result<Vec<Descriptor>>>);
+
+/// The engine shared by both APIs.
+pub struct Engine {
+    store: Store,
+    maps: RwLock<HashMap<String, MapState>>,
+    model: Option<Arc<Model>>,
+    queue: Option<SyncSender<Job>>,
+    limits: DecodeLimits,
+    pub stats: Arc<EngineStats>,
+    /// Serializes writes so store order and index order agree.
+    write: Mutex<()>,
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
+}
+
+/// Checks a map name: `[a-z0-9_-]{1,64}`.
+pub fn validate_map_name(name: &str) -> Result<()> {
+    if name.is_empty()
+        || name.len() > 64
+        || !name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
+    {
+        return Err(Error::invalid(format!("map name {name:?}"), "must match [a-z0-9_-]{1,64}"));
+    }
+    Ok(())
+}
+
+/// Checks a descriptor: 256 finite values, not all zero.
+pub fn validate_descriptor(input: &str, d: &[f32]) -> Result<()> {
+    if d.len() != DESC_DIM {
+        return Err(Error::invalid(input, format!("descriptor has {} values, expected {DESC_DIM}", d.len())));
+    }
+    if let Some(i) = d.iter().position(|v| !v.is_finite()) {
+        return Err(Error::invalid(input, format!("descriptor value {i} is not finite")));
+    }
+    if d.iter().all(|v| *v == 0.0) {
+        return Err(Error::invalid(input, "descriptor is all zeros"));
+    }
+    Ok(())
+}
+
+/// Checks a pose: 16 finite numbers, a rigid transform (orthonormal rotation with det +1, last row 0 0 0 1).
+pub fn validate_pose(input: &str, p: &[f64]) -> Result<[f64; 16]> {
+    let bad = |m: String| Err(Error::invalid(input, m));
+    if p.len() != 16 {
+        return bad(format!("pose has {} numbers, expected 16 (4x4 row-major)", p.len()));
+    }
+    if p.iter().any(|v| !v.is_finite()) {
+        return bad("pose has a non-finite number".into());
+    }
+    let r = |i: usize, j: usize| p[i * 4 + j];
+    if (r(3, 0).abs() + r(3, 1).abs() + r(3, 2).abs() + (r(3, 3) - 1.0).abs()) > 1e-6 {
+        return bad("pose's last row must be 0 0 0 1".into());
+    }
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f64 = (0..3).map(|k| r(k, i) * r(k, j)).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            if (dot - want).abs() > 1e-3 {
+                return bad("pose is not rigid: its rotation is not orthonormal".into());
+            }
+        }
+    }
+    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1)) - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
+        + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
+    if (det - 1.0).abs() > 1e-3 {
+        return bad(format!("pose is not rigid: rotation determinant {det:.4}, expected 1"));
+    }
+    Ok(p.try_into().unwrap())
+}
+
+impl Engine {
+    /// Opens the store, rebuilds every map's index, and starts the inference worker.
+    pub fn open(cfg: EngineConfig) -> Result<Engine> {
+        let t = Instant::now();
+        let store = Store::open(&cfg.data_dir)?;
+        let mut maps = HashMap::new();
+        let mut places = 0usize;
+        for rec in store.maps()? {
+            let mut st = MapState { rec: rec.clone(), index: Index::new(), rows: Vec::new(), row_of: HashMap::new() };
+            for p in store.all_places(&rec)? {
+                st.push(&p);
+                places += 1;
+            }
+            maps.insert(rec.name.clone(), st);
+        }
+        tracing::info!(maps = maps.len(), places, ms = t.elapsed().as_millis() as u64, "store opened, index rebuilt");
+        let stats = Arc::new(EngineStats::default());
+        let model = cfg.model.map(Arc::new);
+        let queue = model.as_ref().map(|m| {
+            let (tx, rx) = sync_channel::<Job>(cfg.queue_capacity.max(1));
+            let (m, s) = (m.clone(), stats.clone());
+            std::thread::Builder::new()
+                .name("overlapd-inference".into())
+                .spawn(move || inference_worker(m, rx, s))
+                .expect("spawn inference worker");
+            tx
+        });
+        Ok(Engine { store, maps: RwLock::new(maps), model, queue, limits: cfg.limits, stats, write: Mutex::new(()) })
+    }
+
+    /// The model's fingerprint, when weights are loaded.
+    pub fn model_fingerprint(&self) -> Option<(String, String)> {
+        self.model.as_ref().map(|m| (m.fingerprint.canonical(), m.fingerprint.id()))
+    }
+
+    /// Whether scans can be described.
+    pub fn has_model(&self) -> bool {
+        self.model.is_some()
+    }
+
+    fn map_record(&self, name: &str) -> Result<MapRecord> {
+        self.maps
+            .read()
+            .unwrap()
+            .get(name)
+            .map(|m| m.rec.clone())
+            .ok_or_else(|| Error::NotFound { what: format!("map {name}") })
+    }
+
+    /// Creates a map with a fingerprint (empty: the server's model's).
+    pub fn create_map(&self, name: &str, fingerprint: &str) -> Result<(MapRecord, u64)> {
+        validate_map_name(name)?;
+        let (fp, id) = if fingerprint.is_empty() {
+            self.model_fingerprint().ok_or_else(|| {
+                Error::FailedPrecondition(
+                    "no fingerprint given and the server has no model; pass one or start the server with --weights"
+                        .into(),
+                )
+            })?
+        } else {
+            let id = fingerprint_id(fingerprint);
+            (fingerprint.to_string(), id)
+        };
+        let _w = self.write.lock().unwrap();
+        let rec = self.store.create_map(name, now_ms(), &fp, &id)?;
+        self.maps.write().unwrap().insert(
+            name.into(),
+            MapState { rec: rec.clone(), index: Index::new(), rows: Vec::new(), row_of: HashMap::new() },
+        );
+        Ok((rec, 0))
+    }
+
+    /// A map and its place count.
+    pub fn get_map(&self, name: &str) -> Result<(MapRecord, u64)> {
+        let maps = self.maps.read().unwrap();
+        let m = maps.get(name).ok_or_else(|| Error::NotFound { what: format!("map {name}") })?;
+        Ok((m.rec.clone(), m.rows.len() as u64))
+    }
+
+    /// Every map with its place count, by name.
+    pub fn list_maps(&self) -> Vec<(MapRecord, u64)> {
+        let maps = self.maps.read().unwrap();
+        let mut v: Vec<_> = maps.values().map(|m| (m.rec.clone(), m.rows.len() as u64)).collect();
+        v.sort_by(|a, b| a.0.name.cmp(&b.0.name));
+        v
+    }
+
+    /// Deletes a map and its places.
+    pub fn delete_map(&self, name: &str) -> Result<u64> {
+        let _w = self.write.lock().unwrap();
+        let rec = self.map_record(name)?;
+        let n = self.store.delete_map(&rec)?;
+        self.maps.write().unwrap().remove(name);
+        Ok(n)
+    }
+
+    fn check_fingerprint(&self, map: &MapRecord, found: &str) -> Result<()> {
+        if !found.is_empty() && found != map.fingerprint && found != map.fingerprint_id {
+            return Err(Error::FingerprintMismatch {
+                map: map.name.clone(),
+                expected: map.fingerprint.clone(),
+                found: found.into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Adds places with descriptors computed elsewhere; all or nothing. Places whose (session,
+    /// sequence) the map already holds are skipped (None in the result).
+    pub fn add_descriptors(
+        &self,
+        map: &str,
+        fingerprint: &str,
+        entries: Vec<(PlaceMeta, Vec<f32>)>,
+    ) -> Result<Vec<Option<u64>>> {
+        let rec = self.map_record(map)?;
+        self.check_fingerprint(&rec, fingerprint)?;
+        for (i, (meta, d)) in entries.iter().enumerate() {
+            validate_descriptor(&format!("entry {i}"), d)?;
+            validate_pose(&format!("entry {i}"), &meta.pose)?;
+        }
+        self.insert(&rec, entries.into_iter().map(|(meta, descriptor)| NewPlace { meta, descriptor }).collect())
+    }
+
+    fn insert(&self, rec: &MapRecord, places: Vec<NewPlace>) -> Result<Vec<Option<u64>>> {
+        let _w = self.write.lock().unwrap();
+        // the map may have been deleted meanwhile
+        if !self.maps.read().unwrap().contains_key(&rec.name) {
+            return Err(Error::NotFound { what: format!("map {}", rec.name) });
+        }
+        let ins = self.store.insert_places(rec, now_ms(), places, true)?;
+        let mut maps = self.maps.write().unwrap();
+        if let Some(st) = maps.get_mut(&rec.name) {
+            for p in &ins.records {
+                st.push(p);
+            }
+        }
+        Ok(ins.ids)
+    }
+
+    /// Decodes and preprocesses KITTI .bin scans (the caller runs this off the async runtime).
+    pub fn prepare_scans(&self, scans: &[(String, &[u8])]) -> Result<Vec<RangeImage>> {
+        let model = self.require_model()?;
+        scans
+            .iter()
+            .map(|(name, bytes)| {
+                let d = scan::decode(name, bytes, ScanFormat::Bin, &self.limits)?;
+                model.preprocess.image(name, d)
+            })
+            .collect()
+    }
+
+    fn require_model(&self) -> Result<&Arc<Model>> {
+        self.model.as_ref().ok_or_else(|| {
+            Error::FailedPrecondition("this server has no model: scans cannot be described; restart it with --weights FILE|random:SEED, or send descriptors".into())
+        })
+    }
+
+    /// Describes images on the inference pool; fails fast with RESOURCE_EXHAUSTED when it is full.
+    pub async fn describe(&self, images: Vec<RangeImage>) -> Result<Vec<Descriptor>> {
+        self.require_model()?;
+        let queue = self.queue.as_ref().expect("a model has a queue");
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        match queue.try_send((images, tx)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                self.stats.rejected_busy.fetch_add(1, Ordering::Relaxed);
+                return Err(Error::ResourceExhausted("inference queue is full; retry later".into()));
+            }
+            Err(TrySendError::Disconnected(_)) => return Err(Error::Internal("inference worker stopped".into())),
+        }
+        rx.await.map_err(|_| Error::Internal("inference worker dropped a job".into()))?
+    }
+
+    /// Stores described scans.
+    pub fn add_described(
+        &self,
+        map: &str,
+        metas: Vec<PlaceMeta>,
+        descriptors: Vec<Descriptor>,
+    ) -> Result<Vec<Option<u64>>> {
+        let rec = self.map_record(map)?;
+        let (fp, _) = self.model_fingerprint().expect("described with a model");
+        self.check_fingerprint(&rec, &fp)?;
+        for (i, m) in metas.iter().enumerate() {
+            validate_pose(&format!("scan {i}"), &m.pose)?;
+        }
+        self.insert(
+            &rec,
+            metas.into_iter().zip(descriptors).map(|(meta, d)| NewPlace { meta, descriptor: d.to_vec() }).collect(),
+        )
+    }
+
+    /// Checks a map exists and would accept this server's scans (before any inference).
+    pub fn check_scan_map(&self, map: &str) -> Result<()> {
+        let rec = self.map_record(map)?;
+        self.require_model()?;
+        let (fp, _) = self.model_fingerprint().unwrap();
+        self.check_fingerprint(&rec, &fp)
+    }
+
+    /// Validates localize options.
+    pub fn validate_options(opts: &LocalizeOptions) -> Result<usize> {
+        let k = opts.k.unwrap_or(10);
+        if k == 0 || k > MAX_K {
+            return Err(Error::invalid("k", format!("must be 1..={MAX_K}, got {k}")));
+        }
+        if let Some((x, y, r)) = opts.prior {
+            if !(x.is_finite() && y.is_finite() && r.is_finite()) || r < 0.0 {
+                return Err(Error::invalid(
+                    "prior",
+                    format!("radius must be a non-negative number of metres, got {r}"),
+                ));
+            }
+        }
+        Ok(k)
+    }
+
+    /// The k nearest places of a map to a descriptor, with the filters applied.
+    pub fn localize_descriptor(
+        &self,
+        map: &str,
+        d: &[f32],
+        fingerprint: &str,
+        opts: &LocalizeOptions,
+    ) -> Result<Vec<Candidate>> {
+        let k = Self::validate_options(opts)?;
+        validate_descriptor("query", d)?;
+        let maps = self.maps.read().unwrap();
+        let st = maps.get(map).ok_or_else(|| Error::NotFound { what: format!("map {map}") })?;
+        self.check_fingerprint(&st.rec, fingerprint)?;
+        let rows = &st.rows;
+        let keep = |r: usize| -> bool {
+            let m = &rows[r].1;
+            if let Some((x, y, rad)) = opts.prior {
+                if (m.pose[3] - x).powi(2) + (m.pose[7] - y).powi(2) > rad * rad {
+                    return false;
+                }
+            }
+            if opts.exclude_session.as_deref().is_some_and(|s| !s.is_empty() && s == m.session) {
+                return false;
+            }
+            if let Some((s, seq, within)) = &opts.loop_exclusion {
+                if *s == m.session && m.sequence.abs_diff(*seq) <= *within {
+                    return false;
+                }
+            }
+            true
+        };
+        let filtered = opts.prior.is_some() || opts.exclude_session.is_some() || opts.loop_exclusion.is_some();
+        let filter = Filter { rows: None, keep: if filtered { Some(&keep) } else { None } };
+        let hits = st.index.search(d, k, &filter);
+        Ok(hits
+            .into_iter()
+            .map(|h| Candidate {
+                place_id: rows[h.row].0,
+                distance: h.dist2.max(0.0).sqrt(),
+                meta: rows[h.row].1.clone(),
+            })
+            .collect())
+    }
+
+    /// Localizes a KITTI .bin scan.
+    pub async fn localize_scan(&self, map: &str, bytes: Vec<u8>, opts: &LocalizeOptions) -> Result<Vec<Candidate>> {
+        Self::validate_options(opts)?;
+        self.check_scan_map(map)?;
+        let img = {
+            let model = self.require_model()?.clone();
+            let limits = self.limits.clone();
+            tokio::task::spawn_blocking(move || -> Result<RangeImage> {
+                let d = scan::decode("scan", &bytes, ScanFormat::Bin, &limits)?;
+                model.preprocess.image("scan", d)
+            })
+            .await
+            .map_err(|e| Error::Internal(e.to_string()))??
+        };
+        let d = self.describe(vec![img]).await?;
+        self.localize_descriptor(map, &d[0], "", opts)
+    }
+
+    /// A place by id.
+    pub fn get_place(&self, id: u64) -> Result<(String, PlaceRecord)> {
+        let p = self.store.place(id)?.ok_or_else(|| Error::NotFound { what: format!("place {id}") })?;
+        let maps = self.maps.read().unwrap();
+        let name = maps.values().find(|m| m.rec.id == p.map_id).map(|m| m.rec.name.clone()).unwrap_or_default();
+        Ok((name, p))
+    }
+
+    /// A page of places after `cursor`; returns the page and the next cursor (0: no more).
+    pub fn list_places(&self, map: &str, cursor: u64, limit: usize) -> Result<(Vec<PlaceRecord>, u64)> {
+        if limit == 0 || limit > 1000 {
+            return Err(Error::invalid("limit", format!("must be 1..=1000, got {limit}")));
+        }
+        let rec = self.map_record(map)?;
+        let page = self.store.list_places(&rec, cursor, limit + 1)?;
+        let more = page.len() > limit;
+        let page: Vec<_> = page.into_iter().take(limit).collect();
+        let next = if more { page.last().map_or(0, |p| p.id) } else { 0 };
+        Ok((page, next))
+    }
+
+    /// Deletes a place.
+    pub fn delete_place(&self, id: u64) -> Result<()> {
+        let _w = self.write.lock().unwrap();
+        let p = self.store.place(id)?.ok_or_else(|| Error::NotFound { what: format!("place {id}") })?;
+        self.store.delete_place(&p)?;
+        let mut maps = self.maps.write().unwrap();
+        if let Some(st) = maps.values_mut().find(|m| m.rec.id == p.map_id) {
+            st.remove(id);
+        }
+        Ok(())
+    }
+
+    /// Places per map, for /metrics.
+    pub fn places_per_map(&self) -> Vec<(String, u64)> {
+        self.list_maps().into_iter().map(|(m, n)| (m.name, n)).collect()
+    }
+
+    /// Flushes the store (shutdown).
+    pub fn flush(&self) -> Result<()> {
+        self.store.flush()
+    }
+}
+
+/// The id of a fingerprint given as text: a canonical fingerprint hashes like [`crate::model::Fingerprint::id`].
+pub fn fingerprint_id(canonical: &str) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(canonical.as_bytes());
+    h.finalize()[..8].iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Takes jobs, gathers concurrent ones into batches of up to [`MAX_BATCH`] images, describes them.
+fn inference_worker(model: Arc<Model>, rx: Receiver<Job>, stats: Arc<EngineStats>) {
+    let mut ws = Workspace::default();
+    while let Ok(first) = rx.recv() {
+        let mut jobs = vec![first];
+        let mut n = jobs[0].0.len();
+        while n < MAX_BATCH {
+            match rx.try_recv() {
+                Ok(j) => {
+                    n += j.0.len();
+                    jobs.push(j);
+                }
+                Err(_) => break,
+            }
+        }
+        let t = Instant::now();
+        let images: Vec<&RangeImage> = jobs.iter().flat_map(|j| j.0.iter()).collect();
+        let result = model.describe(&images, &mut ws);
+        stats.inference_scans.fetch_add(images.len() as u64, Ordering::Relaxed);
+        stats.inference_micros.fetch_add(t.elapsed().as_micros() as u64, Ordering::Relaxed);
+        match result {
+            Ok(all) => {
+                let mut it = all.into_iter();
+                for (imgs, reply) in jobs {
+                    let mine: Vec<Descriptor> = it.by_ref().take(imgs.len()).collect();
+                    let _ = reply.send(Ok(mine));
+                }
+            }
+            Err(e) => {
+                let msg = e.to_string();
+                for (_, reply) in jobs {
+                    let _ = reply.send(Err(Error::Internal(msg.clone())));
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validation_messages() {
+        assert!(validate_map_name("town_1-a").is_ok());
+        assert!(validate_map_name("Town").unwrap_err().to_string().contains("[a-z0-9_-]"));
+        assert!(validate_map_name("").is_err());
+        assert!(validate_descriptor("d", &[0.0; 256]).unwrap_err().to_string().contains("all zeros"));
+        assert!(validate_descriptor("d", &[1.0; 255]).unwrap_err().to_string().contains("255 values"));
+        let mut nan = vec![1.0; 256];
+        nan[3] = f32::NAN;
+        assert!(validate_descriptor("d", &nan).unwrap_err().to_string().contains("value 3"));
+        let mut id = [0f64; 16];
+        for i in 0..4 {
+            id[i * 5] = 1.0;
+        }
+        assert!(validate_pose("p", &id).is_ok());
+        let mut scaled = id;
+        scaled[0] = 2.0;
+        assert!(validate_pose("p", &scaled).unwrap_err().to_string().contains("not rigid"));
+        let mut mirror = id;
+        mirror[0] = -1.0;
+        assert!(validate_pose("p", &mirror).unwrap_err().to_string().contains("determinant"));
+        assert!(Engine::validate_options(&LocalizeOptions { k: Some(0), ..Default::default() }).is_err());
+        assert!(Engine::validate_options(&LocalizeOptions { k: Some(1001), ..Default::default() }).is_err());
+        assert!(
+            Engine::validate_options(&LocalizeOptions { prior: Some((0.0, 0.0, -1.0)), ..Default::default() }).is_err()
+        );
+    }
+}
