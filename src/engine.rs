@@ -368,6 +368,12 @@ impl Engine {
         self.check_fingerprint(&rec, &fp)
     }
 
+    /// Whether the map already holds this (session, sequence): uploads skip those before inference.
+    pub fn already_stored(&self, map: &str, session: &str, sequence: u64) -> Result<bool> {
+        let rec = self.map_record(map)?;
+        self.store.has_session_sequence(&rec, session, sequence)
+    }
+
     /// Validates localize options.
     pub fn validate_options(opts: &LocalizeOptions) -> Result<usize> {
         let k = opts.k.unwrap_or(10);

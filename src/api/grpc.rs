@@ -150,13 +150,18 @@ impl Places for Service {
                 if k == 0 {
                     self.engine.check_scan_map(&map).map_err(|e| grpc_status(&e))?;
                 }
-                pending.push((meta_from(m.meta, &format!("scan {k}"))?, m.scan));
+                let meta = meta_from(m.meta, &format!("scan {k}"))?;
                 k += 1;
+                if self.engine.already_stored(&map, &meta.session, meta.sequence).map_err(|e| grpc_status(&e))? {
+                    skipped += 1;
+                } else {
+                    pending.push((meta, m.scan));
+                }
             }
             if pending.len() >= crate::model::MAX_BATCH || (done && !pending.is_empty()) {
                 let batch = std::mem::take(&mut pending);
                 let e = self.engine.clone();
-                let first = k - batch.len();
+                let first = k.saturating_sub(batch.len());
                 let images = {
                     let e = e.clone();
                     let scans: Vec<(String, Vec<u8>)> = batch

@@ -1,6 +1,7 @@
 //! The command line: one file per subcommand; `main.rs` only dispatches.
 
 pub mod bench;
+pub mod client;
 pub mod common;
 pub mod describe;
 pub mod eval;
@@ -30,6 +31,10 @@ pub enum Command {
     Eval(eval::Args),
     /// Run the map service: gRPC and REST over a durable store.
     Serve(serve::Args),
+    /// Stream a KITTI-layout sequence to a server's map (skips what is already stored).
+    Ingest(client::IngestArgs),
+    /// Localize a scan against a server's map.
+    Localize(client::LocalizeArgs),
     /// Simulate a drive through a procedural town, in the KITTI layout.
     Simulate(simulate::Args),
 }
@@ -43,5 +48,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Simulate(a) => simulate::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Ingest(a) => client::ingest(a),
+        Command::Localize(a) => client::localize(a),
     }
 }

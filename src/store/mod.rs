@@ -219,6 +219,11 @@ impl Store {
         Ok(ins)
     }
 
+    /// Whether a map already holds a place of this (session, sequence).
+    pub fn has_session_sequence(&self, map: &MapRecord, session: &str, sequence: u64) -> Result<bool> {
+        self.sessions.contains_key(session_key(map.id, session, sequence)).map_err(st)
+    }
+
     /// A place by id.
     pub fn place(&self, id: u64) -> Result<Option<PlaceRecord>> {
         self.places.get(id.to_be_bytes()).map_err(st)?.map(|v| PlaceRecord::decode(&v)).transpose()
