@@ -1,8 +1,7 @@
 //! `overlapd describe`: scans to descriptors.
 
 use super::common::PreprocessArgs;
-use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM, MAX_BATCH};
-use rayon::prelude::*;
+use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -30,20 +29,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let model = Model::load(&WeightsSpec::parse(&a.weights)?, pre)?;
     tracing::info!(fingerprint = %model.fingerprint, "model loaded");
     let pb = super::common::progress(a.scans.len() as u64, "describe");
-    let mut ws = Workspace::default();
-    let mut out = Vec::with_capacity(a.scans.len() * DESC_DIM);
-    // decode and project a batch in parallel, then run it through the network
-    for chunk in a.scans.chunks(MAX_BATCH) {
-        let images = chunk
-            .par_iter()
-            .map(|p| model.preprocess.image_from_file(p, &limits))
-            .collect::<overlapd::Result<Vec<_>>>()?;
-        let refs: Vec<_> = images.iter().collect();
-        for d in model.describe(&refs, &mut ws)? {
-            out.extend_from_slice(&d);
-        }
-        pb.inc(chunk.len() as u64);
-    }
+    let paths: Vec<&std::path::Path> = a.scans.iter().map(|p| p.as_path()).collect();
+    let out = model.describe_files(&paths, &limits, &mut Workspace::default(), &|n| pb.inc(n as u64))?;
     pb.finish_and_clear();
     overlapd::scan::decode::write_npy_f32(&a.out, &[a.scans.len(), DESC_DIM], &out)?;
     Ok(())

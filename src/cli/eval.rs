@@ -8,7 +8,7 @@ use overlapd::eval::metrics::{self, Candidates, LoopClosure};
 use overlapd::eval::overlap::{self, Normalization, OverlapParams};
 use overlapd::eval::report;
 use overlapd::index::{Filter, Index};
-use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM, MAX_BATCH};
+use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM};
 use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -71,19 +71,8 @@ fn describe_sequence(
     label: &str,
 ) -> anyhow::Result<Vec<f32>> {
     let pb = super::common::progress(seq.frames.len() as u64, label);
-    let mut ws = Workspace::default();
-    let mut out = Vec::with_capacity(seq.frames.len() * DESC_DIM);
-    for chunk in seq.frames.chunks(MAX_BATCH) {
-        let images = chunk
-            .par_iter()
-            .map(|f| model.preprocess.image_from_file(&f.path, limits))
-            .collect::<overlapd::Result<Vec<_>>>()?;
-        let refs: Vec<_> = images.iter().collect();
-        for d in model.describe(&refs, &mut ws)? {
-            out.extend_from_slice(&d);
-        }
-        pb.inc(chunk.len() as u64);
-    }
+    let paths: Vec<&Path> = seq.frames.iter().map(|f| f.path.as_path()).collect();
+    let out = model.describe_files(&paths, limits, &mut Workspace::default(), &|n| pb.inc(n as u64))?;
     pb.finish_and_clear();
     Ok(out)
 }

@@ -46,29 +46,39 @@ pub fn loop_closure(
     let last = num_frames.saturating_sub(2);
     let (pr_curve, auc, f1_max) =
         precision_recall((150..=last).filter(|&i| i < gts.len()), &gts, |i| candidates.get(&i));
-    // Recall@N
     let queries: Vec<usize> = (0..=last).filter(|&i| i < gts.len() && !gts[i].is_empty()).collect();
-    let num_queries = queries.len();
     let n_percent = ((num_frames as f64 * 0.01).floor() as usize).max(1);
+    summarize(&queries, &gts, |i| candidates.get(&i), k, n_percent, (pr_curve, auc, f1_max))
+}
+
+/// Recall@N over `queries` (those with a true match) for N = 1..=k and N = `n_percent`, with
+/// the PR figures, as one [`LoopClosure`].
+fn summarize<'a>(
+    queries: &[usize],
+    gts: &[HashSet<usize>],
+    candidates: impl Fn(usize) -> Option<&'a Candidates>,
+    k: usize,
+    n_percent: usize,
+    (pr_curve, auc, f1_max): (Vec<(f64, f64, f64)>, f64, f64),
+) -> LoopClosure {
     let recall_n = |n: usize| -> f64 {
-        if num_queries == 0 {
+        if queries.is_empty() {
             return 0.0;
         }
         let hits = queries
             .iter()
-            .filter(|&&i| candidates.get(&i).is_some_and(|c| c.iter().take(n).any(|(j, _)| gts[i].contains(j))))
+            .filter(|&&i| candidates(i).is_some_and(|c| c.iter().take(n).any(|(j, _)| gts[i].contains(j))))
             .count();
-        hits as f64 / num_queries as f64
+        hits as f64 / queries.len() as f64
     };
-    let recall_at: BTreeMap<usize, f64> = (1..=k).map(|n| (n, recall_n(n))).collect();
     LoopClosure {
         auc,
         f1_max,
         recall_at_1: recall_n(1),
         recall_at_1_percent: recall_n(n_percent),
         recall_at_1_percent_n: n_percent,
-        recall_at,
-        num_queries,
+        recall_at: (1..=k).map(|n| (n, recall_n(n))).collect(),
+        num_queries: queries.len(),
         pr_curve,
     }
 }
@@ -121,23 +131,6 @@ pub fn place_recognition(db_size: usize, truth: &[Vec<usize>], candidates: &[Can
     let gts: Vec<HashSet<usize>> = truth.iter().map(|g| g.iter().copied().collect()).collect();
     let (pr_curve, auc, f1_max) = precision_recall(0..truth.len(), &gts, |q| candidates.get(q));
     let qs: Vec<usize> = (0..truth.len()).filter(|&q| !truth[q].is_empty()).collect();
-    let recall_n = |n: usize| -> f64 {
-        let hits = qs.iter().filter(|&&q| candidates[q].iter().take(n).any(|(j, _)| gts[q].contains(j))).count();
-        if qs.is_empty() {
-            0.0
-        } else {
-            hits as f64 / qs.len() as f64
-        }
-    };
     let n_percent = ((db_size as f64 * 0.01).floor() as usize).max(1);
-    LoopClosure {
-        auc,
-        f1_max,
-        recall_at_1: recall_n(1),
-        recall_at_1_percent: recall_n(n_percent),
-        recall_at_1_percent_n: n_percent,
-        recall_at: (1..=k).map(|n| (n, recall_n(n))).collect(),
-        num_queries: qs.len(),
-        pr_curve,
-    }
+    summarize(&qs, &gts, |q| candidates.get(q), k, n_percent, (pr_curve, auc, f1_max))
 }

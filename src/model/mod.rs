@@ -103,6 +103,29 @@ impl Model {
         Ok(out)
     }
 
+    /// Descriptors of scan files (`N x 256`, in order): each batch is decoded and projected in
+    /// parallel, then run through the network; `progress` gets the size of each finished batch.
+    pub fn describe_files(
+        &self,
+        paths: &[&std::path::Path],
+        limits: &crate::scan::DecodeLimits,
+        ws: &mut Workspace,
+        progress: &dyn Fn(usize),
+    ) -> Result<Vec<f32>> {
+        use rayon::prelude::*;
+        let mut out = Vec::with_capacity(paths.len() * DESC_DIM);
+        for chunk in paths.chunks(MAX_BATCH) {
+            let images =
+                chunk.par_iter().map(|p| self.preprocess.image_from_file(p, limits)).collect::<Result<Vec<_>>>()?;
+            let refs: Vec<_> = images.iter().collect();
+            for d in self.describe(&refs, ws)? {
+                out.extend_from_slice(&d);
+            }
+            progress(chunk.len());
+        }
+        Ok(out)
+    }
+
     /// Descriptors of raw network inputs (`b` images of `h x w`, already preprocessed).
     pub fn describe_raw(&self, images: &[f32], b: usize, ws: &mut Workspace) -> Vec<f32> {
         let (h, w) = (self.preprocess.sensor.height, self.preprocess.sensor.width);
