@@ -36,6 +36,37 @@ fn overlaps_match_the_reference_com_overlap() {
 }
 
 #[test]
+fn plain_lidar_poses_file_gives_the_same_poses() {
+    let dir = golden_dir().join("kitti00");
+    let seq = Sequence::open(&dir, PoseFrame::FirstFrame, None).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("lidar_poses.txt");
+    // write every LiDAR pose the KITTI conversion gives, then read them back as a plain file
+    let mut text = String::new();
+    let mut by_index = std::collections::BTreeMap::new();
+    for f in &seq.frames {
+        by_index.insert(f.index, f.pose);
+    }
+    for i in 0..seq.num_poses {
+        let pose = by_index.get(&i).copied().unwrap_or(overlapd::eval::dataset::IDENTITY);
+        let v: Vec<String> =
+            (0..3).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| format!("{:.17e}", pose[r][c])).collect();
+        text.push_str(&v.join(" "));
+        text.push('\n');
+    }
+    std::fs::write(&p, text).unwrap();
+    let plain = Sequence::open(&dir, PoseFrame::FirstFrame, Some(&p)).unwrap();
+    for (a, b) in seq.frames.iter().zip(&plain.frames) {
+        assert_eq!(a.index, b.index);
+        for r in 0..4 {
+            for c in 0..4 {
+                assert!((a.pose[r][c] - b.pose[r][c]).abs() < 1e-12);
+            }
+        }
+    }
+}
+
+#[test]
 fn loop_closure_metrics_match_the_reference_evaluation() {
     let spec: serde_json::Value =
         serde_json::from_slice(&std::fs::read(golden_dir().join("metrics_loop_closure.json")).unwrap()).unwrap();

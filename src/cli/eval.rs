@@ -26,6 +26,12 @@ pub struct Args {
     /// A second sequence whose every 10th scan is a query (place recognition across drives).
     #[arg(long)]
     pub query_seq: Option<PathBuf>,
+    /// LiDAR-frame poses of SEQ_DIR (12 numbers a line, by file number), instead of poses.txt + calib.txt.
+    #[arg(long)]
+    pub lidar_poses: Option<PathBuf>,
+    /// LiDAR-frame poses of --query-seq, likewise.
+    #[arg(long)]
+    pub query_lidar_poses: Option<PathBuf>,
     /// Descriptors of SEQ_DIR's scans from `overlapd describe` (N x 256 .npy), instead of --weights.
     #[arg(long)]
     pub descriptors: Option<PathBuf>,
@@ -116,7 +122,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let pre = a.pre.preprocess()?;
     let limits = a.pre.limits();
     let frame = if a.query_seq.is_some() { PoseFrame::Absolute } else { PoseFrame::FirstFrame };
-    let seq = Sequence::open(&a.seq_dir, frame, None)?;
+    let seq = Sequence::open(&a.seq_dir, frame, a.lidar_poses.as_deref())?;
     let params = OverlapParams {
         sensor: pre.sensor.clone(),
         max_range: a.overlap_max_range,
@@ -142,7 +148,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     timings.insert("describe_s", t.elapsed().as_secs_f64());
     let index = Index::from_rows(db);
     let (title, m) = if let Some(qdir) = &a.query_seq {
-        let qseq = Sequence::open(qdir, PoseFrame::Absolute, None)?;
+        let qseq = Sequence::open(qdir, PoseFrame::Absolute, a.query_lidar_poses.as_deref())?;
         let mut q = qseq.clone();
         q.frames = qseq.frames.iter().step_by(10).cloned().collect();
         let t = Instant::now();
