@@ -10,6 +10,14 @@ pub fn png8(data: &mut [f32]) {
 }
 
 /// One pixel of the PNG round trip.
+///
+/// ```
+/// use overlapd::scan::png8::png8_value;
+/// assert_eq!(png8_value(2.5), 2.0); // half to even, as OpenCV's saturate_cast
+/// assert_eq!(png8_value(3.5), 4.0);
+/// assert_eq!(png8_value(-1.0), 0.0); // empty pixels
+/// assert_eq!(png8_value(300.0), 255.0);
+/// ```
 #[inline]
 pub fn png8_value(v: f32) -> f32 {
     if v.is_nan() {
