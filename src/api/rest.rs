@@ -183,9 +183,8 @@ async fn delete_place(State(s): State<AppState>, Path(id): Path<u64>) -> ApiResu
     Ok(StatusCode::NO_CONTENT)
 }
 
-/// Place metadata as JSON fields.
+/// Place metadata as JSON fields (flattened into each descriptor entry).
 #[derive(Deserialize, Serialize, Clone)]
-#[serde(deny_unknown_fields)]
 pub struct MetaJson {
     #[serde(default)]
     pub session: String,
@@ -214,22 +213,8 @@ impl MetaJson {
 #[derive(Deserialize)]
 struct Entry {
     #[serde(flatten)]
-    meta: MetaJsonLoose,
+    meta: MetaJson,
     descriptor: Vec<f32>,
-}
-
-/// `MetaJson` without `deny_unknown_fields` (serde cannot combine it with `flatten`).
-#[derive(Deserialize)]
-struct MetaJsonLoose {
-    #[serde(default)]
-    session: String,
-    #[serde(default)]
-    vehicle: String,
-    #[serde(default)]
-    sequence: u64,
-    #[serde(default)]
-    timestamp_ms: i64,
-    pose: Vec<f64>,
 }
 
 #[derive(Deserialize)]
@@ -249,18 +234,7 @@ async fn add_descriptors(
         .entries
         .into_iter()
         .enumerate()
-        .map(|(i, e)| {
-            let m = e.meta;
-            let meta = MetaJson {
-                session: m.session,
-                vehicle: m.vehicle,
-                sequence: m.sequence,
-                timestamp_ms: m.timestamp_ms,
-                pose: m.pose,
-            }
-            .into_meta(&format!("entry {i}"))?;
-            Ok((meta, e.descriptor))
-        })
+        .map(|(i, e)| Ok((e.meta.into_meta(&format!("entry {i}"))?, e.descriptor)))
         .collect::<crate::Result<Vec<_>>>()?;
     let e = s.engine.clone();
     let fp = r.fingerprint;

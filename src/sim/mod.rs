@@ -13,7 +13,6 @@ pub use town::Town;
 
 use crate::error::{Error, Result};
 use crate::eval::dataset::{inv4, mul, Pose, IDENTITY};
-use crate::scan::SensorProfile;
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::Path;
@@ -112,9 +111,4 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
     });
     write("simulation.json", &serde_json::to_string_pretty(&meta).unwrap())?;
     Ok(())
-}
-
-/// The sensor profile for a simulated sequence (any profile works; the network needs kitti64 or haomo32 geometry).
-pub fn profile(spec: &str) -> Result<SensorProfile> {
-    SensorProfile::parse(spec)
 }
