@@ -447,3 +447,53 @@ fn ensure_grpcurl() -> PathBuf {
     }
     bin
 }
+
+#[test]
+fn oversize_bodies_and_a_full_queue_are_refused_and_the_server_keeps_serving() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = Server::start(
+        &tmp.path().join("data"),
+        &["--weights", "random:7", "--max-message-mib", "3", "--body-limit-mib", "3", "--queue", "1"],
+    );
+    let (st, m) = s.json("POST", "/v1/maps", &serde_json::json!({"name": "m"}));
+    assert_eq!(st, 201, "{m}");
+    let big = vec![0u8; 4 << 20];
+    let (st, b) = s.http("POST", "/v1/maps/m/localize", "application/octet-stream", &big);
+    assert_eq!(st, 413, "{b}");
+    assert!(b.contains("limit"), "{b}");
+    let server = format!("http://{}", s.grpc);
+    let scan = std::fs::read(scan_path("000000")).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut places = pb::places_client::PlacesClient::connect(server.clone()).await.unwrap();
+        let q = |bytes: Vec<u8>| pb::LocalizeRequest {
+            map: "m".into(),
+            query: Some(pb::localize_request::Query::Scan(bytes)),
+            ..Default::default()
+        };
+        let e = places.localize(q(big.clone())).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::OutOfRange, "{e:?}");
+        // a queue of one: a burst of scans gets some RESOURCE_EXHAUSTED, the rest answers
+        let calls: Vec<_> = (0..12)
+            .map(|_| {
+                let mut c = places.clone();
+                let r = q(scan.clone());
+                tokio::spawn(async move { c.localize(r).await })
+            })
+            .collect();
+        let (mut ok, mut busy) = (0, 0);
+        for c in calls {
+            match c.await.unwrap() {
+                Ok(_) => ok += 1,
+                Err(e) if e.code() == tonic::Code::ResourceExhausted => busy += 1,
+                Err(e) => panic!("unexpected {e:?}"),
+            }
+        }
+        assert!(ok >= 1 && busy >= 1, "ok {ok} busy {busy}");
+        // and it keeps serving
+        places.localize(q(scan.clone())).await.unwrap();
+    });
+    let (st, _) = s.http("GET", "/healthz", "text/plain", b"");
+    assert_eq!(st, 200);
+    s.stop();
+}

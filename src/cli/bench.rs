@@ -1,6 +1,7 @@
 //! `overlapd bench`: medians on this machine, as a table or one JSON object.
 
-use overlapd::model::{Model, WeightsSpec, Workspace};
+use overlapd::index::{Filter, Index};
+use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM};
 use overlapd::scan::{self, Preprocess};
 use std::time::Instant;
 
@@ -15,6 +16,46 @@ pub struct Args {
     /// Repetitions per figure (medians are reported).
     #[arg(long, default_value_t = 15)]
     pub reps: usize,
+    /// Also time exact top-10 search over this many random unit descriptors (one query, and
+    /// batches of 64), as `../shared/bench/anchors.py` times FAISS IndexFlatL2.
+    #[arg(long)]
+    pub places: Option<usize>,
+}
+
+/// `n` random unit descriptors (row-major), deterministic in `seed`.
+pub fn random_unit_descriptors(n: usize, seed: u64) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut data = vec![0f32; n * DESC_DIM];
+    data.par_chunks_exact_mut(DESC_DIM).enumerate().for_each(|(i, row)| {
+        let mut z = seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        for v in row.iter_mut() {
+            // splitmix64, uniform in [-1, 1)
+            z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut x = z;
+            x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            x ^= x >> 31;
+            *v = (x >> 40) as f32 / (1u64 << 23) as f32 - 1.0;
+        }
+        let n = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        row.iter_mut().for_each(|v| *v /= n);
+    });
+    data
+}
+
+/// Search figures over `n` places: (single query ms, ms per query in batches of 64).
+fn bench_search(n: usize, reps: usize) -> (f64, f64) {
+    let index = Index::from_rows(random_unit_descriptors(n, 7));
+    // queries near stored places, as the FAISS anchor builds them
+    let queries: Vec<f32> = (0..64.min(n)).flat_map(|r| index.row(r).iter().map(|v| v + 0.01)).collect();
+    let single = median_ms(reps.clamp(3, 10), || {
+        std::hint::black_box(index.search(&queries[..DESC_DIM], 10, &Filter::all()));
+    });
+    let nq = queries.len() / DESC_DIM;
+    let batch = median_ms(reps.clamp(3, 5), || {
+        std::hint::black_box(index.search_batch(&queries, 10, &Filter::all()));
+    }) / nq as f64;
+    (single, batch)
 }
 
 /// Median wall time of `f` in milliseconds over `reps` runs after one warm-up.
@@ -92,7 +133,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let stages_b1 = stages(1, &b1);
     let stages_b8 = stages(8, &b8);
-    let obj = serde_json::json!({
+    let mut obj = serde_json::json!({
         "threads": threads,
         "projection_ms": projection_ms,
         "inference_ms_b1": inference_ms_b1,
@@ -101,6 +142,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "stages_ms_b1": stages_b1.iter().map(|(n, t)| (n.to_string(), serde_json::Value::from(*t))).collect::<serde_json::Map<String, serde_json::Value>>(),
         "stages_ms_b8": stages_b8.iter().map(|(n, t)| (n.to_string(), serde_json::Value::from(*t))).collect::<serde_json::Map<String, serde_json::Value>>(),
     });
+    let search = a.places.filter(|&n| n > 0).map(|n| (n, bench_search(n, a.reps)));
+    if let Some((n, (single, batch))) = search {
+        obj["search_places"] = n.into();
+        obj["search_single_ms"] = single.into();
+        obj["search_batch64_ms_per_query"] = batch.into();
+    }
     if a.json {
         println!("{obj}");
     } else {
@@ -112,6 +159,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("stages (ms per scan)  {:>10} {:>10}", "batch 1", "batch 8");
         for ((name, t1), (_, t8)) in stages_b1.iter().zip(&stages_b8) {
             println!("  {name:<19} {t1:10.2} {t8:10.2}");
+        }
+        if let Some((n, (single, batch))) = search {
+            println!("search, {n} places, top-10");
+            println!("  one query           {single:8.2} ms");
+            println!("  batches of 64       {batch:8.3} ms per query");
         }
     }
     Ok(())

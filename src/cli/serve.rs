@@ -90,7 +90,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         f.png8.unwrap_or(true)
     };
     let pre = Preprocess { sensor, max_range: a.max_range.or(f.max_range).unwrap_or(80.0), png8 };
-    let model = match a.weights.clone().or(f.weights) {
+    // an empty OVERLAPD_WEIGHTS (as compose passes by default) means no weights
+    let model = match a.weights.clone().or(f.weights).filter(|w| !w.trim().is_empty()) {
         Some(w) => {
             let m = Model::load(&WeightsSpec::parse(&w)?, pre)?;
             tracing::info!(fingerprint = %m.fingerprint, "model loaded");

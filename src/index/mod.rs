@@ -56,6 +56,12 @@ impl Filter<'_> {
 #[derive(Clone, Debug, Default)]
 pub struct Index {
     data: Vec<f32>,
+    /// `|x|^2` per row, for the batch path's product formula.
+    norms: Vec<f32>,
+}
+
+fn norm2(x: &[f32]) -> f32 {
+    x.iter().map(|v| v * v).sum()
 }
 
 /// Orders hits by distance, then row.
@@ -167,13 +173,15 @@ impl Index {
     /// Builds an index from row-major descriptors.
     pub fn from_rows(data: Vec<f32>) -> Index {
         assert_eq!(data.len() % DESC_DIM, 0, "descriptor matrix width");
-        Index { data }
+        let norms = data.par_chunks_exact(DESC_DIM).map(norm2).collect();
+        Index { data, norms }
     }
 
     /// Appends one descriptor; returns its row.
     pub fn push(&mut self, d: &[f32]) -> usize {
         assert_eq!(d.len(), DESC_DIM);
         self.data.extend_from_slice(d);
+        self.norms.push(norm2(d));
         self.len() - 1
     }
 
@@ -199,6 +207,7 @@ impl Index {
             head[i * DESC_DIM..(i + 1) * DESC_DIM].copy_from_slice(&tail[..DESC_DIM]);
         }
         self.data.truncate(last * DESC_DIM);
+        self.norms.swap_remove(i);
     }
 
     /// The `k` nearest admitted rows to `q`, nearest first, split across the current rayon pool.
@@ -248,7 +257,7 @@ impl Index {
         if nq == 0 || k == 0 || range.is_empty() {
             return vec![Vec::new(); nq];
         }
-        let qn: Vec<f32> = queries.chunks_exact(DESC_DIM).map(|q| q.iter().map(|v| v * v).sum()).collect();
+        let qn: Vec<f32> = queries.chunks_exact(DESC_DIM).map(norm2).collect();
         // candidates by the product formula: a generous count, re-ranked exactly below
         let kc = k + 8;
         const BLOCK: usize = 8192;
@@ -269,11 +278,11 @@ impl Index {
                     1.0,
                     Par::Seq,
                 );
-                let xn: Vec<f32> = (b.start..b.end).map(|r| self.row(r).iter().map(|v| v * v).sum()).collect();
+                let xn = &self.norms[b.start..b.end];
                 (0..nq)
                     .map(|qi| {
                         let mut top = TopK::new(kc);
-                        for (j, (&dot, &xnj)) in dots[qi * rows..(qi + 1) * rows].iter().zip(&xn).enumerate() {
+                        for (j, (&dot, &xnj)) in dots[qi * rows..(qi + 1) * rows].iter().zip(xn).enumerate() {
                             let d = qn[qi] + xnj - 2.0 * dot;
                             if d <= top.bound() && filter.admits(b.start + j) {
                                 top.push(Hit { row: b.start + j, dist2: d });

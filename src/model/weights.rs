@@ -21,6 +21,9 @@ pub enum WeightsSpec {
 impl WeightsSpec {
     /// Parses `random:SEED[:kitti64|haomo32]` or a path.
     pub fn parse(s: &str) -> Result<Self> {
+        if s.trim().is_empty() {
+            return Err(Error::weights(s, "empty: expected a checkpoint path or random:SEED"));
+        }
         if let Some(rest) = s.strip_prefix("random:") {
             let mut parts = rest.splitn(2, ':');
             let seed_s = parts.next().unwrap_or("");
