@@ -15,5 +15,6 @@ pub mod scan;
 pub mod sim;
 pub mod simd;
 pub mod store;
+pub mod train;
 
 pub use error::{Error, Result};

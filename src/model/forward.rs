@@ -19,6 +19,7 @@
 //! Each layer's `forward` is a pure function of its inputs into a caller-owned buffer, so a
 //! training tape can keep the inputs it needs for the backward pass.
 
+use super::backward::Tape;
 use super::kernels;
 use super::variant::{ConvSpec, Variant, TRANSFORMER};
 use super::weights::Weights;
@@ -28,13 +29,13 @@ use rayon::prelude::*;
 
 /// Descriptor length.
 pub const DESC_DIM: usize = 256;
-const D_MODEL: usize = 256;
-const HEADS: usize = 4;
-const HEAD_DIM: usize = D_MODEL / HEADS;
-const D_FF: usize = 1024;
-const VLAD_FEATURES: usize = 1024;
-const CLUSTERS: usize = 64;
-const LN_EPS: f32 = 1e-5;
+pub(crate) const D_MODEL: usize = 256;
+pub(crate) const HEADS: usize = 4;
+pub(crate) const HEAD_DIM: usize = D_MODEL / HEADS;
+pub(crate) const D_FF: usize = 1024;
+pub(crate) const VLAD_FEATURES: usize = 1024;
+pub(crate) const CLUSTERS: usize = 64;
+pub(crate) const LN_EPS: f32 = 1e-5;
 
 /// A row-major `rows x cols` view.
 #[inline]
@@ -48,13 +49,13 @@ pub(crate) fn rm_mut(s: &mut [f32], rows: usize, cols: usize) -> MatMut<'_, f32>
     MatMut::from_row_major_slice_mut(&mut s[..rows * cols], rows, cols)
 }
 
-fn par() -> Par {
+pub(crate) fn par() -> Par {
     Par::rayon(0)
 }
 
 /// A raw pointer that parallel tasks use to write disjoint blocks of one buffer.
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
+pub(crate) struct SendPtr(pub(crate) *mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
@@ -63,7 +64,7 @@ impl SendPtr {
     ///
     /// # Safety
     /// As `pointer::add`.
-    unsafe fn at(self, k: usize) -> *mut f32 {
+    pub(crate) unsafe fn at(self, k: usize) -> *mut f32 {
         self.0.add(k)
     }
 }
@@ -72,7 +73,7 @@ impl SendPtr {
 /// with the kernel row outermost, matching the `H x C x N` activation layout.
 pub struct Conv {
     pub spec: ConvSpec,
-    w: Vec<f32>,
+    pub(crate) w: Vec<f32>,
 }
 
 impl Conv {
@@ -243,6 +244,19 @@ impl EncoderLayer {
     /// `x`: `B*W x 256` token-major, the sequences are consecutive blocks of `w` rows.
     /// Writes the layer's output to `y` (same shape).
     pub fn forward(&self, x: &[f32], b: usize, w: usize, y: &mut [f32], bufs: &mut EncoderBuffers) {
+        self.forward_keep(x, b, w, y, bufs, None)
+    }
+
+    /// [`EncoderLayer::forward`]; with a tape, keeps what the backward pass needs.
+    pub(crate) fn forward_keep(
+        &self,
+        x: &[f32],
+        b: usize,
+        w: usize,
+        y: &mut [f32],
+        bufs: &mut EncoderBuffers,
+        mut tape: Option<&mut Tape>,
+    ) {
         let n = b * w;
         bufs.qkv.resize(n * 3 * D_MODEL, 0.0);
         bufs.attn.resize(n * D_MODEL, 0.0);
@@ -254,6 +268,11 @@ impl EncoderLayer {
         self.out_proj.forward(&bufs.attn, n, &mut bufs.proj);
         for (p, xi) in bufs.proj.iter_mut().zip(&x[..n * D_MODEL]) {
             *p += xi;
+        }
+        if let Some(t) = tape.as_mut() {
+            t.u1.clone_from(&bufs.proj);
+            t.qkv.clone_from(&bufs.qkv);
+            t.attn.clone_from(&bufs.attn);
         }
         self.norm1.forward(&mut bufs.proj);
         // y = norm2(x1 + linear2(relu(linear1(x1))))
@@ -269,6 +288,12 @@ impl EncoderLayer {
         self.linear2.forward(&bufs.hidden, n, y);
         for (yi, p) in y[..n * D_MODEL].iter_mut().zip(&bufs.proj) {
             *yi += p;
+        }
+        if let Some(t) = tape {
+            t.u2.clear();
+            t.u2.extend_from_slice(&y[..n * D_MODEL]);
+            t.x1.clone_from(&bufs.proj);
+            t.hidden.clone_from(&bufs.hidden);
         }
         self.norm2.forward(&mut y[..n * D_MODEL]);
     }
@@ -334,7 +359,26 @@ impl NetVlad {
 
     /// `x`: `B*W x 1024` token-major, L2-normalized rows. Writes `B x 256` descriptors.
     pub fn forward(&self, x: &[f32], b: usize, w: usize, out: &mut [f32], bufs: &mut VladBuffers) {
+        self.forward_keep(x, b, w, out, bufs, None)
+    }
+
+    /// [`NetVlad::forward`]; with a tape, keeps what the backward pass needs.
+    pub(crate) fn forward_keep(
+        &self,
+        x: &[f32],
+        b: usize,
+        w: usize,
+        out: &mut [f32],
+        bufs: &mut VladBuffers,
+        mut tape: Option<&mut Tape>,
+    ) {
         let flat = VLAD_FEATURES * CLUSTERS;
+        if let Some(t) = tape.as_mut() {
+            t.act.resize(b * w * CLUSTERS, 0.0);
+            t.asum.resize(b * CLUSTERS, 0.0);
+            t.colnorm.resize(b * CLUSTERS, 0.0);
+            t.vnorm.resize(b, 0.0);
+        }
         bufs.act.resize(w * CLUSTERS, 0.0);
         bufs.vlad.resize(b * flat, 0.0);
         for s in 0..b {
@@ -384,6 +428,14 @@ impl NetVlad {
                     *v *= i;
                 }
             }
+            if let Some(t) = tape.as_mut() {
+                t.act[s * w * CLUSTERS..(s + 1) * w * CLUSTERS].copy_from_slice(&bufs.act);
+                t.asum[s * CLUSTERS..(s + 1) * CLUSTERS].copy_from_slice(&asum);
+                for (c, n) in t.colnorm[s * CLUSTERS..(s + 1) * CLUSTERS].iter_mut().zip(&norms) {
+                    *c = n.sqrt().max(1e-12);
+                }
+                t.vnorm[s] = vlad.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            }
             kernels::l2_normalize_rows(vlad, flat);
         }
         // hidden1: B x 65536 @ 65536 x 256. The 67 MB matrix is read once for the whole batch;
@@ -418,6 +470,11 @@ impl NetVlad {
             Par::Seq,
         );
         kernels::add_bias_rows(&mut bufs.gates, &self.gating_b);
+        if let Some(t) = tape {
+            t.v2.clone_from(&bufs.vlad);
+            t.o.clone_from(&bufs.out);
+            t.gates.clone_from(&bufs.gates);
+        }
         for ((o, g), v) in out[..b * DESC_DIM].iter_mut().zip(&bufs.gates).zip(&bufs.out) {
             *o = v * (1.0 / (1.0 + (-g).exp()));
         }
@@ -506,7 +563,23 @@ impl Network {
         w: usize,
         out: &mut [f32],
         ws: &mut Workspace,
+        tracer: Option<Tracer<'_>>,
+    ) {
+        self.forward_keep(images, b, h, w, out, ws, tracer, None)
+    }
+
+    /// [`Network::forward`]; with a tape, keeps every activation the backward pass needs.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn forward_keep(
+        &self,
+        images: &[f32],
+        b: usize,
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        ws: &mut Workspace,
         mut tracer: Option<Tracer<'_>>,
+        mut tape: Option<&mut Tape>,
     ) {
         let n = b * w;
         assert_eq!(images.len(), b * h * w, "batch buffer size");
@@ -528,12 +601,23 @@ impl Network {
             need = conv.rows_needed(need);
         }
         let mut height = h;
+        if let Some(t) = tape.as_mut() {
+            t.b = b;
+            t.w = w;
+            t.enc.clear();
+            t.enc_rows.clear();
+            t.enc.push(ws.a[..need.min(h) * n].to_vec());
+        }
         for (i, conv) in self.encoder.iter().enumerate() {
             let ho = if tracer.is_some() { conv.out_height(height) } else { rows[i] };
             ws.b.resize(ho * conv.spec.cout * n, 0.0);
             conv.forward(&ws.a, height, n, ho, &mut ws.b);
             std::mem::swap(&mut ws.a, &mut ws.b);
             height = ho;
+            if let Some(t) = tape.as_mut() {
+                t.enc.push(ws.a[..ho * conv.spec.cout * n].to_vec());
+                t.enc_rows.push(ho);
+            }
             if let Some(t) = tracer.as_mut() {
                 let c = conv.spec.cout;
                 let mut v = vec![0f32; c * ho * w];
@@ -556,7 +640,7 @@ impl Network {
         trace_tokens(&mut tracer, "act.convLast1", &ws.f, D_MODEL, w);
         ws.mark("convLast1", &mut t0);
         ws.t.resize(n * D_MODEL, 0.0);
-        self.transformer.forward(&ws.f, b, w, &mut ws.t, &mut ws.enc);
+        self.transformer.forward_keep(&ws.f, b, w, &mut ws.t, &mut ws.enc, tape.as_deref_mut());
         trace_tokens(&mut tracer, "act.transformer", &ws.t, D_MODEL, w);
         ws.mark("transformer", &mut t0);
         // convLast2 on concat(F, A) as two products into one buffer
@@ -580,10 +664,20 @@ impl Network {
         );
         kernels::relu(&mut ws.g);
         trace_tokens(&mut tracer, "act.convLast2", &ws.g, VLAD_FEATURES, w);
+        if let Some(t) = tape.as_mut() {
+            t.f.clone_from(&ws.f);
+            t.t.clone_from(&ws.t);
+            t.g.clone_from(&ws.g);
+        }
         kernels::l2_normalize_rows(&mut ws.g, VLAD_FEATURES);
         trace_tokens(&mut tracer, "act.netvlad_in", &ws.g, VLAD_FEATURES, w);
         ws.mark("convLast2", &mut t0);
-        self.net_vlad.forward(&ws.g, b, w, out, &mut ws.vlad);
+        self.net_vlad.forward_keep(&ws.g, b, w, out, &mut ws.vlad, tape.as_deref_mut());
+        if let Some(t) = tape.as_mut() {
+            t.gn.clone_from(&ws.g);
+            t.out.clear();
+            t.out.extend_from_slice(&out[..b * DESC_DIM]);
+        }
         kernels::l2_normalize_rows(&mut out[..b * DESC_DIM], DESC_DIM);
         ws.mark("netvlad", &mut t0);
         if let Some(t) = tracer.as_mut() {

@@ -1,6 +1,7 @@
 //! The OverlapTransformer model: weights, the two reference variants, the batched forward pass
 //! and the fingerprint of what a descriptor depends on.
 
+pub mod backward;
 pub mod fingerprint;
 pub mod forward;
 pub mod kernels;

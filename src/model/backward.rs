@@ -1,0 +1,634 @@
+//! The backward pass of the OverlapTransformer network, on the same layer structs as the forward
+//! pass (`forward.rs`): each layer gets a `backward` that takes the activations the forward pass
+//! kept on a [`Tape`] and the gradient of its output, accumulates its parameter gradients into a
+//! network-shaped gradient ([`Network::zeros_like`]) and returns the gradient of its input.
+//!
+//! Gradients are kept in the layers' own layouts (a convolution's `cout x (k * cin)` kernel-row
+//! order); [`Network::to_weights`] turns any network-shaped set of tensors (weights, gradients,
+//! Adam moments) back into the reference `state_dict` layout and names.
+//!
+//! The encoder's dead-row elimination carries over: only the rows the forward pass computed
+//! reach the output, so only they carry gradient. Attention probabilities are recomputed per
+//! (sequence, head) rather than stored (13 x 4 x 900 x 900 floats would be 170 MB).
+
+use super::forward::{
+    par, rm, rm_mut, Conv, EncoderLayer, LayerNorm, Linear, NetVlad, Network, SendPtr, Workspace, CLUSTERS, DESC_DIM,
+    D_MODEL, HEADS, HEAD_DIM, LN_EPS, VLAD_FEATURES,
+};
+use super::kernels;
+use super::weights::Weights;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+use std::collections::HashMap;
+
+/// Activations of one forward pass that the backward pass reads.
+#[derive(Default)]
+pub struct Tape {
+    pub(crate) b: usize,
+    pub(crate) w: usize,
+    /// `enc[0]`: the image rows the encoder reads (`rows x 1 x N`); `enc[i + 1]`: conv `i`'s
+    /// output after ReLU (`enc_rows[i] x cout x N`).
+    pub(crate) enc: Vec<Vec<f32>>,
+    pub(crate) enc_rows: Vec<usize>,
+    /// convLast1 output after ReLU, `N x 256`.
+    pub(crate) f: Vec<f32>,
+    pub(crate) qkv: Vec<f32>,
+    pub(crate) attn: Vec<f32>,
+    /// `f + out_proj(attn)`, before norm1.
+    pub(crate) u1: Vec<f32>,
+    /// norm1's output.
+    pub(crate) x1: Vec<f32>,
+    /// `relu(linear1(x1))`.
+    pub(crate) hidden: Vec<f32>,
+    /// `x1 + linear2(hidden)`, before norm2.
+    pub(crate) u2: Vec<f32>,
+    /// The transformer's output, `N x 256`.
+    pub(crate) t: Vec<f32>,
+    /// convLast2 after ReLU, before the L2 normalization (`N x 1024`), and after it.
+    pub(crate) g: Vec<f32>,
+    pub(crate) gn: Vec<f32>,
+    /// NetVLAD: soft assignments (`N x 64`), their per-image sums, the per-cluster norms before
+    /// intra-normalization, the norm before the global normalization, the normalized VLAD
+    /// (`B x 65536`), hidden1's output, the gate logits and the gated output before the final L2.
+    pub(crate) act: Vec<f32>,
+    pub(crate) asum: Vec<f32>,
+    pub(crate) colnorm: Vec<f32>,
+    pub(crate) vnorm: Vec<f32>,
+    pub(crate) v2: Vec<f32>,
+    pub(crate) o: Vec<f32>,
+    pub(crate) gates: Vec<f32>,
+    pub(crate) out: Vec<f32>,
+}
+
+fn mm(dst: MatMut<'_, f32>, acc: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    matmul(dst, acc, a, b, 1.0, par());
+}
+
+/// `d *= (y > 0)`: ReLU's backward from its output.
+fn relu_back(d: &mut [f32], y: &[f32]) {
+    d.par_chunks_mut(1 << 14).zip(y.par_chunks(1 << 14)).for_each(|(d, y)| {
+        for (d, &y) in d.iter_mut().zip(y) {
+            if y <= 0.0 {
+                *d = 0.0;
+            }
+        }
+    });
+}
+
+/// Backward of `y = x / |x|` per row of `width`: `dx = (dy - y (y . dy)) / |x|`.
+fn l2_back_rows(y: &[f32], norms: &[f32], dy: &[f32], dx: &mut [f32], width: usize) {
+    dx.par_chunks_mut(width).zip(y.par_chunks(width)).zip(dy.par_chunks(width)).zip(norms.par_iter()).for_each(
+        |(((dx, y), dy), &n)| {
+            let dot: f32 = y.iter().zip(dy).map(|(a, b)| a * b).sum();
+            for ((dx, &y), &dy) in dx.iter_mut().zip(y).zip(dy) {
+                *dx = (dy - y * dot) / n;
+            }
+        },
+    );
+}
+
+fn row_norms(x: &[f32], width: usize) -> Vec<f32> {
+    x.par_chunks(width).map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12)).collect()
+}
+
+/// Column sums of a row-major `rows x cols` matrix, added into `acc`.
+fn add_col_sums(acc: &mut [f32], x: &[f32], cols: usize) {
+    let sums = x
+        .par_chunks(cols * 256)
+        .map(|block| {
+            let mut s = vec![0f64; cols];
+            for row in block.chunks_exact(cols) {
+                for (a, v) in s.iter_mut().zip(row) {
+                    *a += *v as f64;
+                }
+            }
+            s
+        })
+        .reduce(
+            || vec![0f64; cols],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                a
+            },
+        );
+    for (a, s) in acc.iter_mut().zip(sums) {
+        *a += s as f32;
+    }
+}
+
+impl Conv {
+    /// Backward of `y = relu(conv(x))` for the `rows` computed output rows. `dy`
+    /// (`rows x cout x n`) is turned into the pre-ReLU gradient in place; the kernel gradient
+    /// is added to `g`; with `dx`, the input gradient (`rows_needed(rows) x cin x n`) is written.
+    pub fn backward(
+        &self,
+        x: &[f32],
+        y: &[f32],
+        dy: &mut [f32],
+        n: usize,
+        rows: usize,
+        g: &mut Conv,
+        dx: Option<&mut [f32]>,
+    ) {
+        let (cin, cout, k, stride) = (self.spec.cin, self.spec.cout, self.spec.k, self.spec.stride);
+        let kc = k * cin;
+        relu_back(&mut dy[..rows * cout * n], &y[..rows * cout * n]);
+        for r in 0..rows {
+            let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n);
+            let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n);
+            mm(rm_mut(&mut g.w, cout, kc), Accum::Add, dyr, xin.transpose());
+        }
+        if let Some(dx) = dx {
+            let hin = self.rows_needed(rows);
+            dx[..hin * cin * n].iter_mut().for_each(|v| *v = 0.0);
+            let wt = rm(&self.w, cout, kc).transpose();
+            for r in 0..rows {
+                let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n);
+                let dst = rm_mut(&mut dx[r * stride * cin * n..(r * stride + k) * cin * n], kc, n);
+                mm(dst, Accum::Add, wt, dyr);
+            }
+        }
+    }
+}
+
+impl Linear {
+    /// Backward of `y = x W^T + b`: adds `dy^T x` to `g.w` and the column sums of `dy` to `g.b`;
+    /// with `dx`, writes (or adds, by its `Accum`) `dy W`.
+    pub fn backward(&self, x: MatRef<'_, f32>, dy: &[f32], g: &mut Linear, dx: Option<(MatMut<'_, f32>, Accum)>) {
+        let n = x.nrows();
+        let dym = rm(dy, n, self.out);
+        mm(rm_mut(&mut g.w, self.out, self.inp), Accum::Add, dym.transpose(), x);
+        if let Some(gb) = g.b.as_mut() {
+            add_col_sums(gb, &dy[..n * self.out], self.out);
+        }
+        if let Some((dst, acc)) = dx {
+            mm(dst, acc, dym, rm(&self.w, self.out, self.inp));
+        }
+    }
+}
+
+impl LayerNorm {
+    /// Backward of LayerNorm over rows of `x` (its input): writes `dx`, adds the gain and bias
+    /// gradients to `g`.
+    pub fn backward(&self, x: &[f32], dy: &[f32], dx: &mut [f32], g: &mut LayerNorm) {
+        let d = self.g.len();
+        let (dg, db) = dx
+            .par_chunks_mut(d * 64)
+            .zip(x.par_chunks(d * 64))
+            .zip(dy.par_chunks(d * 64))
+            .map(|((dx, x), dy)| {
+                let mut dg = vec![0f64; d];
+                let mut db = vec![0f64; d];
+                let mut xhat = vec![0f32; d];
+                let mut dxhat = vec![0f32; d];
+                for ((dx, x), dy) in dx.chunks_exact_mut(d).zip(x.chunks_exact(d)).zip(dy.chunks_exact(d)) {
+                    let mean = x.iter().sum::<f32>() / d as f32;
+                    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+                    let rstd = 1.0 / (var + LN_EPS).sqrt();
+                    let (mut m1, mut m2) = (0f32, 0f32);
+                    for i in 0..d {
+                        xhat[i] = (x[i] - mean) * rstd;
+                        dxhat[i] = dy[i] * self.g[i];
+                        dg[i] += (dy[i] * xhat[i]) as f64;
+                        db[i] += dy[i] as f64;
+                        m1 += dxhat[i];
+                        m2 += dxhat[i] * xhat[i];
+                    }
+                    let (m1, m2) = (m1 / d as f32, m2 / d as f32);
+                    for i in 0..d {
+                        dx[i] = rstd * (dxhat[i] - m1 - xhat[i] * m2);
+                    }
+                }
+                (dg, db)
+            })
+            .reduce(
+                || (vec![0f64; d], vec![0f64; d]),
+                |(mut a, mut b), (c, e)| {
+                    a.iter_mut().zip(&c).for_each(|(x, y)| *x += y);
+                    b.iter_mut().zip(&e).for_each(|(x, y)| *x += y);
+                    (a, b)
+                },
+            );
+        g.g.iter_mut().zip(dg).for_each(|(a, v)| *a += v as f32);
+        g.b.iter_mut().zip(db).for_each(|(a, v)| *a += v as f32);
+    }
+}
+
+thread_local! {
+    static ATT_BUFS: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+impl EncoderLayer {
+    /// Backward of the attention block: `dattn` (`N x 256`, heads side by side) to `dqkv`
+    /// (`N x 768`). Probabilities are recomputed exactly as the forward pass computes them.
+    pub fn attention_backward(&self, qkv: &[f32], dattn: &[f32], b: usize, w: usize, dqkv: &mut [f32]) {
+        let n = b * w;
+        let qkv = rm(qkv, n, 3 * D_MODEL);
+        let dout = rm(dattn, n, D_MODEL);
+        let scale = 1.0 / (HEAD_DIM as f32).sqrt();
+        assert!(dqkv.len() >= n * 3 * D_MODEL);
+        let dp = SendPtr(dqkv.as_mut_ptr());
+        (0..b * HEADS).into_par_iter().for_each(|t| {
+            let (s, h) = (t / HEADS, t % HEADS);
+            let q = qkv.submatrix(s * w, h * HEAD_DIM, w, HEAD_DIM);
+            let k = qkv.submatrix(s * w, D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
+            let v = qkv.submatrix(s * w, 2 * D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
+            let d_o = dout.submatrix(s * w, h * HEAD_DIM, w, HEAD_DIM);
+            // SAFETY: each task writes the disjoint blocks (rows of sequence s; head h's columns
+            // of q, k and v) of dqkv.
+            let block = |off: usize| unsafe {
+                MatMut::from_raw_parts_mut(
+                    dp.at(s * w * 3 * D_MODEL + off + h * HEAD_DIM),
+                    w,
+                    HEAD_DIM,
+                    3 * D_MODEL as isize,
+                    1,
+                )
+            };
+            ATT_BUFS.with(|bufs| {
+                let (p, dpm) = &mut *bufs.borrow_mut();
+                p.resize(w * w, 0.0);
+                dpm.resize(w * w, 0.0);
+                matmul(rm_mut(p, w, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
+                kernels::softmax_rows(p, w, 1.0);
+                // dV = P^T dO, dP = dO V^T
+                matmul(block(2 * D_MODEL), Accum::Replace, rm(p, w, w).transpose(), d_o, 1.0, Par::Seq);
+                matmul(rm_mut(dpm, w, w), Accum::Replace, d_o, v.transpose(), 1.0, Par::Seq);
+                // dS = P * (dP - rowsum(dP * P)), in place in dpm
+                for (pr, dr) in p.chunks_exact(w).zip(dpm.chunks_exact_mut(w)) {
+                    let dot: f32 = pr.iter().zip(dr.iter()).map(|(a, b)| a * b).sum();
+                    for (d, &pv) in dr.iter_mut().zip(pr) {
+                        *d = pv * (*d - dot);
+                    }
+                }
+                let ds = rm(dpm, w, w);
+                matmul(block(0), Accum::Replace, ds, k, scale, Par::Seq);
+                matmul(block(D_MODEL), Accum::Replace, ds.transpose(), q, scale, Par::Seq);
+            });
+        });
+    }
+
+    /// Backward of the post-norm encoder layer: `dy` (`N x 256`) to `dx` (written).
+    pub fn backward(&self, x: &[f32], tape: &Tape, dy: &[f32], g: &mut EncoderLayer, dx: &mut [f32]) {
+        let (b, w) = (tape.b, tape.w);
+        let n = b * w;
+        // y = norm2(u2), u2 = x1 + linear2(hidden)
+        let mut du2 = vec![0f32; n * D_MODEL];
+        self.norm2.backward(&tape.u2, dy, &mut du2, &mut g.norm2);
+        let mut dh = vec![0f32; n * self.linear1.out];
+        self.linear2.backward(
+            rm(&tape.hidden, n, self.linear2.inp),
+            &du2,
+            &mut g.linear2,
+            Some((rm_mut(&mut dh, n, self.linear2.inp), Accum::Replace)),
+        );
+        relu_back(&mut dh, &tape.hidden);
+        // dx1 = du2 + dh W1
+        let mut dx1 = du2;
+        self.linear1.backward(
+            rm(&tape.x1, n, D_MODEL),
+            &dh,
+            &mut g.linear1,
+            Some((rm_mut(&mut dx1, n, D_MODEL), Accum::Add)),
+        );
+        drop(dh);
+        // x1 = norm1(u1), u1 = x + out_proj(attn)
+        let mut du1 = vec![0f32; n * D_MODEL];
+        self.norm1.backward(&tape.u1, &dx1, &mut du1, &mut g.norm1);
+        let mut dattn = dx1;
+        self.out_proj.backward(
+            rm(&tape.attn, n, D_MODEL),
+            &du1,
+            &mut g.out_proj,
+            Some((rm_mut(&mut dattn, n, D_MODEL), Accum::Replace)),
+        );
+        let mut dqkv = vec![0f32; n * 3 * D_MODEL];
+        self.attention_backward(&tape.qkv, &dattn, b, w, &mut dqkv);
+        // dx = du1 + dqkv W_in
+        dx[..n * D_MODEL].copy_from_slice(&du1);
+        self.in_proj.backward(rm(x, n, D_MODEL), &dqkv, &mut g.in_proj, Some((rm_mut(dx, n, D_MODEL), Accum::Add)));
+    }
+}
+
+impl NetVlad {
+    /// Backward of NetVLAD and context gating: `dout` (`B x 256`, the gradient of the gated
+    /// output before the final L2) to `dx` (`N x 1024`, the gradient of the normalized features).
+    pub fn backward(&self, tape: &Tape, dout: &[f32], g: &mut NetVlad, dx: &mut [f32]) {
+        let (b, w) = (tape.b, tape.w);
+        let flat = VLAD_FEATURES * CLUSTERS;
+        // out = o * sigmoid(gates), gates = o G + g_b
+        let mut dgates = vec![0f32; b * DESC_DIM];
+        let mut d_o = vec![0f32; b * DESC_DIM];
+        for i in 0..b * DESC_DIM {
+            let s = 1.0 / (1.0 + (-tape.gates[i]).exp());
+            d_o[i] = dout[i] * s;
+            dgates[i] = dout[i] * tape.o[i] * s * (1.0 - s);
+        }
+        matmul(
+            rm_mut(&mut g.gating_w, DESC_DIM, DESC_DIM),
+            Accum::Add,
+            rm(&tape.o, b, DESC_DIM).transpose(),
+            rm(&dgates, b, DESC_DIM),
+            1.0,
+            Par::Seq,
+        );
+        add_col_sums(&mut g.gating_b, &dgates, DESC_DIM);
+        matmul(
+            rm_mut(&mut d_o, b, DESC_DIM),
+            Accum::Add,
+            rm(&dgates, b, DESC_DIM),
+            rm(&self.gating_w, DESC_DIM, DESC_DIM).transpose(),
+            1.0,
+            Par::Seq,
+        );
+        // o = v2 H
+        mm(
+            rm_mut(&mut g.hidden1, flat, DESC_DIM),
+            Accum::Add,
+            rm(&tape.v2, b, flat).transpose(),
+            rm(&d_o, b, DESC_DIM),
+        );
+        let mut dv2 = vec![0f32; b * flat];
+        mm(
+            rm_mut(&mut dv2, b, flat),
+            Accum::Replace,
+            rm(&d_o, b, DESC_DIM),
+            rm(&self.hidden1, flat, DESC_DIM).transpose(),
+        );
+        let mut dvlad = vec![0f32; flat];
+        let mut v1 = vec![0f32; flat];
+        let mut da = vec![0f32; w * CLUSTERS];
+        for s in 0..b {
+            let v2 = &tape.v2[s * flat..(s + 1) * flat];
+            let dv2 = &dv2[s * flat..(s + 1) * flat];
+            // global L2: v2 = v1 / |v1|
+            let vn = tape.vnorm[s];
+            // long sums in f64: the gradients below are differences of nearly equal terms
+            let dot = v2.iter().zip(dv2).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>() as f32;
+            for i in 0..flat {
+                dvlad[i] = (dv2[i] - v2[i] * dot) / vn;
+                v1[i] = v2[i] * vn;
+            }
+            // intra-normalization: each cluster's column over the features
+            let colnorm = &tape.colnorm[s * CLUSTERS..(s + 1) * CLUSTERS];
+            let mut cdot = [0f64; CLUSTERS];
+            for (vr, dr) in v1.chunks_exact(CLUSTERS).zip(dvlad.chunks_exact(CLUSTERS)) {
+                for c in 0..CLUSTERS {
+                    cdot[c] += vr[c] as f64 * dr[c] as f64;
+                }
+            }
+            for (vr, dr) in v1.chunks_exact(CLUSTERS).zip(dvlad.chunks_exact_mut(CLUSTERS)) {
+                for c in 0..CLUSTERS {
+                    dr[c] = (dr[c] - vr[c] * cdot[c] as f32) / colnorm[c];
+                }
+            }
+            // vlad = x^T a - asum * W2
+            let asum = &tape.asum[s * CLUSTERS..(s + 1) * CLUSTERS];
+            let mut dasum = [0f64; CLUSTERS];
+            for ((dr, w2r), gw2) in dvlad
+                .chunks_exact(CLUSTERS)
+                .zip(self.cluster_w2.chunks_exact(CLUSTERS))
+                .zip(g.cluster_w2.chunks_exact_mut(CLUSTERS))
+            {
+                for c in 0..CLUSTERS {
+                    gw2[c] -= dr[c] * asum[c];
+                    dasum[c] -= dr[c] as f64 * w2r[c] as f64;
+                }
+            }
+            let xs = rm(&tape.gn[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES], w, VLAD_FEATURES);
+            let a = &tape.act[s * w * CLUSTERS..(s + 1) * w * CLUSTERS];
+            let dvm = rm(&dvlad, VLAD_FEATURES, CLUSTERS);
+            let dxs = &mut dx[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES];
+            mm(rm_mut(dxs, w, VLAD_FEATURES), Accum::Replace, rm(a, w, CLUSTERS), dvm.transpose());
+            // da = x dvlad + dasum, and the softmax backward, in f64: the bias gradient is a sum of
+            // 900 rows that each sum to zero, so f32 rounding would dominate it
+            let x64: Vec<f64> =
+                tape.gn[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES].iter().map(|&v| v as f64).collect();
+            let dv64: Vec<f64> = dvlad.iter().map(|&v| v as f64).collect();
+            let mut da64 = vec![0f64; w * CLUSTERS];
+            matmul(
+                MatMut::from_row_major_slice_mut(&mut da64, w, CLUSTERS),
+                Accum::Replace,
+                MatRef::from_row_major_slice(&x64, w, VLAD_FEATURES),
+                MatRef::from_row_major_slice(&dv64, VLAD_FEATURES, CLUSTERS),
+                1.0,
+                par(),
+            );
+            let mut db = [0f64; CLUSTERS];
+            for ((dr, ar), out) in
+                da64.chunks_exact_mut(CLUSTERS).zip(a.chunks_exact(CLUSTERS)).zip(da.chunks_exact_mut(CLUSTERS))
+            {
+                for c in 0..CLUSTERS {
+                    dr[c] += dasum[c];
+                }
+                let dot: f64 = dr.iter().zip(ar).map(|(x, &y)| x * y as f64).sum();
+                for c in 0..CLUSTERS {
+                    let v = ar[c] as f64 * (dr[c] - dot);
+                    db[c] += v;
+
+                    out[c] = v as f32;
+                }
+            }
+            for (gb, v) in g.cluster_b.iter_mut().zip(db) {
+                *gb += v as f32;
+            }
+            mm(rm_mut(&mut g.cluster_w, VLAD_FEATURES, CLUSTERS), Accum::Add, xs.transpose(), rm(&da, w, CLUSTERS));
+            mm(
+                rm_mut(dxs, w, VLAD_FEATURES),
+                Accum::Add,
+                rm(&da, w, CLUSTERS),
+                rm(&self.cluster_w, VLAD_FEATURES, CLUSTERS).transpose(),
+            );
+        }
+    }
+}
+
+impl Network {
+    /// A network of the same shapes with every tensor zero: the shape of gradients and moments.
+    pub fn zeros_like(&self) -> Network {
+        let z = |v: &Vec<f32>| vec![0f32; v.len()];
+        let zl = |l: &Linear| Linear { w: z(&l.w), b: l.b.as_ref().map(z), out: l.out, inp: l.inp };
+        let zn = |l: &LayerNorm| LayerNorm { g: z(&l.g), b: z(&l.b) };
+        let t = &self.transformer;
+        let v = &self.net_vlad;
+        Network {
+            variant: self.variant,
+            encoder: self.encoder.iter().map(|c| Conv { spec: c.spec, w: z(&c.w) }).collect(),
+            conv_last1: zl(&self.conv_last1),
+            transformer: EncoderLayer {
+                in_proj: zl(&t.in_proj),
+                out_proj: zl(&t.out_proj),
+                linear1: zl(&t.linear1),
+                linear2: zl(&t.linear2),
+                norm1: zn(&t.norm1),
+                norm2: zn(&t.norm2),
+            },
+            conv_last2: zl(&self.conv_last2),
+            net_vlad: NetVlad {
+                cluster_w: z(&v.cluster_w),
+                cluster_b: z(&v.cluster_b),
+                cluster_w2: z(&v.cluster_w2),
+                hidden1: z(&v.hidden1),
+                gating_w: z(&v.gating_w),
+                gating_b: z(&v.gating_b),
+            },
+        }
+    }
+
+    /// Every tensor, in [`super::variant::Variant::tensors`] order, in the layers' layouts.
+    pub fn tensors(&self) -> Vec<&[f32]> {
+        let t = &self.transformer;
+        let v = &self.net_vlad;
+        let mut out: Vec<&[f32]> = self.encoder.iter().map(|c| c.w.as_slice()).collect();
+        out.push(&self.conv_last1.w);
+        for l in [&t.in_proj, &t.out_proj, &t.linear1, &t.linear2] {
+            out.push(&l.w);
+            out.push(l.b.as_deref().expect("transformer linears have biases"));
+        }
+        for n in [&t.norm1, &t.norm2] {
+            out.push(&n.g);
+            out.push(&n.b);
+        }
+        out.push(&self.conv_last2.w);
+        out.extend([v.cluster_w.as_slice(), &v.cluster_b, &v.cluster_w2, &v.hidden1, &v.gating_w, &v.gating_b]);
+        out
+    }
+
+    /// [`Network::tensors`], mutable.
+    pub fn tensors_mut(&mut self) -> Vec<&mut [f32]> {
+        let t = &mut self.transformer;
+        let v = &mut self.net_vlad;
+        let mut out: Vec<&mut [f32]> = self.encoder.iter_mut().map(|c| c.w.as_mut_slice()).collect();
+        out.push(&mut self.conv_last1.w);
+        for l in [&mut t.in_proj, &mut t.out_proj, &mut t.linear1, &mut t.linear2] {
+            out.push(&mut l.w);
+            out.push(l.b.as_deref_mut().expect("transformer linears have biases"));
+        }
+        for n in [&mut t.norm1, &mut t.norm2] {
+            out.push(&mut n.g);
+            out.push(&mut n.b);
+        }
+        out.push(&mut self.conv_last2.w);
+        out.extend([
+            v.cluster_w.as_mut_slice(),
+            &mut v.cluster_b,
+            &mut v.cluster_w2,
+            &mut v.hidden1,
+            &mut v.gating_w,
+            &mut v.gating_b,
+        ]);
+        out
+    }
+
+    /// The tensors in the reference layout, by reference name (convolution kernels back to
+    /// `cout x cin x k x 1`).
+    pub fn to_weights(&self, source: &str, untrained: bool) -> Weights {
+        let names = self.variant.tensors();
+        let mut tensors = HashMap::new();
+        for (i, ((name, _), data)) in names.into_iter().zip(self.tensors()).enumerate() {
+            let v = if i < self.encoder.len() {
+                let s = self.encoder[i].spec;
+                let mut r = vec![0f32; data.len()];
+                for o in 0..s.cout {
+                    for c in 0..s.cin {
+                        for kk in 0..s.k {
+                            r[(o * s.cin + c) * s.k + kk] = data[o * s.k * s.cin + kk * s.cin + c];
+                        }
+                    }
+                }
+                r
+            } else {
+                data.to_vec()
+            };
+            tensors.insert(name, v);
+        }
+        Weights { variant: self.variant, source: source.to_string(), untrained, tensors }
+    }
+
+    /// One forward pass that keeps its activations on `tape` for [`Network::backward`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_train(
+        &self,
+        images: &[f32],
+        b: usize,
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        ws: &mut Workspace,
+        tape: &mut Tape,
+    ) {
+        self.forward_keep(images, b, h, w, out, ws, None, Some(tape));
+    }
+
+    /// Gradients of every tensor for the descriptor gradient `d_desc` (`B x 256`) of the forward
+    /// pass recorded on `tape`, written into `grads` (a [`Network::zeros_like`]; it is zeroed first).
+    pub fn backward(&self, tape: &Tape, d_desc: &[f32], grads: &mut Network) {
+        for t in grads.tensors_mut() {
+            t.iter_mut().for_each(|v| *v = 0.0);
+        }
+        let (b, w) = (tape.b, tape.w);
+        let n = b * w;
+        // descriptor = out / |out|
+        let mut dout = vec![0f32; b * DESC_DIM];
+        {
+            let norms = row_norms(&tape.out, DESC_DIM);
+            let mut desc = tape.out.clone();
+            for (row, n) in desc.chunks_exact_mut(DESC_DIM).zip(&norms) {
+                row.iter_mut().for_each(|v| *v /= n);
+            }
+            l2_back_rows(&desc, &norms, d_desc, &mut dout, DESC_DIM);
+        }
+        let mut dgn = vec![0f32; n * VLAD_FEATURES];
+        self.net_vlad.backward(tape, &dout, &mut grads.net_vlad, &mut dgn);
+        // gn = g / |g|, g = relu(concat(f, t) W2^T)
+        let mut dg = vec![0f32; n * VLAD_FEATURES];
+        l2_back_rows(&tape.gn, &row_norms(&tape.g, VLAD_FEATURES), &dgn, &mut dg, VLAD_FEATURES);
+        drop(dgn);
+        relu_back(&mut dg, &tape.g);
+        let dgm = rm(&dg, n, VLAD_FEATURES);
+        {
+            let gw = rm_mut(&mut grads.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
+            let (left, right) = gw.split_at_col_mut(D_MODEL);
+            mm(left, Accum::Add, dgm.transpose(), rm(&tape.f, n, D_MODEL));
+            mm(right, Accum::Add, dgm.transpose(), rm(&tape.t, n, D_MODEL));
+        }
+        let wl = rm(&self.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
+        let mut df = vec![0f32; n * D_MODEL];
+        let mut dt = vec![0f32; n * D_MODEL];
+        mm(rm_mut(&mut df, n, D_MODEL), Accum::Replace, dgm, wl.subcols(0, D_MODEL));
+        mm(rm_mut(&mut dt, n, D_MODEL), Accum::Replace, dgm, wl.subcols(D_MODEL, D_MODEL));
+        drop(dg);
+        // the transformer's input gradient joins convLast1's output gradient
+        let mut dft = vec![0f32; n * D_MODEL];
+        self.transformer.backward(&tape.f, tape, &dt, &mut grads.transformer, &mut dft);
+        for (a, b) in df.iter_mut().zip(&dft) {
+            *a += b;
+        }
+        // f = relu(tokens W1^T), tokens the encoder's 128 x N output seen as N x 128
+        relu_back(&mut df, &tape.f);
+        let last = tape.enc.last().expect("encoder activations on the tape");
+        let mut denc = vec![0f32; 128 * n];
+        self.conv_last1.backward(
+            rm(last, 128, n).transpose(),
+            &df,
+            &mut grads.conv_last1,
+            Some((rm_mut(&mut denc, 128, n).transpose_mut(), Accum::Replace)),
+        );
+        drop(df);
+        // the encoder, last layer first
+        let mut dy = denc;
+        for i in (0..self.encoder.len()).rev() {
+            let conv = &self.encoder[i];
+            let rows = tape.enc_rows[i];
+            let (gl, _) = grads.encoder.split_at_mut(i + 1);
+            if i > 0 {
+                let mut dx = vec![0f32; conv.rows_needed(rows) * conv.spec.cin * n];
+                conv.backward(&tape.enc[i], &tape.enc[i + 1], &mut dy, n, rows, &mut gl[i], Some(&mut dx));
+                dy = dx;
+            } else {
+                conv.backward(&tape.enc[i], &tape.enc[i + 1], &mut dy, n, rows, &mut gl[i], None);
+            }
+        }
+    }
+}
