@@ -103,19 +103,6 @@ fn read_gt(path: &Path, n: usize) -> anyhow::Result<Vec<Vec<usize>>> {
     Ok(gt)
 }
 
-/// Where computed ground truth is cached: next to the sequence, else in the output directory.
-fn gt_cache(seq_dir: &Path, out: &Path, key: &str) -> PathBuf {
-    let dir = seq_dir.join("overlapd-gt");
-    if std::fs::create_dir_all(&dir).is_ok() && std::fs::metadata(&dir).is_ok_and(|m| !m.permissions().readonly()) {
-        let probe = dir.join(".probe");
-        if std::fs::write(&probe, b"").is_ok() {
-            let _ = std::fs::remove_file(probe);
-            return dir.join(format!("{key}.json"));
-        }
-    }
-    out.join(format!("{key}.json"))
-}
-
 pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -209,57 +196,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let gt = match &a.gt {
             Some(p) => read_gt(p, n)?,
             None => {
-                let key = format!(
-                    "loop_tau{}_{}_max{}_thr{}_excl{}_r{}_{}",
-                    a.tau,
-                    a.normalization,
-                    a.overlap_max_range,
-                    a.overlap_threshold,
-                    a.exclude_recent,
-                    a.gt_radius,
-                    pre.sensor.describe().replace(':', "_")
-                );
-                let cache = gt_cache(&a.seq_dir, &a.out, &key);
-                match std::fs::read_to_string(&cache)
-                    .ok()
-                    .and_then(|t| serde_json::from_str::<Vec<Vec<usize>>>(&t).ok())
-                    .filter(|g| g.len() == n)
-                {
-                    Some(g) => {
-                        tracing::info!(cache = %cache.display(), "loop ground truth from cache");
-                        g
-                    }
-                    None => {
-                        let pb = super::common::progress(n as u64, "overlap");
-                        let g = overlap::loop_ground_truth(
-                            &seq,
-                            &params,
-                            a.exclude_recent,
-                            a.overlap_threshold,
-                            a.gt_radius,
-                            &|| pb.inc(1),
-                        )?;
-                        pb.finish_and_clear();
-                        std::fs::write(&cache, serde_json::to_vec(&g)?)
-                            .with_context(|| format!("caching ground truth in {}", cache.display()))?;
-                        g
-                    }
-                }
+                let key = overlapd::eval::loop_gt_key(&params, a.overlap_threshold, a.exclude_recent, a.gt_radius);
+                let cache = overlapd::eval::cache_path(&a.seq_dir, &a.out, &key);
+                overlapd::eval::cached_gt(&cache, n, || {
+                    let pb = super::common::progress(n as u64, "overlap");
+                    let g = overlap::loop_ground_truth(
+                        &seq,
+                        &params,
+                        a.exclude_recent,
+                        a.overlap_threshold,
+                        a.gt_radius,
+                        &|| pb.inc(1),
+                    );
+                    pb.finish_and_clear();
+                    g
+                })?
             }
         };
         timings.insert("ground_truth_s", t.elapsed().as_secs_f64());
         let k = a.k.max(((n as f64 * 0.01) as usize).max(1));
         let t = Instant::now();
-        let cands: BTreeMap<usize, Candidates> = (0..n)
-            .into_par_iter()
-            .filter_map(|i| {
-                let db = i.checked_sub(a.exclude_recent)?;
-                (db > 0).then(|| {
-                    let q = index.row(i).to_vec();
-                    (i, index.search_seq(&q, k, &Filter::prefix(db)).into_iter().map(|h| (h.row, h.dist2)).collect())
-                })
-            })
-            .collect();
+        let cands = overlapd::eval::loop_candidates(&index, a.exclude_recent, k);
         timings.insert("search_s", t.elapsed().as_secs_f64());
         ("loop closure".to_string(), metrics::loop_closure(n, &gt, &cands, k))
     };

@@ -8,6 +8,7 @@ pub mod eval;
 pub mod project;
 pub mod serve;
 pub mod simulate;
+pub mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -37,6 +38,8 @@ pub enum Command {
     Localize(client::LocalizeArgs),
     /// Simulate a drive through a procedural town, in the KITTI layout.
     Simulate(simulate::Args),
+    /// Train (fine-tune) the network on drives with the paper's overlap-supervised triplet loss.
+    Train(train::Args),
 }
 
 /// Runs the parsed command.
@@ -50,5 +53,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(a) => serve::run(a),
         Command::Ingest(a) => client::ingest(a),
         Command::Localize(a) => client::localize(a),
+        Command::Train(a) => train::run(a),
     }
 }

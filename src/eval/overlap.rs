@@ -134,3 +134,34 @@ pub fn loop_ground_truth(
         })
         .collect()
 }
+
+/// For every frame (by position in `seq.frames`), the other frames whose overlap with it (as the
+/// query) exceeds `threshold`, among those within `radius` metres: the positives of training
+/// tuples. Every cloud is decoded once and kept in memory (f32) for the whole computation.
+pub fn positives(
+    seq: &Sequence,
+    p: &OverlapParams,
+    threshold: f64,
+    radius: f64,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<Vec<usize>>> {
+    let clouds: Vec<Vec<[f32; 3]>> = seq
+        .frames
+        .par_iter()
+        .map(|f| Ok(load_points(&f.path)?.into_iter().map(|q| [q[0] as f32, q[1] as f32, q[2] as f32]).collect()))
+        .collect::<Result<_>>()?;
+    let pos: Vec<[f64; 3]> = seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]).collect();
+    let f64s = |c: &[[f32; 3]]| -> Vec<[f64; 3]> { c.iter().map(|q| [q[0] as f64, q[1] as f64, q[2] as f64]).collect() };
+    Ok((0..seq.frames.len())
+        .into_par_iter()
+        .map(|i| {
+            let q = query_image(&f64s(&clouds[i]), p);
+            let out = (0..seq.frames.len())
+                .filter(|&j| j != i && (0..3).map(|k| (pos[i][k] - pos[j][k]).powi(2)).sum::<f64>().sqrt() <= radius)
+                .filter(|&j| overlap(&q, &seq.frames[i].pose, &f64s(&clouds[j]), &seq.frames[j].pose, p) > threshold)
+                .collect();
+            progress();
+            out
+        })
+        .collect())
+}

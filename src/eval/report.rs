@@ -62,3 +62,28 @@ pub fn plot_recall(path: &Path, m: &LoopClosure, title: &str) -> Result<()> {
     chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, RED.filled()))).map_err(|e| plot_err(path, e))?;
     root.present().map_err(|e| plot_err(path, e))
 }
+
+/// `loss.png`: the loss of every training step, with each epoch's mean.
+pub fn plot_loss(path: &Path, steps: &[f64], epoch_means: &[(usize, f64)]) -> Result<()> {
+    let root = BitMapBackend::new(path, (800, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+    let ymax = steps.iter().copied().fold(0.1f64, f64::max) * 1.05;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("triplet loss ({} steps)", steps.len()), ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0usize..steps.len().max(2), 0f64..ymax)
+        .map_err(|e| plot_err(path, e))?;
+    chart.configure_mesh().x_desc("step").y_desc("loss").draw().map_err(|e| plot_err(path, e))?;
+    chart
+        .draw_series(LineSeries::new(steps.iter().enumerate().map(|(i, &l)| (i, l)), BLUE.mix(0.35)))
+        .map_err(|e| plot_err(path, e))?;
+    chart
+        .draw_series(LineSeries::new(epoch_means.iter().copied(), RED.stroke_width(3)))
+        .map_err(|e| plot_err(path, e))?
+        .label("epoch mean")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(3)));
+    chart.configure_series_labels().border_style(BLACK).draw().map_err(|e| plot_err(path, e))?;
+    root.present().map_err(|e| plot_err(path, e))
+}

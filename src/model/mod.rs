@@ -38,8 +38,7 @@ impl Model {
     /// Loads weights and checks that the network fits the sensor profile. For `random:SEED`
     /// without an explicit variant, 32-beam profiles get the haomo32 network, others kitti64.
     pub fn load(spec: &WeightsSpec, preprocess: Preprocess) -> Result<Model> {
-        let default_variant = if preprocess.sensor.height == 32 { Variant::Haomo32 } else { Variant::Kitti64 };
-        let weights = Weights::load(spec, default_variant)?;
+        let weights = Weights::load(spec, Variant::for_sensor(&preprocess.sensor))?;
         Self::from_weights(&weights, preprocess)
     }
 

@@ -94,6 +94,15 @@ impl Variant {
         has_conv1.then_some(Variant::Kitti64)
     }
 
+    /// The network `random:SEED` builds for a sensor: haomo32 for 32 beams, else kitti64.
+    pub fn for_sensor(sensor: &crate::scan::SensorProfile) -> Variant {
+        if sensor.height == 32 {
+            Variant::Haomo32
+        } else {
+            Variant::Kitti64
+        }
+    }
+
     /// Height of the encoder's output for an input of `h` rows, or `None` if a layer has no room.
     pub fn encoder_output_height(self, h: usize) -> Option<usize> {
         self.encoder().iter().try_fold(h, |h, s| (h >= s.k).then(|| (h - s.k) / s.stride + 1))

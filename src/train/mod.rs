@@ -1,9 +1,142 @@
 //! Training: the paper's overlap-supervised triplet recipe on the inference engine's own layers
-//! (`model::backward`), Adam, tuples drawn from overlap ground truth, checkpoints that
-//! `describe`, `eval` and `serve` load.
+//! (`model::backward`), Adam, tuples drawn from overlap ground truth, and checkpoints that
+//! `describe`, `eval` and `serve` load as weights.
+//!
+//! A checkpoint is one `.safetensors` file: the network's tensors under the reference names and
+//! layouts (so it loads anywhere weights load), Adam's moments as `adam.m.<name>` and
+//! `adam.v.<name>`, and the position in training (epoch, tuple, step) in its metadata.
 
 pub mod adam;
+pub mod data;
 pub mod loss;
 
 pub use adam::Adam;
+pub use data::TrainSet;
 pub use loss::triplet_loss;
+
+use crate::error::{Error, Result};
+use crate::model::backward::Tape;
+use crate::model::{Network, Variant, Weights, Workspace, DESC_DIM};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// One optimization step's worth of state and buffers, reused across steps.
+pub struct Trainer {
+    pub net: Network,
+    pub adam: Adam,
+    ws: Workspace,
+    tape: Tape,
+    grads: Network,
+    desc: Vec<f32>,
+}
+
+/// What one step reports.
+#[derive(Clone, Copy, Debug)]
+pub struct StepStats {
+    pub loss: f32,
+    pub grad_norm: f32,
+}
+
+impl Trainer {
+    pub fn new(net: Network, adam: Adam) -> Trainer {
+        let grads = net.zeros_like();
+        Trainer { net, adam, ws: Workspace::default(), tape: Tape::default(), grads, desc: Vec::new() }
+    }
+
+    /// Forward, triplet loss, backward and one Adam update on a tuple's `1 + kp + kn` images
+    /// (`h x w` each, back to back).
+    pub fn step(&mut self, images: &[f32], h: usize, w: usize, kp: usize, kn: usize, margin: f32) -> StepStats {
+        let b = 1 + kp + kn;
+        self.desc.resize(b * DESC_DIM, 0.0);
+        self.net.forward_train(images, b, h, w, &mut self.desc, &mut self.ws, &mut self.tape);
+        let (loss, d_desc) = triplet_loss(&self.desc, kp, kn, margin);
+        self.net.backward(&self.tape, &d_desc, &mut self.grads);
+        let grad_norm =
+            self.grads.tensors().iter().flat_map(|t| t.iter()).map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
+        self.adam.update(&mut self.net, &self.grads);
+        StepStats { loss, grad_norm }
+    }
+}
+
+/// Where training stands, stored in a checkpoint's metadata.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Position {
+    /// The epoch in progress (0-based).
+    pub epoch: usize,
+    /// Tuples of that epoch already trained on.
+    pub tuple: usize,
+    /// The settings a resumed run must share (seed, sensor, ...), as given at the start.
+    pub settings: serde_json::Value,
+}
+
+/// Writes a checkpoint (weights, Adam state, position) to `path`, atomically (temp + rename).
+pub fn save_checkpoint(path: &Path, trainer: &Trainer, pos: &Position) -> Result<()> {
+    let weights = trainer.net.to_weights("train", false);
+    let m = trainer.adam.m.to_weights("adam.m", false);
+    let v = trainer.adam.v.to_weights("adam.v", false);
+    let shapes: HashMap<String, Vec<usize>> = trainer.net.variant.tensors().into_iter().collect();
+    let mut entries: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (prefix, w) in [("", &weights), ("adam.m.", &m), ("adam.v.", &v)] {
+        for (name, shape) in &shapes {
+            let bytes = w.get(name).iter().flat_map(|x| x.to_le_bytes()).collect();
+            entries.push((format!("{prefix}{name}"), shape.clone(), bytes));
+        }
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = entries
+        .iter()
+        .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap()))
+        .collect();
+    let a = &trainer.adam;
+    let meta: HashMap<String, String> = [
+        ("format", "overlapd-train-1".to_string()),
+        ("variant", trainer.net.variant.name().to_string()),
+        ("position", serde_json::to_string(pos).unwrap()),
+        ("adam", serde_json::json!({"step": a.step, "lr": a.lr, "beta1": a.beta1, "beta2": a.beta2, "eps": a.eps}).to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let tmp = path.with_extension("partial");
+    safetensors::serialize_to_file(views, Some(meta), &tmp)
+        .map_err(|e| Error::weights(tmp.display().to_string(), e.to_string()))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// Reads a checkpoint written by [`save_checkpoint`]: the trainer state and the position.
+pub fn load_checkpoint(path: &Path) -> Result<(Trainer, Position)> {
+    let name = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| Error::weights(&name, e.to_string()))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    if meta.get("format").map(String::as_str) != Some("overlapd-train-1") {
+        return Err(Error::weights(&name, "not an overlapd training checkpoint (DIR/last from `overlapd train`)"));
+    }
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| Error::weights(&name, e.to_string()))?;
+    let variant = meta.get("variant").and_then(|v| Variant::parse(v)).ok_or_else(|| Error::weights(&name, "no variant"))?;
+    let read = |prefix: &str| -> Result<Weights> {
+        let mut tensors = HashMap::new();
+        for (t, shape) in variant.tensors() {
+            let v = st.tensor(&format!("{prefix}{t}")).map_err(|e| Error::weights(&name, format!("{prefix}{t}: {e}")))?;
+            if v.shape() != shape.as_slice() || v.dtype() != safetensors::Dtype::F32 {
+                return Err(Error::weights(&name, format!("{prefix}{t}: expected f32 {shape:?}, found {:?} {:?}", v.dtype(), v.shape())));
+            }
+            tensors.insert(t, v.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
+        }
+        Ok(Weights { variant, source: name.clone(), untrained: false, tensors })
+    };
+    let net = Network::new(&read("")?);
+    let adam_meta: serde_json::Value = meta
+        .get("adam")
+        .and_then(|a| serde_json::from_str(a).ok())
+        .ok_or_else(|| Error::weights(&name, "no optimizer state in the metadata"))?;
+    let f = |k: &str| adam_meta[k].as_f64().ok_or_else(|| Error::weights(&name, format!("optimizer {k} missing")));
+    let mut adam = Adam::new(&net, f("lr")?, f("beta1")?, f("beta2")?, f("eps")?);
+    adam.step = adam_meta["step"].as_u64().unwrap_or(0);
+    adam.m = Network::new(&read("adam.m.")?);
+    adam.v = Network::new(&read("adam.v.")?);
+    let pos: Position = meta
+        .get("position")
+        .and_then(|p| serde_json::from_str(p).ok())
+        .ok_or_else(|| Error::weights(&name, "no training position in the metadata"))?;
+    Ok((Trainer::new(net, adam), pos))
+}

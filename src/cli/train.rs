@@ -1,0 +1,397 @@
+//! `overlapd train`: fine-tunes OverlapTransformer on drives in the KITTI layout with the paper's
+//! overlap-supervised triplet loss, writing checkpoints every other command loads as weights.
+
+use super::common::PreprocessArgs;
+use anyhow::Context;
+use overlapd::eval::dataset::{PoseFrame, Sequence};
+use overlapd::eval::overlap::{self, Normalization, OverlapParams};
+use overlapd::eval::{metrics, report};
+use overlapd::index::Index;
+use overlapd::model::{Model, Network, Weights, WeightsSpec, Workspace, DESC_DIM};
+use overlapd::scan::{DecodeLimits, Preprocess};
+use overlapd::train::{self, Adam, Position, TrainSet, Trainer};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Training sequences (KITTI layout: velodyne/, poses.txt, calib.txt).
+    #[arg(long = "train", required = true, num_args = 1..)]
+    pub train: Vec<PathBuf>,
+    /// A validation sequence: loop-closure Recall@1 after every epoch.
+    #[arg(long)]
+    pub val: Option<PathBuf>,
+    /// Output directory: epoch-NNN.safetensors, last, train.json, loss.png.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Initial weights: a checkpoint or random:SEED.
+    #[arg(long, default_value = "random:7")]
+    pub init: String,
+    #[command(flatten)]
+    pub pre: PreprocessArgs,
+    /// Epochs to train (in total, counting those a resumed run already did).
+    #[arg(long, default_value_t = 10)]
+    pub epochs: usize,
+    /// At most this many tuples per epoch (0: every usable query).
+    #[arg(long, default_value_t = 0)]
+    pub max_tuples: usize,
+    /// Learning rate (the reference trainer: 5e-6).
+    #[arg(long, default_value_t = 5e-6)]
+    pub lr: f64,
+    /// Multiply the learning rate by --lr-gamma every this many epochs.
+    #[arg(long, default_value_t = 5)]
+    pub lr_step: usize,
+    #[arg(long, default_value_t = 0.9)]
+    pub lr_gamma: f64,
+    #[arg(long, default_value_t = 0.9)]
+    pub beta1: f64,
+    #[arg(long, default_value_t = 0.999)]
+    pub beta2: f64,
+    #[arg(long, default_value_t = 1e-8)]
+    pub eps: f64,
+    /// Triplet margin.
+    #[arg(long, default_value_t = 0.5)]
+    pub margin: f32,
+    /// Positives per tuple (overlap above --overlap-threshold).
+    #[arg(long, default_value_t = 6)]
+    pub positives: usize,
+    /// Negatives per tuple (overlap below it).
+    #[arg(long, default_value_t = 6)]
+    pub negatives: usize,
+    /// Seed of the tuple order and draws.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Continue from a checkpoint (DIR/last) exactly where it stopped.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Overlap above this makes a positive.
+    #[arg(long, default_value_t = 0.3)]
+    pub overlap_threshold: f64,
+    /// Overlap inlier threshold, metres.
+    #[arg(long, default_value_t = 1.2)]
+    pub tau: f64,
+    /// Max range of the overlap projection, metres.
+    #[arg(long, default_value_t = 50.0)]
+    pub overlap_max_range: f64,
+    /// Only frames closer than this (metres) are checked for overlap; farther ones are negatives.
+    #[arg(long, default_value_t = 30.0)]
+    pub gt_radius: f64,
+    /// Worker threads (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+/// One row of train.json's step log.
+#[derive(serde::Serialize, serde::Deserialize, Clone)]
+struct StepLog {
+    epoch: usize,
+    tuple: usize,
+    loss: f64,
+    grad_norm: f64,
+    lr: f64,
+}
+
+#[derive(serde::Serialize, serde::Deserialize, Clone)]
+struct EpochLog {
+    epoch: usize,
+    mean_loss: f64,
+    tuples: usize,
+    seconds: f64,
+    lr: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    val_recall_at_1: Option<f64>,
+}
+
+#[derive(serde::Serialize, serde::Deserialize, Default)]
+struct TrainLog {
+    settings: serde_json::Value,
+    queries: usize,
+    skipped_queries: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    val_recall_at_1_initial: Option<f64>,
+    epochs: Vec<EpochLog>,
+    steps: Vec<StepLog>,
+}
+
+fn overlap_params(a: &Args, pre: &Preprocess) -> OverlapParams {
+    OverlapParams {
+        sensor: pre.sensor.clone(),
+        max_range: a.overlap_max_range,
+        tau: a.tau,
+        normalization: Normalization::Query,
+    }
+}
+
+/// Network inputs of every frame of `seq`, back to back.
+fn images(seq: &Sequence, pre: &Preprocess, limits: &DecodeLimits, label: &str) -> anyhow::Result<Vec<f32>> {
+    let pb = super::common::progress(seq.frames.len() as u64, label);
+    let imgs = seq
+        .frames
+        .par_iter()
+        .map(|f| {
+            let img = pre.image_from_file(&f.path, limits);
+            pb.inc(1);
+            img.map(|i| i.data)
+        })
+        .collect::<overlapd::Result<Vec<_>>>()?;
+    pb.finish_and_clear();
+    Ok(imgs.concat())
+}
+
+/// Loads the training sequences: images and cached overlap positives.
+fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimits) -> anyhow::Result<TrainSet> {
+    let params = overlap_params(a, pre);
+    let (h, w) = (pre.sensor.height, pre.sensor.width);
+    let mut set = TrainSet { h, w, images: Vec::new(), positives: Vec::new(), sequence: Vec::new() };
+    for (dir, seq) in a.train.iter().zip(seqs) {
+        let start = set.positives.len();
+        let n = seq.frames.len();
+        let key = format!(
+            "positives_tau{}_max{}_thr{}_r{}_{}",
+            a.tau,
+            a.overlap_max_range,
+            a.overlap_threshold,
+            a.gt_radius,
+            pre.sensor.describe().replace(':', "_")
+        );
+        let cache = overlapd::eval::cache_path(dir, &a.out, &key);
+        let pos = overlapd::eval::cached_gt(&cache, n, || {
+            let pb = super::common::progress(n as u64, "overlap");
+            let p = overlap::positives(seq, &params, a.overlap_threshold, a.gt_radius, &|| pb.inc(1));
+            pb.finish_and_clear();
+            p
+        })?;
+        set.positives.extend(pos.into_iter().map(|p| p.into_iter().map(|j| j + start).collect::<Vec<_>>()));
+        set.sequence.extend(std::iter::repeat_n(start..start + n, n));
+        set.images.extend(images(seq, pre, limits, "images")?);
+    }
+    Ok(set)
+}
+
+/// Validation: loop-closure Recall@1 of `net` on a sequence (frames more than 100 back).
+struct Validation {
+    images: Vec<f32>,
+    gt: Vec<Vec<usize>>,
+    h: usize,
+    w: usize,
+}
+
+impl Validation {
+    fn open(a: &Args, dir: &Path, pre: &Preprocess, limits: &DecodeLimits) -> anyhow::Result<Validation> {
+        let seq = Sequence::open(dir, PoseFrame::FirstFrame, None)?;
+        let params = overlap_params(a, pre);
+        let n = seq.frames.len();
+        let key = overlapd::eval::loop_gt_key(&params, a.overlap_threshold, 100, a.gt_radius);
+        let cache = overlapd::eval::cache_path(dir, &a.out, &key);
+        let gt = overlapd::eval::cached_gt(&cache, n, || {
+            let pb = super::common::progress(n as u64, "val overlap");
+            let g = overlap::loop_ground_truth(&seq, &params, 100, a.overlap_threshold, a.gt_radius, &|| pb.inc(1));
+            pb.finish_and_clear();
+            g
+        })?;
+        anyhow::ensure!(
+            gt.iter().any(|g| !g.is_empty()),
+            "--val {}: no frame revisits a place more than 100 frames back, so Recall@1 is undefined",
+            dir.display()
+        );
+        Ok(Validation { images: images(&seq, pre, limits, "val images")?, gt, h: pre.sensor.height, w: pre.sensor.width })
+    }
+
+    fn recall_at_1(&self, net: &Network) -> f64 {
+        let s = self.h * self.w;
+        let n = self.images.len() / s;
+        let mut ws = Workspace::default();
+        let mut desc = vec![0f32; n * DESC_DIM];
+        for start in (0..n).step_by(16) {
+            let b = 16.min(n - start);
+            net.forward(
+                &self.images[start * s..(start + b) * s],
+                b,
+                self.h,
+                self.w,
+                &mut desc[start * DESC_DIM..(start + b) * DESC_DIM],
+                &mut ws,
+                None,
+            );
+        }
+        let index = Index::from_rows(desc);
+        let cands = overlapd::eval::loop_candidates(&index, 100, 1);
+        metrics::loop_closure(n, &self.gt, &cands, 1).recall_at_1
+    }
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    super::common::init_threads(a.threads);
+    let pre = a.pre.preprocess()?;
+    let limits = a.pre.limits();
+    anyhow::ensure!(a.positives >= 1 && a.negatives >= 1, "--positives and --negatives must be at least 1");
+    anyhow::ensure!(a.lr > 0.0 && a.lr.is_finite(), "--lr must be a positive number, got {}", a.lr);
+    anyhow::ensure!(a.lr_step >= 1, "--lr-step must be at least 1");
+    // everything that can be checked before any work
+    let seqs: Vec<Sequence> = a
+        .train
+        .iter()
+        .map(|d| {
+            let s = Sequence::open(d, PoseFrame::FirstFrame, None)?;
+            anyhow::ensure!(!s.frames.is_empty(), "--train {}: no scans in velodyne/", d.display());
+            Ok(s)
+        })
+        .collect::<anyhow::Result<_>>()?;
+    if let Some(v) = &a.val {
+        Sequence::open(v, PoseFrame::FirstFrame, None)?;
+    }
+    let settings = serde_json::json!({
+        "train": a.train.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+        "sensor": pre.sensor.describe(), "max_range": pre.max_range, "png8": pre.png8,
+        "seed": a.seed, "positives": a.positives, "negatives": a.negatives, "margin": a.margin,
+        "lr": a.lr, "lr_step": a.lr_step, "lr_gamma": a.lr_gamma,
+        "overlap_threshold": a.overlap_threshold, "tau": a.tau, "gt_radius": a.gt_radius,
+    });
+    let (mut trainer, mut pos) = match &a.resume {
+        Some(p) => {
+            let (t, pos) = train::load_checkpoint(p)?;
+            let mut old = pos.settings.clone();
+            let mut new = settings.clone();
+            // the schedule may change on resume; the data and tuple draws may not
+            for k in ["lr", "lr_step", "lr_gamma"] {
+                old.as_object_mut().map(|o| o.remove(k));
+                new.as_object_mut().map(|o| o.remove(k));
+            }
+            anyhow::ensure!(
+                old == new,
+                "--resume {}: it was trained with other settings\n  then: {old}\n  now:  {new}",
+                p.display()
+            );
+            (t, pos)
+        }
+        None => {
+            let spec = WeightsSpec::parse(&a.init)?;
+            let weights = Weights::load(&spec, overlapd::model::Variant::for_sensor(&pre.sensor))?;
+            // the model builder refuses a sensor the weights' encoder cannot take
+            Model::from_weights(&weights, pre.clone()).with_context(|| format!("--init {} with --sensor {}", a.init, a.pre.sensor))?;
+            let net = Network::new(&weights);
+            let adam = Adam::new(&net, a.lr, a.beta1, a.beta2, a.eps);
+            (Trainer::new(net, adam), Position { epoch: 0, tuple: 0, settings: settings.clone() })
+        }
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let log_path = a.out.join("train.json");
+    let mut log: TrainLog = match &a.resume {
+        Some(_) => std::fs::read_to_string(&log_path).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default(),
+        None => TrainLog::default(),
+    };
+    log.settings = settings.clone();
+    // drop log rows past the checkpoint (a run stopped after its last checkpoint)
+    log.steps.retain(|s| (s.epoch, s.tuple) < (pos.epoch, pos.tuple));
+    log.epochs.retain(|e| e.epoch < pos.epoch);
+
+    let set = train_set(&a, &seqs, &pre, &limits)?;
+    let queries = set.usable_queries(a.positives, a.negatives);
+    log.queries = queries.len();
+    log.skipped_queries = set.len() - queries.len();
+    anyhow::ensure!(
+        !queries.is_empty(),
+        "no usable tuples: none of the {} frames has {} positives (overlap > {}) and {} negatives; \
+         denser frames, more sequences, or fewer --positives",
+        set.len(),
+        a.positives,
+        a.overlap_threshold,
+        a.negatives
+    );
+    tracing::info!(queries = queries.len(), skipped = log.skipped_queries, "training tuples");
+    eprintln!(
+        "{} frames, {} usable queries ({} skipped: fewer than {} positives)",
+        set.len(),
+        queries.len(),
+        log.skipped_queries,
+        a.positives
+    );
+    let val = a.val.as_ref().map(|d| Validation::open(&a, d, &pre, &limits)).transpose()?;
+    if let (Some(v), None) = (&val, log.val_recall_at_1_initial) {
+        let r = v.recall_at_1(&trainer.net);
+        log.val_recall_at_1_initial = Some(r);
+        eprintln!("validation Recall@1 before training: {r:.4}");
+    }
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+    }
+    let last = a.out.join("last");
+    let per_epoch = if a.max_tuples > 0 { a.max_tuples.min(queries.len()) } else { queries.len() };
+    let (h, w) = (set.h, set.w);
+    while pos.epoch < a.epochs {
+        let epoch = pos.epoch;
+        let lr = a.lr * a.lr_gamma.powi((epoch / a.lr_step) as i32);
+        trainer.adam.lr = lr;
+        let order = set.epoch_order(&queries, a.seed, epoch);
+        let pb = super::common::progress(per_epoch as u64, &format!("epoch {}", epoch + 1));
+        pb.set_position(pos.tuple as u64);
+        let t0 = Instant::now();
+        while pos.tuple < per_epoch {
+            if stop.load(Ordering::SeqCst) {
+                pb.finish_and_clear();
+                train::save_checkpoint(&last, &trainer, &pos)?;
+                write_log(&a.out, &log)?;
+                eprintln!(
+                    "interrupted: checkpoint at epoch {} tuple {} in {}; continue with --resume {}",
+                    epoch + 1,
+                    pos.tuple,
+                    last.display(),
+                    last.display()
+                );
+                return Ok(());
+            }
+            let tuple = set.tuple(order[pos.tuple], a.positives, a.negatives, a.seed, epoch, pos.tuple);
+            let s = trainer.step(&set.batch(&tuple), h, w, a.positives, a.negatives, a.margin);
+            log.steps.push(StepLog { epoch, tuple: pos.tuple, loss: s.loss as f64, grad_norm: s.grad_norm as f64, lr });
+            pos.tuple += 1;
+            let recent = &log.steps[log.steps.len().saturating_sub(50)..];
+            pb.set_message(format!(
+                "epoch {} loss {:.4}",
+                epoch + 1,
+                recent.iter().map(|s| s.loss).sum::<f64>() / recent.len() as f64
+            ));
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        let losses: Vec<f64> = log.steps.iter().filter(|s| s.epoch == epoch).map(|s| s.loss).collect();
+        let mean_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
+        let val_recall_at_1 = val.as_ref().map(|v| v.recall_at_1(&trainer.net));
+        let e = EpochLog { epoch, mean_loss, tuples: losses.len(), seconds: t0.elapsed().as_secs_f64(), lr, val_recall_at_1 };
+        eprintln!(
+            "epoch {:>3}: mean loss {:.4} over {} tuples in {:.0} s{}",
+            epoch + 1,
+            mean_loss,
+            e.tuples,
+            e.seconds,
+            val_recall_at_1.map(|r| format!(", validation Recall@1 {r:.4}")).unwrap_or_default()
+        );
+        log.epochs.push(e);
+        pos = Position { epoch: epoch + 1, tuple: 0, settings: settings.clone() };
+        let weights = trainer.net.to_weights("train", false);
+        weights.save_safetensors(&a.out.join(format!("epoch-{:03}.safetensors", epoch + 1)))?;
+        train::save_checkpoint(&last, &trainer, &pos)?;
+        write_log(&a.out, &log)?;
+    }
+    println!("trained {} epochs; weights in {}", pos.epoch, last.display());
+    Ok(())
+}
+
+fn write_log(out: &Path, log: &TrainLog) -> anyhow::Result<()> {
+    let p = out.join("train.json");
+    std::fs::write(&p, serde_json::to_vec_pretty(log)?).with_context(|| format!("writing {}", p.display()))?;
+    let steps: Vec<f64> = log.steps.iter().map(|s| s.loss).collect();
+    let mut means = Vec::new();
+    let mut i = 0;
+    for e in &log.epochs {
+        i += e.tuples;
+        means.push((i.saturating_sub(e.tuples / 2), e.mean_loss));
+    }
+    report::plot_loss(&out.join("loss.png"), &steps, &means)?;
+    Ok(())
+}
