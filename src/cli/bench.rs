@@ -20,6 +20,26 @@ pub struct Args {
     /// batches of 64), as `../shared/bench/anchors.py` times FAISS IndexFlatL2.
     #[arg(long)]
     pub places: Option<usize>,
+    /// Also time one training step (13 images: forward, backward, Adam), as anchors.py times PyTorch's.
+    #[arg(long)]
+    pub train: bool,
+}
+
+/// Median ms of one training step on 13 copies of `img`, and the step's phases (ms).
+fn bench_train(img: &[f32], h: usize, w: usize, reps: usize) -> (f64, Vec<(&'static str, f64)>) {
+    use overlapd::model::{Network, Variant, Weights};
+    use overlapd::train::{Adam, Trainer};
+    let net = Network::new(&Weights::random(7, Variant::Kitti64));
+    let adam = Adam::new(&net, 5e-6, 0.9, 0.999, 1e-8);
+    let mut trainer = Trainer::new(net, adam);
+    let batch: Vec<f32> = (0..13).flat_map(|_| img.iter().copied()).collect();
+    let step = median_ms(reps.clamp(2, 5), || {
+        std::hint::black_box(trainer.step(&batch, h, w, 6, 6, 0.5));
+    });
+    // the phases of one more (warm) step, for the table
+    trainer.profile = Some(Vec::new());
+    trainer.step(&batch, h, w, 6, 6, 0.5);
+    (step, trainer.profile.take().unwrap())
 }
 
 /// `n` random unit descriptors (row-major), deterministic in `seed`.
@@ -148,6 +168,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         obj["search_single_ms"] = single.into();
         obj["search_batch64_ms_per_query"] = batch.into();
     }
+    let train = a.train.then(|| bench_train(&img.data, img.h, img.w, a.reps));
+    if let Some((ms, _)) = &train {
+        obj["train_step_ms"] = (*ms).into();
+    }
     if a.json {
         println!("{obj}");
     } else {
@@ -164,6 +188,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             println!("search, {n} places, top-10");
             println!("  one query           {single:8.2} ms");
             println!("  batches of 64       {batch:8.3} ms per query");
+        }
+        if let Some((ms, phases)) = &train {
+            println!("training step (13)    {ms:8.1} ms");
+            for (name, t) in phases {
+                println!("  {name:<19} {t:8.1} ms");
+            }
         }
     }
     Ok(())

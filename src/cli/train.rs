@@ -197,7 +197,12 @@ impl Validation {
             "--val {}: no frame revisits a place more than 100 frames back, so Recall@1 is undefined",
             dir.display()
         );
-        Ok(Validation { images: images(&seq, pre, limits, "val images")?, gt, h: pre.sensor.height, w: pre.sensor.width })
+        Ok(Validation {
+            images: images(&seq, pre, limits, "val images")?,
+            gt,
+            h: pre.sensor.height,
+            w: pre.sensor.width,
+        })
     }
 
     fn recall_at_1(&self, net: &Network) -> f64 {
@@ -269,9 +274,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         None => {
             let spec = WeightsSpec::parse(&a.init)?;
-            let weights = Weights::load(&spec, overlapd::model::Variant::for_sensor(&pre.sensor))?;
+            let want = overlapd::model::Variant::for_sensor(&pre.sensor);
+            let weights = Weights::load(&spec, want)?;
+            anyhow::ensure!(
+                weights.variant == want,
+                "--init {}: {} weights, but --sensor {} has {} rows, which the {} network takes; \
+                 give weights trained for this sensor, or random:SEED",
+                a.init,
+                weights.variant.name(),
+                a.pre.sensor,
+                pre.sensor.height,
+                want.name()
+            );
             // the model builder refuses a sensor the weights' encoder cannot take
-            Model::from_weights(&weights, pre.clone()).with_context(|| format!("--init {} with --sensor {}", a.init, a.pre.sensor))?;
+            Model::from_weights(&weights, pre.clone())
+                .with_context(|| format!("--init {} with --sensor {}", a.init, a.pre.sensor))?;
             let net = Network::new(&weights);
             let adam = Adam::new(&net, a.lr, a.beta1, a.beta2, a.eps);
             (Trainer::new(net, adam), Position { epoch: 0, tuple: 0, settings: settings.clone() })
@@ -280,7 +297,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let log_path = a.out.join("train.json");
     let mut log: TrainLog = match &a.resume {
-        Some(_) => std::fs::read_to_string(&log_path).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default(),
+        Some(_) => {
+            std::fs::read_to_string(&log_path).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default()
+        }
         None => TrainLog::default(),
     };
     log.settings = settings.clone();
@@ -362,7 +381,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let losses: Vec<f64> = log.steps.iter().filter(|s| s.epoch == epoch).map(|s| s.loss).collect();
         let mean_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
         let val_recall_at_1 = val.as_ref().map(|v| v.recall_at_1(&trainer.net));
-        let e = EpochLog { epoch, mean_loss, tuples: losses.len(), seconds: t0.elapsed().as_secs_f64(), lr, val_recall_at_1 };
+        let e = EpochLog {
+            epoch,
+            mean_loss,
+            tuples: losses.len(),
+            seconds: t0.elapsed().as_secs_f64(),
+            lr,
+            val_recall_at_1,
+        };
         eprintln!(
             "epoch {:>3}: mean loss {:.4} over {} tuples in {:.0} s{}",
             epoch + 1,

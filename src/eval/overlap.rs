@@ -151,7 +151,8 @@ pub fn positives(
         .map(|f| Ok(load_points(&f.path)?.into_iter().map(|q| [q[0] as f32, q[1] as f32, q[2] as f32]).collect()))
         .collect::<Result<_>>()?;
     let pos: Vec<[f64; 3]> = seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]).collect();
-    let f64s = |c: &[[f32; 3]]| -> Vec<[f64; 3]> { c.iter().map(|q| [q[0] as f64, q[1] as f64, q[2] as f64]).collect() };
+    let f64s =
+        |c: &[[f32; 3]]| -> Vec<[f64; 3]> { c.iter().map(|q| [q[0] as f64, q[1] as f64, q[2] as f64]).collect() };
     Ok((0..seq.frames.len())
         .into_par_iter()
         .map(|i| {

@@ -121,6 +121,7 @@ impl Conv {
     /// Backward of `y = relu(conv(x))` for the `rows` computed output rows. `dy`
     /// (`rows x cout x n`) is turned into the pre-ReLU gradient in place; the kernel gradient
     /// is added to `g`; with `dx`, the input gradient (`rows_needed(rows) x cin x n`) is written.
+    #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         x: &[f32],
@@ -134,20 +135,50 @@ impl Conv {
         let (cin, cout, k, stride) = (self.spec.cin, self.spec.cout, self.spec.k, self.spec.stride);
         let kc = k * cin;
         relu_back(&mut dy[..rows * cout * n], &y[..rows * cout * n]);
-        for r in 0..rows {
-            let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n);
-            let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n);
-            mm(rm_mut(&mut g.w, cout, kc), Accum::Add, dyr, xin.transpose());
-        }
+        // tasks over column blocks (the products are small: cout x kc outputs reduced over N)
+        let threads = rayon::current_num_threads().max(1);
+        let block = n.div_ceil(4 * threads).max(256).min(n);
+        let blocks = n.div_ceil(block);
+        let dy = &*dy;
+        let gw = (0..blocks)
+            .into_par_iter()
+            .fold(
+                || vec![0f32; cout * kc],
+                |mut acc, bi| {
+                    let (c0, cols) = (bi * block, block.min(n - bi * block));
+                    for r in 0..rows {
+                        let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n).subcols(c0, cols);
+                        let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n).subcols(c0, cols);
+                        matmul(rm_mut(&mut acc, cout, kc), Accum::Add, dyr, xin.transpose(), 1.0, Par::Seq);
+                    }
+                    acc
+                },
+            )
+            .reduce(
+                || vec![0f32; cout * kc],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                    a
+                },
+            );
+        g.w.iter_mut().zip(&gw).for_each(|(a, b)| *a += b);
         if let Some(dx) = dx {
             let hin = self.rows_needed(rows);
+            assert!(dx.len() >= hin * cin * n);
             dx[..hin * cin * n].iter_mut().for_each(|v| *v = 0.0);
             let wt = rm(&self.w, cout, kc).transpose();
-            for r in 0..rows {
-                let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n);
-                let dst = rm_mut(&mut dx[r * stride * cin * n..(r * stride + k) * cin * n], kc, n);
-                mm(dst, Accum::Add, wt, dyr);
-            }
+            let dp = SendPtr(dx.as_mut_ptr());
+            (0..blocks).into_par_iter().for_each(|bi| {
+                let (c0, cols) = (bi * block, block.min(n - bi * block));
+                for r in 0..rows {
+                    let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n).subcols(c0, cols);
+                    // SAFETY: each task writes only its own columns c0..c0+cols of dx.
+                    let dst = unsafe {
+                        MatMut::from_raw_parts_mut(dp.at(r * stride * cin * n + c0), kc, cols, n as isize, 1)
+                    };
+                    matmul(dst, Accum::Add, wt, dyr, 1.0, Par::Seq);
+                }
+            });
         }
     }
 }

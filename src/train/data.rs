@@ -33,9 +33,7 @@ impl TrainSet {
     /// sequence that are neither the query nor a positive.
     pub fn usable_queries(&self, kp: usize, kn: usize) -> Vec<usize> {
         (0..self.len())
-            .filter(|&q| {
-                self.positives[q].len() >= kp && self.sequence[q].len() >= 1 + self.positives[q].len() + kn
-            })
+            .filter(|&q| self.positives[q].len() >= kp && self.sequence[q].len() >= 1 + self.positives[q].len() + kn)
             .collect()
     }
 
@@ -54,7 +52,7 @@ impl TrainSet {
     /// negatives (frames of its sequence with overlap below the threshold), deterministic in
     /// (seed, epoch, position).
     pub fn tuple(&self, q: usize, kp: usize, kn: usize, seed: u64, epoch: usize, position: usize) -> Tuple {
-        let mut rng = Rng::new(seed, &[0x7475_706c_65, epoch as u64, position as u64]);
+        let mut rng = Rng::new(seed, &[0x0074_7570_6c65, epoch as u64, position as u64]);
         let mut t = vec![q];
         let mut pos = self.positives[q].clone();
         for i in 0..kp {
@@ -88,7 +86,8 @@ mod tests {
 
     fn set() -> TrainSet {
         // 20 frames in one sequence; frame i overlaps its 4 nearest neighbours on each side
-        let positives = (0..20usize).map(|i| (i.saturating_sub(4)..(i + 5).min(20)).filter(|&j| j != i).collect()).collect();
+        let positives =
+            (0..20usize).map(|i| (i.saturating_sub(4)..(i + 5).min(20)).filter(|&j| j != i).collect()).collect();
         TrainSet { h: 1, w: 1, images: (0..20).map(|i| i as f32).collect(), positives, sequence: vec![0..20; 20] }
     }
 

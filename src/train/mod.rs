@@ -28,6 +28,8 @@ pub struct Trainer {
     tape: Tape,
     grads: Network,
     desc: Vec<f32>,
+    /// When set, each step appends (phase, milliseconds) here; `overlapd bench --train` shows it.
+    pub profile: Option<Vec<(&'static str, f64)>>,
 }
 
 /// What one step reports.
@@ -40,20 +42,30 @@ pub struct StepStats {
 impl Trainer {
     pub fn new(net: Network, adam: Adam) -> Trainer {
         let grads = net.zeros_like();
-        Trainer { net, adam, ws: Workspace::default(), tape: Tape::default(), grads, desc: Vec::new() }
+        Trainer { net, adam, ws: Workspace::default(), tape: Tape::default(), grads, desc: Vec::new(), profile: None }
     }
 
     /// Forward, triplet loss, backward and one Adam update on a tuple's `1 + kp + kn` images
     /// (`h x w` each, back to back).
     pub fn step(&mut self, images: &[f32], h: usize, w: usize, kp: usize, kn: usize, margin: f32) -> StepStats {
         let b = 1 + kp + kn;
+        let mut t0 = std::time::Instant::now();
+        let mut mark = |p: &mut Option<Vec<(&'static str, f64)>>, name: &'static str| {
+            if let Some(p) = p.as_mut() {
+                p.push((name, t0.elapsed().as_secs_f64() * 1e3));
+                t0 = std::time::Instant::now();
+            }
+        };
         self.desc.resize(b * DESC_DIM, 0.0);
         self.net.forward_train(images, b, h, w, &mut self.desc, &mut self.ws, &mut self.tape);
+        mark(&mut self.profile, "forward");
         let (loss, d_desc) = triplet_loss(&self.desc, kp, kn, margin);
         self.net.backward(&self.tape, &d_desc, &mut self.grads);
+        mark(&mut self.profile, "backward");
         let grad_norm =
             self.grads.tensors().iter().flat_map(|t| t.iter()).map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
         self.adam.update(&mut self.net, &self.grads);
+        mark(&mut self.profile, "adam");
         StepStats { loss, grad_norm }
     }
 }
@@ -84,14 +96,20 @@ pub fn save_checkpoint(path: &Path, trainer: &Trainer, pos: &Position) -> Result
     }
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = entries
         .iter()
-        .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap()))
+        .map(|(n, s, b)| {
+            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap())
+        })
         .collect();
     let a = &trainer.adam;
     let meta: HashMap<String, String> = [
         ("format", "overlapd-train-1".to_string()),
         ("variant", trainer.net.variant.name().to_string()),
         ("position", serde_json::to_string(pos).unwrap()),
-        ("adam", serde_json::json!({"step": a.step, "lr": a.lr, "beta1": a.beta1, "beta2": a.beta2, "eps": a.eps}).to_string()),
+        (
+            "adam",
+            serde_json::json!({"step": a.step, "lr": a.lr, "beta1": a.beta1, "beta2": a.beta2, "eps": a.eps})
+                .to_string(),
+        ),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
@@ -106,19 +124,25 @@ pub fn save_checkpoint(path: &Path, trainer: &Trainer, pos: &Position) -> Result
 pub fn load_checkpoint(path: &Path) -> Result<(Trainer, Position)> {
     let name = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| Error::weights(&name, e.to_string()))?;
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| Error::weights(&name, e.to_string()))?;
     let meta = header.metadata().clone().unwrap_or_default();
     if meta.get("format").map(String::as_str) != Some("overlapd-train-1") {
         return Err(Error::weights(&name, "not an overlapd training checkpoint (DIR/last from `overlapd train`)"));
     }
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| Error::weights(&name, e.to_string()))?;
-    let variant = meta.get("variant").and_then(|v| Variant::parse(v)).ok_or_else(|| Error::weights(&name, "no variant"))?;
+    let variant =
+        meta.get("variant").and_then(|v| Variant::parse(v)).ok_or_else(|| Error::weights(&name, "no variant"))?;
     let read = |prefix: &str| -> Result<Weights> {
         let mut tensors = HashMap::new();
         for (t, shape) in variant.tensors() {
-            let v = st.tensor(&format!("{prefix}{t}")).map_err(|e| Error::weights(&name, format!("{prefix}{t}: {e}")))?;
+            let v =
+                st.tensor(&format!("{prefix}{t}")).map_err(|e| Error::weights(&name, format!("{prefix}{t}: {e}")))?;
             if v.shape() != shape.as_slice() || v.dtype() != safetensors::Dtype::F32 {
-                return Err(Error::weights(&name, format!("{prefix}{t}: expected f32 {shape:?}, found {:?} {:?}", v.dtype(), v.shape())));
+                return Err(Error::weights(
+                    &name,
+                    format!("{prefix}{t}: expected f32 {shape:?}, found {:?} {:?}", v.dtype(), v.shape()),
+                ));
             }
             tensors.insert(t, v.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
         }

@@ -1,0 +1,116 @@
+//! End to end: simulate two sessions of a town, train on the first with validation on the
+//! second, check that the loss falls and validation Recall@1 rises above the untrained weights',
+//! that a resumed run continues where the first stopped, and that bad input is refused early.
+
+mod common;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn overlapd() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_overlapd"))
+}
+
+fn run(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(out.status.success(), "{cmd:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn fails(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(!out.status.success(), "{cmd:?} should fail");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn log(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("train.json")).unwrap()).unwrap()
+}
+
+/// A 32-beam sensor with 450 columns: the haomo32 network, half the tokens, so CI stays quick.
+fn sensor(dir: &Path) -> PathBuf {
+    let p = dir.join("narrow32.toml");
+    std::fs::write(&p, "name = \"narrow32\"\nbeams = 32\nwidth = 450\nfov_up = 15.0\nfov_down = -16.0\n").unwrap();
+    p
+}
+
+fn train(args: &[&str], sensor: &Path, train: &Path, val: &Path, out: &Path) -> Command {
+    let mut c = overlapd();
+    c.arg("train").arg("--train").arg(train).arg("--val").arg(val).arg("--sensor").arg(sensor).arg("--out").arg(out);
+    c.args(["--max-tuples", "16", "--lr", "1e-4", "--seed", "2"]).args(args);
+    c
+}
+
+#[test]
+fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
+    common::golden_dir();
+    let tmp = tempfile::tempdir().unwrap();
+    let sensor = sensor(tmp.path());
+    let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
+    for (dir, session) in [(&s1, "1"), (&s2, "2")] {
+        run(overlapd()
+            .args(["simulate", "--frames", "240", "--step", "2", "--seed", "5", "--session", session, "--sensor"])
+            .arg(&sensor)
+            .arg("--out")
+            .arg(dir));
+    }
+
+    // bad input, refused before any work
+    let no_poses = tmp.path().join("no-poses");
+    std::fs::create_dir_all(no_poses.join("velodyne")).unwrap();
+    let e = fails(train(&[], &sensor, &no_poses, &s2, &tmp.path().join("x")).args(["--epochs", "1"]));
+    assert!(e.contains("poses"), "{e}");
+    let e =
+        fails(&mut train(&["--init", "random:7:kitti64", "--epochs", "1"], &sensor, &s1, &s2, &tmp.path().join("x")));
+    assert!(e.contains("kitti64") && e.contains("32 rows"), "{e}");
+
+    let full = tmp.path().join("full");
+    run(&mut train(&["--epochs", "3"], &sensor, &s1, &s2, &full));
+    let l = log(&full);
+    let epochs = l["epochs"].as_array().unwrap();
+    assert_eq!(epochs.len(), 3);
+    assert_eq!(l["steps"].as_array().unwrap().len(), 48);
+    let loss = |e: &serde_json::Value| e["mean_loss"].as_f64().unwrap();
+    assert!(loss(&epochs[2]) < loss(&epochs[0]), "the loss falls: {epochs:?}");
+    let before = l["val_recall_at_1_initial"].as_f64().unwrap();
+    let after = epochs[2]["val_recall_at_1"].as_f64().unwrap();
+    assert!(after > before, "validation Recall@1 rises above the untrained weights': {before} -> {after}");
+    for f in ["epoch-001.safetensors", "epoch-003.safetensors", "last", "train.json", "loss.png"] {
+        assert!(full.join(f).is_file(), "{f}");
+    }
+    // the positives are cached next to the sequence
+    assert!(std::fs::read_dir(s1.join("overlapd-gt")).unwrap().any(|e| e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .starts_with("positives")));
+
+    // two epochs, then a resumed third: the same steps as the straight run
+    let part = tmp.path().join("part");
+    run(&mut train(&["--epochs", "2"], &sensor, &s1, &s2, &part));
+    run(train(&["--epochs", "3"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")));
+    let steps = |v: &serde_json::Value| -> Vec<f64> {
+        v["steps"].as_array().unwrap().iter().map(|s| s["loss"].as_f64().unwrap()).collect()
+    };
+    let (a, b) = (steps(&log(&full)), steps(&log(&part)));
+    assert_eq!(a.len(), b.len());
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "step {i}: {x} straight, {y} resumed");
+    }
+    // other settings cannot resume this run
+    let e = fails(
+        train(&["--epochs", "4", "--positives", "5"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")),
+    );
+    assert!(e.contains("other settings"), "{e}");
+
+    // the weights load wherever weights load
+    let desc = tmp.path().join("d.npy");
+    run(overlapd()
+        .args(["describe", "--sensor"])
+        .arg(&sensor)
+        .arg("--weights")
+        .arg(full.join("last"))
+        .arg("--out")
+        .arg(&desc)
+        .arg(s2.join("velodyne/000000.bin")));
+    assert!(desc.is_file());
+}
