@@ -173,10 +173,16 @@ async fn serve(
         .add_service(maps)
         .add_service(places)
         .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+            // small request/response exchanges must not wait for delayed ACKs (Nagle)
+            tokio_stream::StreamExt::map(tokio_stream::wrappers::TcpListenerStream::new(grpc_listener), |s| {
+                s.and_then(|s| s.set_nodelay(true).map(|_| s))
+            }),
             shutdown_signal(rx.clone()),
         );
     let state = rest::AppState { engine: engine.clone(), metrics: Default::default(), body_limit };
+    let http_listener = axum::serve::ListenerExt::tap_io(http_listener, |tcp| {
+        let _ = tcp.set_nodelay(true);
+    });
     let http = axum::serve(http_listener, rest::app(state)).with_graceful_shutdown(shutdown_signal(rx.clone()));
     tracing::info!(grpc = %g, http = %h, "listening");
     eprintln!("overlapd listening grpc={g} http={h}");
