@@ -310,13 +310,7 @@ impl Engine {
     /// Decodes and preprocesses KITTI .bin scans (the caller runs this off the async runtime).
     pub fn prepare_scans(&self, scans: &[(String, &[u8])]) -> Result<Vec<RangeImage>> {
         let model = self.require_model()?;
-        scans
-            .iter()
-            .map(|(name, bytes)| {
-                let d = scan::decode(name, bytes, ScanFormat::Bin, &self.limits)?;
-                model.preprocess.image(name, d)
-            })
-            .collect()
+        scans.iter().map(|(name, bytes)| prepare_scan(model, &self.limits, name, bytes)).collect()
     }
 
     fn require_model(&self) -> Result<&Arc<Model>> {
@@ -442,12 +436,9 @@ impl Engine {
         let img = {
             let model = self.require_model()?.clone();
             let limits = self.limits.clone();
-            tokio::task::spawn_blocking(move || -> Result<RangeImage> {
-                let d = scan::decode("scan", &bytes, ScanFormat::Bin, &limits)?;
-                model.preprocess.image("scan", d)
-            })
-            .await
-            .map_err(|e| Error::Internal(e.to_string()))??
+            tokio::task::spawn_blocking(move || prepare_scan(&model, &limits, "scan", &bytes))
+                .await
+                .map_err(|e| Error::Internal(e.to_string()))??
         };
         let d = self.describe(vec![img]).await?;
         self.localize_descriptor(map, &d[0], "", opts)
@@ -495,6 +486,11 @@ impl Engine {
     pub fn flush(&self) -> Result<()> {
         self.store.flush()
     }
+}
+
+/// A KITTI .bin scan decoded and turned into the model's input.
+fn prepare_scan(model: &Model, limits: &scan::DecodeLimits, name: &str, bytes: &[u8]) -> Result<RangeImage> {
+    model.preprocess.image(name, scan::decode(name, bytes, ScanFormat::Bin, limits)?)
 }
 
 /// The id of a fingerprint given as text: a canonical fingerprint hashes like [`crate::model::Fingerprint::id`].

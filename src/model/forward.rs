@@ -534,23 +534,7 @@ impl Network {
 
     /// Bytes of weights held in memory.
     pub fn resident_bytes(&self) -> usize {
-        let lin = |l: &Linear| l.w.len() + l.b.as_ref().map_or(0, |b| b.len());
-        let t = &self.transformer;
-        let v = &self.net_vlad;
-        4 * (self.encoder.iter().map(|c| c.w.len()).sum::<usize>()
-            + lin(&self.conv_last1)
-            + lin(&self.conv_last2)
-            + lin(&t.in_proj)
-            + lin(&t.out_proj)
-            + lin(&t.linear1)
-            + lin(&t.linear2)
-            + 4 * D_MODEL
-            + v.cluster_w.len()
-            + v.cluster_b.len()
-            + v.cluster_w2.len()
-            + v.hidden1.len()
-            + v.gating_w.len()
-            + v.gating_b.len())
+        4 * self.tensors().iter().map(|t| t.len()).sum::<usize>()
     }
 
     /// Descriptors of `b` images of `h x w` stored back to back in `images`; writes `b x 256`.
