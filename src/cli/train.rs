@@ -363,7 +363,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     last.display(),
                     last.display()
                 );
-                return Ok(());
+                // the conventional status of a run stopped by SIGINT
+                std::process::exit(130);
             }
             let tuple = set.tuple(order[pos.tuple], a.positives, a.negatives, a.seed, epoch, pos.tuple);
             let s = trainer.step(&set.batch(&tuple), h, w, a.positives, a.negatives, a.margin);
