@@ -157,29 +157,40 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 })
                 .collect(),
             (None, None) => {
-                let pb = super::common::progress(q.frames.len() as u64, "overlap");
-                let truth = q
-                    .frames
-                    .par_iter()
-                    .map(|f| -> overlapd::Result<Vec<usize>> {
-                        let qi = overlap::query_image(&overlap::load_points(&f.path)?, &params);
-                        let mut out = Vec::new();
-                        for (j, r) in seq.frames.iter().enumerate() {
-                            let d =
-                                ((r.pose[0][3] - f.pose[0][3]).powi(2) + (r.pose[1][3] - f.pose[1][3]).powi(2)).sqrt();
-                            if d <= a.gt_radius
-                                && overlap::overlap(&qi, &f.pose, &overlap::load_points(&r.path)?, &r.pose, &params)
-                                    > a.overlap_threshold
-                            {
-                                out.push(j);
+                // cached beside the database sequence, keyed by the query sequence too
+                let qname = qdir.canonicalize().unwrap_or(qdir.clone()).display().to_string();
+                let key = format!(
+                    "place_{:016x}_{}",
+                    overlapd::model::weights::fnv1a64(qname.as_bytes()),
+                    overlapd::eval::loop_gt_key(&params, a.overlap_threshold, 0, a.gt_radius)
+                        .trim_start_matches("loop_")
+                );
+                let cache = overlapd::eval::cache_path(&a.seq_dir, &a.out, &key);
+                overlapd::eval::cached_gt(&cache, q.frames.len(), || {
+                    let pb = super::common::progress(q.frames.len() as u64, "overlap");
+                    let truth = q
+                        .frames
+                        .par_iter()
+                        .map(|f| -> overlapd::Result<Vec<usize>> {
+                            let qi = overlap::query_image(&overlap::load_points(&f.path)?, &params);
+                            let mut out = Vec::new();
+                            for (j, r) in seq.frames.iter().enumerate() {
+                                let d = ((r.pose[0][3] - f.pose[0][3]).powi(2) + (r.pose[1][3] - f.pose[1][3]).powi(2))
+                                    .sqrt();
+                                if d <= a.gt_radius
+                                    && overlap::overlap(&qi, &f.pose, &overlap::load_points(&r.path)?, &r.pose, &params)
+                                        > a.overlap_threshold
+                                {
+                                    out.push(j);
+                                }
                             }
-                        }
-                        pb.inc(1);
-                        Ok(out)
-                    })
-                    .collect::<overlapd::Result<Vec<_>>>()?;
-                pb.finish_and_clear();
-                truth
+                            pb.inc(1);
+                            Ok(out)
+                        })
+                        .collect::<overlapd::Result<Vec<_>>>()?;
+                    pb.finish_and_clear();
+                    Ok(truth)
+                })?
             }
         };
         timings.insert("ground_truth_s", t.elapsed().as_secs_f64());
