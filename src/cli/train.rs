@@ -76,9 +76,13 @@ pub struct Args {
     /// Max range of the overlap projection, metres.
     #[arg(long, default_value_t = 50.0)]
     pub overlap_max_range: f64,
-    /// Only frames closer than this (metres) are checked for overlap; farther ones are negatives.
+    /// Only frames closer than this (metres) are checked for overlap.
     #[arg(long, default_value_t = 30.0)]
     pub gt_radius: f64,
+    /// Frames farther than this (metres) are negatives without an overlap check; frames between
+    /// --gt-radius and this are never negatives (their overlap is unknown) [default: 2 x --gt-radius].
+    #[arg(long)]
+    pub negative_distance: Option<f64>,
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -145,7 +149,16 @@ fn images(seq: &Sequence, pre: &Preprocess, limits: &DecodeLimits, label: &str) 
 fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimits) -> anyhow::Result<TrainSet> {
     let params = overlap_params(a, pre);
     let (h, w) = (pre.sensor.height, pre.sensor.width);
-    let mut set = TrainSet { h, w, images: Vec::new(), positives: Vec::new(), sequence: Vec::new() };
+    let mut set = TrainSet {
+        h,
+        w,
+        images: Vec::new(),
+        positives: Vec::new(),
+        sequence: Vec::new(),
+        position: Vec::new(),
+        radius: a.gt_radius,
+        negative_distance: a.negative_distance.unwrap_or(2.0 * a.gt_radius).max(a.gt_radius),
+    };
     for (dir, seq) in a.train.iter().zip(seqs) {
         let start = set.positives.len();
         let n = seq.frames.len();
@@ -166,6 +179,7 @@ fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimit
         })?;
         set.positives.extend(pos.into_iter().map(|p| p.into_iter().map(|j| j + start).collect::<Vec<_>>()));
         set.sequence.extend(std::iter::repeat_n(start..start + n, n));
+        set.position.extend(seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]));
         set.images.extend(images(seq, pre, limits, "images")?);
     }
     Ok(set)
@@ -254,6 +268,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "seed": a.seed, "positives": a.positives, "negatives": a.negatives, "margin": a.margin,
         "lr": a.lr, "lr_step": a.lr_step, "lr_gamma": a.lr_gamma,
         "overlap_threshold": a.overlap_threshold, "tau": a.tau, "gt_radius": a.gt_radius,
+        "negative_distance": a.negative_distance.unwrap_or(2.0 * a.gt_radius),
     });
     let (mut trainer, mut pos) = match &a.resume {
         Some(p) => {
@@ -313,8 +328,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     log.skipped_queries = set.len() - queries.len();
     anyhow::ensure!(
         !queries.is_empty(),
-        "no usable tuples: none of the {} frames has {} positives (overlap > {}) and {} negatives; \
-         denser frames, more sequences, or fewer --positives",
+        "no usable tuples: none of the {} frames has {} positives (overlap > {}) and {} negatives \
+         (within --gt-radius with low overlap, or beyond --negative-distance); denser frames, more or \
+         longer sequences, or fewer --positives / --negatives",
         set.len(),
         a.positives,
         a.overlap_threshold,

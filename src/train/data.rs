@@ -15,6 +15,14 @@ pub struct TrainSet {
     pub positives: Vec<Vec<usize>>,
     /// Per frame: the range of global ids of its sequence (negatives come from there).
     pub sequence: Vec<Range<usize>>,
+    /// Per frame: the LiDAR position, metres.
+    pub position: Vec<[f64; 3]>,
+    /// Overlap was computed for frames within this distance of each other; a frame that is not a
+    /// positive is a negative if it is within it (its overlap is known to be low) or farther than
+    /// `negative_distance` (too far to overlap). Frames in between are never drawn: their overlap
+    /// is unknown, and near a revisited street it is often above the threshold.
+    pub radius: f64,
+    pub negative_distance: f64,
 }
 
 /// A tuple: the query, `kp` positives, then `kn` negatives (global frame ids).
@@ -29,11 +37,21 @@ impl TrainSet {
         self.positives.is_empty()
     }
 
-    /// Frames that can be queries: at least `kp` positives, and at least `kn` frames of their
-    /// sequence that are neither the query nor a positive.
+    fn is_negative(&self, q: usize, f: usize) -> bool {
+        if f == q || self.positives[q].binary_search(&f).is_ok() {
+            return false;
+        }
+        let d = (0..3).map(|k| (self.position[q][k] - self.position[f][k]).powi(2)).sum::<f64>().sqrt();
+        d <= self.radius || d > self.negative_distance
+    }
+
+    /// Frames that can be queries: at least `kp` positives and `kn` negatives.
     pub fn usable_queries(&self, kp: usize, kn: usize) -> Vec<usize> {
         (0..self.len())
-            .filter(|&q| self.positives[q].len() >= kp && self.sequence[q].len() >= 1 + self.positives[q].len() + kn)
+            .filter(|&q| {
+                self.positives[q].len() >= kp
+                    && self.sequence[q].clone().filter(|&f| self.is_negative(q, f)).count() >= kn
+            })
             .collect()
     }
 
@@ -60,16 +78,13 @@ impl TrainSet {
             pos.swap(i, j);
             t.push(pos[i]);
         }
-        let range = self.sequence[q].clone();
-        let excluded = |f: usize| f == q || self.positives[q].binary_search(&f).is_ok();
-        let mut negs: Vec<usize> = Vec::with_capacity(kn);
-        while negs.len() < kn {
-            let f = range.start + (rng.next_u64() % range.len() as u64) as usize;
-            if !excluded(f) && !negs.contains(&f) {
-                negs.push(f);
-            }
+        let mut cands: Vec<usize> = self.sequence[q].clone().filter(|&f| self.is_negative(q, f)).collect();
+        for i in 0..kn {
+            let j = i + (rng.next_u64() % (cands.len() - i) as u64) as usize;
+            cands.swap(i, j);
         }
-        t.extend(negs);
+        let negs = &cands[..kn];
+        t.extend_from_slice(negs);
         t
     }
 
@@ -88,7 +103,17 @@ mod tests {
         // 20 frames in one sequence; frame i overlaps its 4 nearest neighbours on each side
         let positives =
             (0..20usize).map(|i| (i.saturating_sub(4)..(i + 5).min(20)).filter(|&j| j != i).collect()).collect();
-        TrainSet { h: 1, w: 1, images: (0..20).map(|i| i as f32).collect(), positives, sequence: vec![0..20; 20] }
+        TrainSet {
+            h: 1,
+            w: 1,
+            images: (0..20).map(|i| i as f32).collect(),
+            positives,
+            sequence: vec![0..20; 20],
+            // frames 1 m apart on a line; overlap computed within 5 m, negatives beyond 6 m
+            position: (0..20).map(|i| [i as f64, 0.0, 0.0]).collect(),
+            radius: 5.0,
+            negative_distance: 6.0,
+        }
     }
 
     #[test]
@@ -107,6 +132,10 @@ mod tests {
         assert_eq!(all.len(), 13, "no frame twice: {t:?}");
         assert!(t[1..7].iter().all(|p| s.positives[10].contains(p)));
         assert!(t[7..].iter().all(|n| !s.positives[10].contains(n) && *n != 10));
+        assert!(
+            t[7..].iter().all(|&n| n.abs_diff(10) > 6 || n.abs_diff(10) <= 5),
+            "no frame of unknown overlap: {t:?}"
+        );
         assert_eq!(s.batch(&t[..2]), vec![10.0, t[1] as f32]);
     }
 
