@@ -166,7 +166,17 @@ async fn serve(
         .send_compressed(CompressionEncoding::Gzip)
         .max_decoding_message_size(max_message)
         .max_encoding_message_size(max_message);
+    // one log line per call with its status and latency
+    let trace = tower_http::trace::TraceLayer::new_for_grpc()
+        .make_span_with(tower_http::trace::DefaultMakeSpan::new().level(tracing::Level::INFO))
+        .on_request(())
+        .on_response(
+            tower_http::trace::DefaultOnResponse::new()
+                .level(tracing::Level::INFO)
+                .latency_unit(tower_http::LatencyUnit::Millis),
+        );
     let grpc = tonic::transport::Server::builder()
+        .layer(trace)
         .add_service(health)
         .add_service(reflection_v1)
         .add_service(reflection_v1a)
