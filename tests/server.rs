@@ -60,9 +60,11 @@ impl Server {
     fn http(&self, method: &str, path: &str, ctype: &str, body: &[u8]) -> (u16, String) {
         let mut s = TcpStream::connect(&self.http).unwrap();
         write!(s, "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\n\r\n", body.len()).unwrap();
-        s.write_all(body).unwrap();
+        // a server refusing an oversize body may answer and close before reading all of it
+        let sent = s.write_all(body);
         let mut resp = Vec::new();
-        s.read_to_end(&mut resp).unwrap();
+        let read = s.read_to_end(&mut resp);
+        assert!(!resp.is_empty(), "no response to {method} {path} (write {sent:?}, read {read:?})");
         let split = resp.windows(4).position(|w| w == b"\r\n\r\n").expect("an HTTP response head");
         let head = String::from_utf8_lossy(&resp[..split]).to_ascii_lowercase();
         let status: u16 = head.split_whitespace().nth(1).unwrap().parse().unwrap();
