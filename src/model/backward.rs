@@ -432,38 +432,18 @@ impl NetVlad {
             let dvm = rm(&dvlad, VLAD_FEATURES, CLUSTERS);
             let dxs = &mut dx[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES];
             mm(rm_mut(dxs, w, VLAD_FEATURES), Accum::Replace, rm(a, w, CLUSTERS), dvm.transpose());
-            // da = x dvlad + dasum, and the softmax backward, in f64: the bias gradient is a sum of
-            // 900 rows that each sum to zero, so f32 rounding would dominate it
-            let x64: Vec<f64> =
-                tape.gn[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES].iter().map(|&v| v as f64).collect();
-            let dv64: Vec<f64> = dvlad.iter().map(|&v| v as f64).collect();
-            let mut da64 = vec![0f64; w * CLUSTERS];
-            matmul(
-                MatMut::from_row_major_slice_mut(&mut da64, w, CLUSTERS),
-                Accum::Replace,
-                MatRef::from_row_major_slice(&x64, w, VLAD_FEATURES),
-                MatRef::from_row_major_slice(&dv64, VLAD_FEATURES, CLUSTERS),
-                1.0,
-                par(),
-            );
-            let mut db = [0f64; CLUSTERS];
-            for ((dr, ar), out) in
-                da64.chunks_exact_mut(CLUSTERS).zip(a.chunks_exact(CLUSTERS)).zip(da.chunks_exact_mut(CLUSTERS))
-            {
+            // da = x dvlad + dasum, then the softmax backward
+            mm(rm_mut(&mut da, w, CLUSTERS), Accum::Replace, xs, dvm);
+            for (dr, ar) in da.chunks_exact_mut(CLUSTERS).zip(a.chunks_exact(CLUSTERS)) {
                 for c in 0..CLUSTERS {
-                    dr[c] += dasum[c];
+                    dr[c] += dasum[c] as f32;
                 }
-                let dot: f64 = dr.iter().zip(ar).map(|(x, &y)| x * y as f64).sum();
+                let dot: f32 = dr.iter().zip(ar).map(|(x, y)| x * y).sum();
                 for c in 0..CLUSTERS {
-                    let v = ar[c] as f64 * (dr[c] - dot);
-                    db[c] += v;
-
-                    out[c] = v as f32;
+                    dr[c] = ar[c] * (dr[c] - dot);
                 }
             }
-            for (gb, v) in g.cluster_b.iter_mut().zip(db) {
-                *gb += v as f32;
-            }
+            add_col_sums(&mut g.cluster_b, &da, CLUSTERS);
             mm(rm_mut(&mut g.cluster_w, VLAD_FEATURES, CLUSTERS), Accum::Add, xs.transpose(), rm(&da, w, CLUSTERS));
             mm(
                 rm_mut(dxs, w, VLAD_FEATURES),
