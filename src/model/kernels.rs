@@ -341,6 +341,31 @@ mod tests {
     }
 
     #[test]
+    fn softmax_paths_agree() {
+        // every width class: below one vector, a tail, exact multiples of 8 and 16
+        for width in [1usize, 5, 8, 13, 16, 17, 64, 900, 901] {
+            let orig: Vec<f32> = (0..2 * width).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.21).collect();
+            let mut want = orig.clone();
+            softmax_rows_impl(&mut want, width, 0.7);
+            let mut got = orig.clone();
+            softmax_rows(&mut got, width, 0.7);
+            for (a, b) in got.iter().zip(&want) {
+                assert!((a - b).abs() <= 2e-7 + 2e-6 * b.abs(), "width {width}: {a} vs {b}");
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                let mut got = orig.clone();
+                for row in got.chunks_exact_mut(width) {
+                    unsafe { avx2::softmax_row(row, 0.7) };
+                }
+                for (a, b) in got.iter().zip(&want) {
+                    assert!((a - b).abs() <= 2e-7 + 2e-6 * b.abs(), "avx2, width {width}: {a} vs {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn softmax_and_norms() {
         let mut d: Vec<f32> = (0..20).map(|i| i as f32 * 0.3 - 2.0).collect();
         let orig = d.clone();
