@@ -4,49 +4,13 @@
 //!
 //! `cargo bench --bench service` prints one JSON object.
 
+#[path = "../tests/common/server.rs"]
+mod server;
+
 use overlapd::api::pb;
-use std::io::{BufRead, BufReader};
+use server::Server;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
 use std::time::Instant;
-
-struct Server {
-    child: Child,
-    grpc: String,
-    started_s: f64,
-}
-
-fn start(data: &Path, extra: &[&str]) -> Server {
-    let t = Instant::now();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_overlapd"))
-        .args(["serve", "--grpc-listen", "127.0.0.1:0", "--http-listen", "127.0.0.1:0", "--data-dir"])
-        .arg(data)
-        .args(extra)
-        .env("OVERLAPD_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut err = BufReader::new(child.stderr.take().unwrap());
-    let mut line = String::new();
-    let grpc = loop {
-        line.clear();
-        assert!(err.read_line(&mut line).unwrap() > 0, "server exited before listening");
-        if let Some(rest) = line.strip_prefix("overlapd listening grpc=") {
-            break rest.split_whitespace().next().unwrap().to_string();
-        }
-    };
-    let started_s = t.elapsed().as_secs_f64();
-    std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
-    Server { child, grpc: format!("http://{grpc}"), started_s }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
-        let _ = self.child.wait();
-    }
-}
 
 fn unit(i: u64) -> Vec<f32> {
     let mut z = i.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xDEAD_BEEF;
@@ -80,12 +44,12 @@ fn main() {
     let mut out = serde_json::json!({"places": places});
 
     // descriptors: batches of 1000 over AddDescriptors
-    let s = start(&data, &[]);
+    let s = Server::start(&data, &[]);
     let (desc_per_s, latencies) = rt.block_on(async {
-        let mut maps = pb::maps_client::MapsClient::connect(s.grpc.clone()).await.unwrap();
+        let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
         maps.create_map(pb::CreateMapRequest { name: "bench".into(), fingerprint: "bench".into() }).await.unwrap();
         let mut c =
-            pb::places_client::PlacesClient::connect(s.grpc.clone()).await.unwrap().max_encoding_message_size(64 << 20);
+            pb::places_client::PlacesClient::connect(s.grpc_url()).await.unwrap().max_encoding_message_size(64 << 20);
         let t = Instant::now();
         for start in (0..places).step_by(1000) {
             let entries = (start..(start + 1000).min(places))
@@ -122,7 +86,7 @@ fn main() {
         }
         (rate, lat)
     });
-    drop(s);
+    s.stop();
     out["ingest_descriptors_per_s"] = desc_per_s.into();
     out["localize_ms_median"] = median(latencies.clone()).into();
     let mut sorted = latencies;
@@ -130,20 +94,20 @@ fn main() {
     out["localize_ms_p99"] = sorted[sorted.len() * 99 / 100].into();
 
     // restart: open the store and rebuild the index
-    let s = start(&data, &[]);
+    let s = Server::start(&data, &[]);
     out["reopen_s"] = s.started_s.into();
-    drop(s);
+    s.stop();
 
     // scans end to end: one client stream of KITTI scans, described and stored
     let scan =
         std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden/kitti00/velodyne/000000.bin"))
             .expect("golden kitti00 scan (../shared/golden)");
-    let s = start(&tmp.path().join("scans"), &["--weights", "random:7"]);
+    let s = Server::start(&tmp.path().join("scans"), &["--weights", "random:7"]);
     let scans = 64u64;
     let scan_per_s = rt.block_on(async {
-        let mut maps = pb::maps_client::MapsClient::connect(s.grpc.clone()).await.unwrap();
+        let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
         maps.create_map(pb::CreateMapRequest { name: "m".into(), fingerprint: String::new() }).await.unwrap();
-        let mut c = pb::places_client::PlacesClient::connect(s.grpc.clone()).await.unwrap();
+        let mut c = pb::places_client::PlacesClient::connect(s.grpc_url()).await.unwrap();
         let msgs: Vec<pb::ScanUpload> = (0..scans)
             .map(|i| pb::ScanUpload {
                 map: "m".into(),

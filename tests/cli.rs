@@ -3,11 +3,6 @@
 mod common;
 use common::*;
 use std::path::Path;
-use std::process::Command;
-
-fn overlapd() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_overlapd"))
-}
 
 fn read_npy(path: &Path) -> (Vec<u64>, Vec<f32>) {
     let bytes = std::fs::read(path).unwrap();

@@ -2,18 +2,8 @@
 //! weights, and compare with a control whose descriptors are shuffled (what chance gives).
 
 mod common;
+use common::*;
 use std::path::Path;
-use std::process::Command;
-
-fn overlapd() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_overlapd"))
-}
-
-fn run(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(out.status.success(), "{cmd:?}: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
 
 fn report(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap()

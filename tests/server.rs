@@ -2,60 +2,21 @@
 //! driven by curl-like HTTP, the tonic client, the ingest/localize CLIs and grpcurl.
 
 mod common;
+use common::server::Server;
 use common::*;
 use overlapd::api::pb;
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 
-struct Server {
-    child: Child,
-    grpc: String,
-    http: String,
+/// Plain HTTP/1.1, as curl speaks it.
+trait Http {
+    fn http(&self, method: &str, path: &str, ctype: &str, body: &[u8]) -> (u16, String);
+    fn json(&self, method: &str, path: &str, body: &serde_json::Value) -> (u16, serde_json::Value);
 }
 
-impl Server {
-    fn start(data: &Path, extra: &[&str]) -> Server {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_overlapd"))
-            .args(["serve", "--grpc-listen", "127.0.0.1:0", "--http-listen", "127.0.0.1:0", "--data-dir"])
-            .arg(data)
-            .args(extra)
-            .env("OVERLAPD_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut err = BufReader::new(child.stderr.take().unwrap());
-        let mut line = String::new();
-        let (grpc, http) = loop {
-            line.clear();
-            assert!(err.read_line(&mut line).unwrap() > 0, "server exited before listening");
-            if let Some(rest) = line.strip_prefix("overlapd listening ") {
-                let mut it = rest.split_whitespace();
-                let g = it.next().unwrap().trim_start_matches("grpc=").to_string();
-                let h = it.next().unwrap().trim_start_matches("http=").to_string();
-                break (g, h);
-            }
-        };
-        // keep draining stderr so the server never blocks on a full pipe
-        std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
-        Server { child, grpc, http }
-    }
-
-    /// SIGTERM, then the exit status of a graceful shutdown.
-    fn stop(mut self) {
-        let _ = Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
-        let status = self.child.wait().unwrap();
-        assert!(status.success(), "graceful shutdown exits 0: {status:?}");
-    }
-
-    fn kill9(mut self) {
-        self.child.kill().unwrap();
-        self.child.wait().unwrap();
-    }
-
+impl Http for Server {
     /// A minimal HTTP/1.1 request: (status, body).
     fn http(&self, method: &str, path: &str, ctype: &str, body: &[u8]) -> (u16, String) {
         let mut s = TcpStream::connect(&self.http).unwrap();
@@ -94,16 +55,6 @@ impl Server {
     }
 }
 
-/// A failing test must not leave a server running (it would hold the harness's pipes open).
-impl Drop for Server {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
 fn identity() -> Vec<f64> {
     (0..16).map(|i| if i % 5 == 0 { 1.0 } else { 0.0 }).collect()
 }
@@ -136,8 +87,9 @@ fn partial_kitti(dir: &Path) -> PathBuf {
     seq
 }
 
-fn overlapd(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_overlapd")).args(args).output().unwrap()
+/// The CLI with `args`, its output whatever the exit status.
+fn cli(args: &[&str]) -> std::process::Output {
+    overlapd().args(args).output().unwrap()
 }
 
 #[test]
@@ -251,20 +203,18 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl() {
     let tmp = tempfile::tempdir().unwrap();
     let s = Server::start(&tmp.path().join("data"), &["--weights", "random:7"]);
     let seq = partial_kitti(tmp.path());
-    let server = format!("http://{}", s.grpc);
-    let out =
-        overlapd(&["ingest", "--server", &server, "--map", "kitti", "--session", "drive0", seq.to_str().unwrap()]);
+    let server = s.grpc_url();
+    let out = cli(&["ingest", "--server", &server, "--map", "kitti", "--session", "drive0", seq.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("stored 3 places"));
     // a rerun skips what is stored
-    let out =
-        overlapd(&["ingest", "--server", &server, "--map", "kitti", "--session", "drive0", seq.to_str().unwrap()]);
+    let out = cli(&["ingest", "--server", &server, "--map", "kitti", "--session", "drive0", seq.to_str().unwrap()]);
     assert!(
         String::from_utf8_lossy(&out.stdout).contains("stored 0 places, skipped 3"),
         "{}",
         String::from_utf8_lossy(&out.stdout)
     );
-    let out = overlapd(&[
+    let out = cli(&[
         "localize",
         "--server",
         &server,
@@ -363,7 +313,7 @@ fn kill9_during_streamed_upload_keeps_every_acknowledged_place() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     let s = Server::start(&data, &["--weights", "random:7"]);
-    let server = format!("http://{}", s.grpc);
+    let server = s.grpc_url();
     let rt = tokio::runtime::Runtime::new().unwrap();
     let scan = std::fs::read(scan_path("000000")).unwrap();
     // a first upload is acknowledged
@@ -463,7 +413,7 @@ fn oversize_bodies_and_a_full_queue_are_refused_and_the_server_keeps_serving() {
     let (st, b) = s.http("POST", "/v1/maps/m/localize", "application/octet-stream", &big);
     assert_eq!(st, 413, "{b}");
     assert!(b.contains("limit"), "{b}");
-    let server = format!("http://{}", s.grpc);
+    let server = s.grpc_url();
     let scan = std::fs::read(scan_path("000000")).unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {

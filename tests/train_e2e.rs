@@ -3,24 +3,9 @@
 //! that a resumed run continues where the first stopped, and that bad input is refused early.
 
 mod common;
+use common::*;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-
-fn overlapd() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_overlapd"))
-}
-
-fn run(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(out.status.success(), "{cmd:?}: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn fails(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(!out.status.success(), "{cmd:?} should fail");
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
 
 fn log(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("train.json")).unwrap()).unwrap()

@@ -1,8 +1,31 @@
-//! Shared helpers for the integration tests: the golden data, loaded loudly.
+//! Shared helpers for the integration tests: the golden data (loaded loudly), running the
+//! binary, and the server (`server.rs`).
 #![allow(dead_code)]
+
+pub mod server;
 
 use std::collections::HashMap;
 use std::path::PathBuf;
+use std::process::Command;
+
+/// The `overlapd` binary this test crate was built with.
+pub fn overlapd() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_overlapd"))
+}
+
+/// Runs `cmd`, asserts it succeeds (showing its stderr if not), returns its stdout.
+pub fn run(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(out.status.success(), "{cmd:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Runs `cmd`, asserts it fails, returns its stderr.
+pub fn fails(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(!out.status.success(), "{cmd:?} should fail");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
 
 /// `../shared/golden`, relative to the crate; panics (never skips) when it is missing.
 pub fn golden_dir() -> PathBuf {
