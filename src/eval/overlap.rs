@@ -7,7 +7,8 @@
 
 use super::dataset::{apply, inv_rigid, mul, Pose, Sequence};
 use crate::error::Result;
-use crate::scan::{decode_file, project::project_f64, DecodeLimits, Decoded, SensorProfile};
+use crate::scan::project::{project_f64, project_f64_points};
+use crate::scan::{decode_file, DecodeLimits, Decoded, SensorProfile};
 use rayon::prelude::*;
 
 /// What the inlier count is divided by.
@@ -71,9 +72,20 @@ pub fn overlap(
     ref_pose: &Pose,
     p: &OverlapParams,
 ) -> f64 {
+    overlap_points(query, query_pose, ref_points.iter().copied(), ref_pose, p)
+}
+
+/// [`overlap`] for a reference scan given as a stream of points (kept in f32 by
+/// [`positives`], widened on the fly).
+pub fn overlap_points(
+    query: &QueryImage,
+    query_pose: &Pose,
+    ref_points: impl Iterator<Item = [f64; 3]>,
+    ref_pose: &Pose,
+    p: &OverlapParams,
+) -> f64 {
     let t = mul(&inv_rigid(query_pose), ref_pose);
-    let moved: Vec<[f64; 3]> = ref_points.iter().map(|x| apply(&t, *x)).collect();
-    let reference = project_f64(&moved, &p.sensor, p.max_range);
+    let reference = project_f64_points(ref_points.map(|x| apply(&t, x)), &p.sensor, p.max_range);
     let mut inliers = 0usize;
     let mut ref_valid = 0usize;
     for (r, q) in reference.iter().zip(&query.range) {
@@ -151,18 +163,24 @@ pub fn positives(
         .map(|f| Ok(load_points(&f.path)?.into_iter().map(|q| [q[0] as f32, q[1] as f32, q[2] as f32]).collect()))
         .collect::<Result<_>>()?;
     let pos: Vec<[f64; 3]> = seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]).collect();
-    let f64s =
-        |c: &[[f32; 3]]| -> Vec<[f64; 3]> { c.iter().map(|q| [q[0] as f64, q[1] as f64, q[2] as f64]).collect() };
+    let f64s = |c: &[[f32; 3]]| -> Vec<[f64; 3]> { c.iter().map(|&q| widen(q)).collect() };
     Ok((0..seq.frames.len())
         .into_par_iter()
         .map(|i| {
             let q = query_image(&f64s(&clouds[i]), p);
             let out = (0..seq.frames.len())
                 .filter(|&j| j != i && (0..3).map(|k| (pos[i][k] - pos[j][k]).powi(2)).sum::<f64>().sqrt() <= radius)
-                .filter(|&j| overlap(&q, &seq.frames[i].pose, &f64s(&clouds[j]), &seq.frames[j].pose, p) > threshold)
+                .filter(|&j| {
+                    let points = clouds[j].iter().map(|&q| widen(q));
+                    overlap_points(&q, &seq.frames[i].pose, points, &seq.frames[j].pose, p) > threshold
+                })
                 .collect();
             progress();
             out
         })
         .collect())
+}
+
+fn widen(q: [f32; 3]) -> [f64; 3] {
+    [q[0] as f64, q[1] as f64, q[2] as f64]
 }

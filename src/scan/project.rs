@@ -167,6 +167,7 @@ pub fn project(cloud: &PointCloud, sensor: &SensorProfile, max_range: f32) -> Ra
         fov_down: fov_down.abs(),
         fov: fov_abs,
         max_range,
+        max_range_f64: max_range as f64,
         // margins in pixel units: the f32 expression's rounding error grows with the image size
         margin_u: 1e-6 * w as f64 + 1e-4,
         margin_v: 1e-6 * h as f64 / fov_abs.min(1.0) + 1e-4,
@@ -252,6 +253,8 @@ struct PixelConsts {
     fov_down: f64,
     fov: f64,
     max_range: f32,
+    /// The same bound for f64 points ([`project_f64_points`]).
+    max_range_f64: f64,
     margin_u: f64,
     margin_v: f64,
 }
@@ -298,10 +301,11 @@ mod avx2 {
         _mm256_fmadd_pd(t, p, off)
     }
 
-    /// Processes the largest multiple of 4 points; returns how many.
+    /// Pixel index and "far from every boundary" mask (bits 0..3) of four points, the lanes of
+    /// the scalar fast path.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn pixel_codes(pts: &[[f32; 3]], code: &mut [u32], range: &mut [f32], c: PixelConsts) -> usize {
-        let n4 = pts.len() / 4 * 4;
+    #[inline]
+    unsafe fn pixel_lanes(x: __m256d, y: __m256d, z: __m256d, c: &PixelConsts) -> (__m128i, i32) {
         let sign = _mm256_set1_pd(-0.0);
         let pi = _mm256_set1_pd(std::f64::consts::PI);
         let (w, h) = (_mm256_set1_pd(c.w), _mm256_set1_pd(c.h));
@@ -309,6 +313,75 @@ mod avx2 {
         let (mu, mv) = (_mm256_set1_pd(c.margin_u), _mm256_set1_pd(c.margin_v));
         let (mu1, mv1) = (_mm256_set1_pd(1.0 - c.margin_u), _mm256_set1_pd(1.0 - c.margin_v));
         let (wi, hi) = (c.w as i32, c.h as i32);
+        // yaw = -atan2(y, x)
+        let base = atan_ratio(_mm256_andnot_pd(sign, y), _mm256_andnot_pd(sign, x));
+        let xneg = _mm256_cmp_pd::<_CMP_LT_OQ>(x, _mm256_setzero_pd());
+        let base = _mm256_blendv_pd(base, _mm256_sub_pd(pi, base), xneg);
+        let atan2 = _mm256_or_pd(base, _mm256_and_pd(sign, y));
+        let yaw = _mm256_xor_pd(atan2, sign);
+        // pitch = atan2(z, hypot(x, y))
+        let rho = _mm256_sqrt_pd(_mm256_fmadd_pd(x, x, _mm256_mul_pd(y, y)));
+        let pb = atan_ratio(_mm256_andnot_pd(sign, z), rho);
+        let pitch = _mm256_or_pd(pb, _mm256_and_pd(sign, z));
+        let u = _mm256_mul_pd(_mm256_fmadd_pd(yaw, _mm256_set1_pd(0.5 / std::f64::consts::PI), _mm256_set1_pd(0.5)), w);
+        let q = _mm256_div_pd(_mm256_add_pd(pitch, _mm256_set1_pd(c.fov_down)), _mm256_set1_pd(c.fov));
+        let v = _mm256_mul_pd(_mm256_sub_pd(one, q), h);
+        let ut = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(u, lo), w));
+        let vt = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(v, lo), h));
+        let du = _mm256_andnot_pd(sign, _mm256_sub_pd(u, _mm256_cvtepi32_pd(ut)));
+        let dv = _mm256_andnot_pd(sign, _mm256_sub_pd(v, _mm256_cvtepi32_pd(vt)));
+        let ok = _mm256_and_pd(
+            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(du, mu), _mm256_cmp_pd::<_CMP_LE_OQ>(du, mu1)),
+            _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(dv, mv), _mm256_cmp_pd::<_CMP_LE_OQ>(dv, mv1)),
+        );
+        let ok = _mm256_and_pd(ok, _mm256_cmp_pd::<_CMP_NEQ_OQ>(x, _mm256_setzero_pd()));
+        let ok = _mm256_movemask_pd(ok);
+        let uc = _mm_min_epi32(_mm_max_epi32(ut, _mm_setzero_si128()), _mm_set1_epi32(wi - 1));
+        let vc = _mm_min_epi32(_mm_max_epi32(vt, _mm_setzero_si128()), _mm_set1_epi32(hi - 1));
+        let idx = _mm_add_epi32(_mm_mullo_epi32(vc, _mm_set1_epi32(wi)), uc);
+        (idx, ok)
+    }
+
+    /// [`pixel_codes`] for f64 points with f64 ranges (the overlap ground truth).
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn pixel_codes_f64(pts: &[[f64; 3]], code: &mut [u32], range: &mut [f64], c: PixelConsts) -> usize {
+        let n4 = pts.len() / 4 * 4;
+        for i in (0..n4).step_by(4) {
+            let p = &pts[i..i + 4];
+            let x = _mm256_set_pd(p[3][0], p[2][0], p[1][0], p[0][0]);
+            let y = _mm256_set_pd(p[3][1], p[2][1], p[1][1], p[0][1]);
+            let z = _mm256_set_pd(p[3][2], p[2][2], p[1][2], p[0][2]);
+            // sqrt((x*x + y*y) + z*z), unfused, as the scalar expression
+            let r = _mm256_sqrt_pd(_mm256_add_pd(
+                _mm256_add_pd(_mm256_mul_pd(x, x), _mm256_mul_pd(y, y)),
+                _mm256_mul_pd(z, z),
+            ));
+            _mm256_storeu_pd(range.as_mut_ptr().add(i), r);
+            let valid = _mm256_movemask_pd(_mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_GT_OQ>(r, _mm256_setzero_pd()),
+                _mm256_cmp_pd::<_CMP_LT_OQ>(r, _mm256_set1_pd(c.max_range_f64)),
+            ));
+            let (idx, ok) = pixel_lanes(x, y, z, &c);
+            let mut lanes = [0u32; 4];
+            _mm_storeu_si128(lanes.as_mut_ptr() as *mut __m128i, idx);
+            for (l, &ix) in lanes.iter().enumerate() {
+                code[i + l] = if valid & (1 << l) == 0 {
+                    SKIP
+                } else if ok & (1 << l) == 0 {
+                    EXACT
+                } else {
+                    ix
+                };
+            }
+        }
+        n4
+    }
+
+    /// Processes the largest multiple of 4 points; returns how many.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn pixel_codes(pts: &[[f32; 3]], code: &mut [u32], range: &mut [f32], c: PixelConsts) -> usize {
+        let n4 = pts.len() / 4 * 4;
+        let k = c;
         for i in (0..n4).step_by(4) {
             let p = &pts[i..i + 4];
             let xs = _mm_set_ps(p[3][0], p[2][0], p[1][0], p[0][0]);
@@ -322,33 +395,7 @@ mod avx2 {
                 _mm_cmplt_ps(r, _mm_set1_ps(c.max_range)),
             ));
             let (x, y, z) = (_mm256_cvtps_pd(xs), _mm256_cvtps_pd(ys), _mm256_cvtps_pd(zs));
-            // yaw = -atan2(y, x)
-            let base = atan_ratio(_mm256_andnot_pd(sign, y), _mm256_andnot_pd(sign, x));
-            let xneg = _mm256_cmp_pd::<_CMP_LT_OQ>(x, _mm256_setzero_pd());
-            let base = _mm256_blendv_pd(base, _mm256_sub_pd(pi, base), xneg);
-            let atan2 = _mm256_or_pd(base, _mm256_and_pd(sign, y));
-            let yaw = _mm256_xor_pd(atan2, sign);
-            // pitch = atan2(z, hypot(x, y))
-            let rho = _mm256_sqrt_pd(_mm256_fmadd_pd(x, x, _mm256_mul_pd(y, y)));
-            let pb = atan_ratio(_mm256_andnot_pd(sign, z), rho);
-            let pitch = _mm256_or_pd(pb, _mm256_and_pd(sign, z));
-            let u =
-                _mm256_mul_pd(_mm256_fmadd_pd(yaw, _mm256_set1_pd(0.5 / std::f64::consts::PI), _mm256_set1_pd(0.5)), w);
-            let q = _mm256_div_pd(_mm256_add_pd(pitch, _mm256_set1_pd(c.fov_down)), _mm256_set1_pd(c.fov));
-            let v = _mm256_mul_pd(_mm256_sub_pd(one, q), h);
-            let ut = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(u, lo), w));
-            let vt = _mm256_cvttpd_epi32(_mm256_min_pd(_mm256_max_pd(v, lo), h));
-            let du = _mm256_andnot_pd(sign, _mm256_sub_pd(u, _mm256_cvtepi32_pd(ut)));
-            let dv = _mm256_andnot_pd(sign, _mm256_sub_pd(v, _mm256_cvtepi32_pd(vt)));
-            let ok = _mm256_and_pd(
-                _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(du, mu), _mm256_cmp_pd::<_CMP_LE_OQ>(du, mu1)),
-                _mm256_and_pd(_mm256_cmp_pd::<_CMP_GE_OQ>(dv, mv), _mm256_cmp_pd::<_CMP_LE_OQ>(dv, mv1)),
-            );
-            let ok = _mm256_and_pd(ok, _mm256_cmp_pd::<_CMP_NEQ_OQ>(x, _mm256_setzero_pd()));
-            let ok = _mm256_movemask_pd(ok);
-            let uc = _mm_min_epi32(_mm_max_epi32(ut, _mm_setzero_si128()), _mm_set1_epi32(wi - 1));
-            let vc = _mm_min_epi32(_mm_max_epi32(vt, _mm_setzero_si128()), _mm_set1_epi32(hi - 1));
-            let idx = _mm_add_epi32(_mm_mullo_epi32(vc, _mm_set1_epi32(wi)), uc);
+            let (idx, ok) = pixel_lanes(x, y, z, &k);
             let mut lanes = [0u32; 4];
             _mm_storeu_si128(lanes.as_mut_ptr() as *mut __m128i, idx);
             for (l, &ix) in lanes.iter().enumerate() {
@@ -404,6 +451,95 @@ pub fn project_exact(cloud: &PointCloud, sensor: &SensorProfile, max_range: f32)
 
 /// Projects f64 points in f64, as the reference overlap computation does; ranges in f64.
 pub fn project_f64(points: &[[f64; 3]], sensor: &SensorProfile, max_range: f64) -> Vec<f64> {
+    project_f64_points(points.iter().copied(), sensor, max_range)
+}
+
+/// [`project_f64`] over any stream of points (the overlap ground truth moves a reference scan
+/// into the query's frame on the fly, without a copy).
+///
+/// As [`project`] does in f32: the fast angles (error below 1e-9 rad, four points at a time on
+/// AVX2) decide the pixel of a point outside a small margin around every pixel boundary, and the
+/// rest take the literal f64 path (libm `atan2` and `asin`), so the image equals
+/// [`project_f64_exact`]'s. This is most of the overlap ground truth's time: the literal path
+/// would make two libm calls per point, for every pair of scans.
+pub fn project_f64_points(points: impl Iterator<Item = [f64; 3]>, sensor: &SensorProfile, max_range: f64) -> Vec<f64> {
+    use std::f64::consts::PI;
+    const BLOCK: usize = 4096;
+    let (h, w) = (sensor.height, sensor.width);
+    let mut data = vec![-1f64; h * w];
+    let fov_down = (sensor.fov_down / 180.0 * PI).abs();
+    let fov = fov_down + (sensor.fov_up / 180.0 * PI).abs();
+    let (wf, hf) = (w as f64, h as f64);
+    let c = PixelConsts {
+        w: wf,
+        h: hf,
+        fov_down,
+        fov,
+        max_range: max_range as f32,
+        max_range_f64: max_range,
+        margin_u: 1e-6 * wf + 1e-4,
+        margin_v: 1e-6 * hf / fov.min(1.0) + 1e-4,
+    };
+    let mut points = points.peekable();
+    let (mut block, mut code, mut range) = (Vec::with_capacity(BLOCK), vec![0u32; BLOCK], vec![0f64; BLOCK]);
+    while points.peek().is_some() {
+        block.clear();
+        block.extend(points.by_ref().take(BLOCK));
+        let n = block.len();
+        pixel_codes_f64(&block, &mut code[..n], &mut range[..n], c);
+        for ((&[x, y, z], &k), &r) in block.iter().zip(&code[..n]).zip(&range[..n]) {
+            let idx = match k {
+                SKIP => continue,
+                EXACT => {
+                    let yaw = -y.atan2(x);
+                    let pitch = (z / r).asin();
+                    let u = (0.5 * (yaw / PI + 1.0)) * wf;
+                    let v = (1.0 - (pitch + fov_down) / fov) * hf;
+                    v.floor_clamped(h) * w + u.floor_clamped(w)
+                }
+                idx => idx as usize,
+            };
+            let px = &mut data[idx];
+            if *px < 0.0 || r < *px {
+                *px = r;
+            }
+        }
+    }
+    data
+}
+
+/// [`pixel_codes`] for f64 points and f64 ranges.
+fn pixel_codes_f64(pts: &[[f64; 3]], code: &mut [u32], range: &mut [f64], c: PixelConsts) {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for.
+        done = unsafe { avx2::pixel_codes_f64(pts, code, range, c) };
+    }
+    let (wi, hi) = (c.w as i32, c.h as i32);
+    for ((p, code), range) in pts[done..].iter().zip(&mut code[done..]).zip(&mut range[done..]) {
+        let [x, y, z] = *p;
+        let r = ((x * x + y * y) + z * z).sqrt();
+        let yaw = -fast_atan2(y, x);
+        let pitch = fast_atan_ratio(z.abs(), (x * x + y * y).sqrt()).copysign(z);
+        let u = 0.5 * (yaw / std::f64::consts::PI + 1.0) * c.w;
+        let v = (1.0 - (pitch + c.fov_down) / c.fov) * c.h;
+        let (ut, vt) = (u.clamp(-1.0, c.w) as i32, v.clamp(-1.0, c.h) as i32);
+        let (du, dv) = ((u - ut as f64).abs(), (v - vt as f64).abs());
+        let safe = x != 0.0 && du >= c.margin_u && du <= 1.0 - c.margin_u && dv >= c.margin_v && dv <= 1.0 - c.margin_v;
+        *code = if !(r > 0.0 && r < c.max_range_f64) {
+            SKIP
+        } else if !safe {
+            EXACT
+        } else {
+            (vt.clamp(0, hi - 1) * wi + ut.clamp(0, wi - 1)) as u32
+        };
+        *range = r;
+    }
+}
+
+/// The reference's f64 projection evaluated literally (libm angles), for tests.
+pub fn project_f64_exact(points: &[[f64; 3]], sensor: &SensorProfile, max_range: f64) -> Vec<f64> {
     let mut data = vec![0f64; sensor.height * sensor.width];
     project_into(points.iter().copied(), sensor, max_range, &mut data);
     data
@@ -527,6 +663,41 @@ mod tests {
             SensorProfile { name: "wide".into(), height: 128, width: 2048, fov_up: 22.5, fov_down: -22.5 },
         ] {
             assert_eq!(project(&cloud, &s, 80.0), project_exact(&cloud, &s, 80.0), "{}", s.name);
+        }
+    }
+
+    #[test]
+    fn fast_f64_projection_equals_the_literal_one() {
+        let mut state = 0x0bad_cafe_1234_5678u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut pts: Vec<[f64; 3]> =
+            (0..200_000).map(|_| [next() * 120.0 - 60.0, next() * 120.0 - 60.0, next() * 20.0 - 12.0]).collect();
+        pts.extend([
+            [5.0, 0.0, 0.0],
+            [-5.0, 0.0, 0.0],
+            [-5.0, -0.0, 0.0],
+            [0.0, 5.0, 0.0],
+            [0.0, -5.0, 1.0],
+            [0.0, 0.0, 3.0],
+            [1.0, 1.0, 0.0],
+            [-1.0, 1.0, 0.0],
+            [-1.0, -1.0, 0.0],
+            [1.0, 0.0, 1.0],
+        ]);
+        for s in [
+            SensorProfile::kitti64(),
+            SensorProfile::haomo32(),
+            SensorProfile { name: "wide".into(), height: 128, width: 2048, fov_up: 22.5, fov_down: -22.5 },
+        ] {
+            let fast = project_f64(&pts, &s, 50.0);
+            let exact = project_f64_exact(&pts, &s, 50.0);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert!(bits(&fast) == bits(&exact), "{}", s.name);
         }
     }
 
