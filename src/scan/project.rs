@@ -342,6 +342,23 @@ mod avx2 {
         (idx, ok)
     }
 
+    /// The codes of four points: [`SKIP`] out of range, [`EXACT`] near a boundary, else the pixel.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn store_codes(code: &mut [u32], idx: __m128i, valid: i32, ok: i32) {
+        let mut lanes = [0u32; 4];
+        _mm_storeu_si128(lanes.as_mut_ptr() as *mut __m128i, idx);
+        for (l, &ix) in lanes.iter().enumerate() {
+            code[l] = if valid & (1 << l) == 0 {
+                SKIP
+            } else if ok & (1 << l) == 0 {
+                EXACT
+            } else {
+                ix
+            };
+        }
+    }
+
     /// [`pixel_codes`] for f64 points with f64 ranges (the overlap ground truth).
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn pixel_codes_f64(pts: &[[f64; 3]], code: &mut [u32], range: &mut [f64], c: PixelConsts) -> usize {
@@ -362,17 +379,7 @@ mod avx2 {
                 _mm256_cmp_pd::<_CMP_LT_OQ>(r, _mm256_set1_pd(c.max_range_f64)),
             ));
             let (idx, ok) = pixel_lanes(x, y, z, &c);
-            let mut lanes = [0u32; 4];
-            _mm_storeu_si128(lanes.as_mut_ptr() as *mut __m128i, idx);
-            for (l, &ix) in lanes.iter().enumerate() {
-                code[i + l] = if valid & (1 << l) == 0 {
-                    SKIP
-                } else if ok & (1 << l) == 0 {
-                    EXACT
-                } else {
-                    ix
-                };
-            }
+            store_codes(&mut code[i..i + 4], idx, valid, ok);
         }
         n4
     }
@@ -396,17 +403,7 @@ mod avx2 {
             ));
             let (x, y, z) = (_mm256_cvtps_pd(xs), _mm256_cvtps_pd(ys), _mm256_cvtps_pd(zs));
             let (idx, ok) = pixel_lanes(x, y, z, &k);
-            let mut lanes = [0u32; 4];
-            _mm_storeu_si128(lanes.as_mut_ptr() as *mut __m128i, idx);
-            for (l, &ix) in lanes.iter().enumerate() {
-                code[i + l] = if valid & (1 << l) == 0 {
-                    SKIP
-                } else if ok & (1 << l) == 0 {
-                    EXACT
-                } else {
-                    ix
-                };
-            }
+            store_codes(&mut code[i..i + 4], idx, valid, ok);
         }
         n4
     }
@@ -633,42 +630,10 @@ mod tests {
         assert!(worst < 1e-9, "worst error {worst:e}");
     }
 
-    #[test]
-    fn fast_projection_equals_the_literal_f32_projection() {
-        // a dense random cloud, plus points exactly on pixel boundaries and axes
-        let mut state = 0x1234_5678_9abc_def0u64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
-        let mut xyz: Vec<[f32; 3]> =
-            (0..200_000).map(|_| [next() * 160.0 - 80.0, next() * 160.0 - 80.0, next() * 20.0 - 12.0]).collect();
-        xyz.extend([
-            [5.0, 0.0, 0.0],
-            [-5.0, 0.0, 0.0],
-            [-5.0, -0.0, 0.0],
-            [0.0, 5.0, 0.0],
-            [0.0, -5.0, 1.0],
-            [0.0, 0.0, 3.0],
-            [1.0, 1.0, 0.0],
-            [-1.0, 1.0, 0.0],
-            [-1.0, -1.0, 0.0],
-        ]);
-        let cloud = PointCloud { xyz, ..Default::default() };
-        for s in [
-            SensorProfile::kitti64(),
-            SensorProfile::haomo32(),
-            SensorProfile { name: "wide".into(), height: 128, width: 2048, fov_up: 22.5, fov_down: -22.5 },
-        ] {
-            assert_eq!(project(&cloud, &s, 80.0), project_exact(&cloud, &s, 80.0), "{}", s.name);
-        }
-    }
-
-    #[test]
-    fn fast_f64_projection_equals_the_literal_one() {
-        let mut state = 0x0bad_cafe_1234_5678u64;
+    /// A dense random cloud (`n` points in a box of half-width `half` metres), plus points on
+    /// the axes and exactly on pixel boundaries of the "wide" profile.
+    fn test_points(seed: u64, n: usize, half: f64) -> Vec<[f64; 3]> {
+        let mut state = seed;
         let mut next = || {
             state ^= state << 13;
             state ^= state >> 7;
@@ -676,7 +641,7 @@ mod tests {
             (state >> 11) as f64 / (1u64 << 53) as f64
         };
         let mut pts: Vec<[f64; 3]> =
-            (0..200_000).map(|_| [next() * 120.0 - 60.0, next() * 120.0 - 60.0, next() * 20.0 - 12.0]).collect();
+            (0..n).map(|_| [(next() * 2.0 - 1.0) * half, (next() * 2.0 - 1.0) * half, next() * 20.0 - 12.0]).collect();
         pts.extend([
             [5.0, 0.0, 0.0],
             [-5.0, 0.0, 0.0],
@@ -689,11 +654,34 @@ mod tests {
             [-1.0, -1.0, 0.0],
             [1.0, 0.0, 1.0],
         ]);
-        for s in [
+        pts
+    }
+
+    fn test_profiles() -> [SensorProfile; 3] {
+        [
             SensorProfile::kitti64(),
             SensorProfile::haomo32(),
             SensorProfile { name: "wide".into(), height: 128, width: 2048, fov_up: 22.5, fov_down: -22.5 },
-        ] {
+        ]
+    }
+
+    #[test]
+    fn fast_projection_equals_the_literal_f32_projection() {
+        let xyz = test_points(0x1234_5678_9abc_def0, 200_000, 80.0)
+            .into_iter()
+            .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+            .collect();
+        let cloud = PointCloud { xyz, ..Default::default() };
+        for s in test_profiles() {
+            assert_eq!(project(&cloud, &s, 80.0), project_exact(&cloud, &s, 80.0), "{}", s.name);
+        }
+    }
+
+    #[test]
+    fn fast_f64_projection_equals_the_literal_one() {
+        // 200 010 points: the AVX2 blocks of four and the scalar tail both run
+        let pts = test_points(0x0bad_cafe_1234_5678, 200_000, 60.0);
+        for s in test_profiles() {
             let fast = project_f64(&pts, &s, 50.0);
             let exact = project_f64_exact(&pts, &s, 50.0);
             let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
