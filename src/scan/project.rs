@@ -114,16 +114,58 @@ impl Real for f64 {
     }
 }
 
+/// The reference's pixel of a point, evaluated literally in `T` with correctly rounded angles:
+/// the one definition [`project_into`] and the boundary points of the fast paths both use.
+#[derive(Clone, Copy)]
+struct Literal<T> {
+    pi: T,
+    wf: T,
+    hf: T,
+    fov: T,
+    fov_down_abs: T,
+    w: usize,
+    h: usize,
+}
+
+impl<T: Real> Literal<T> {
+    fn new(sensor: &SensorProfile) -> Self {
+        let fov_up = sensor.fov_up / 180.0 * std::f64::consts::PI;
+        let fov_down = sensor.fov_down / 180.0 * std::f64::consts::PI;
+        Literal {
+            pi: T::from_f64(std::f64::consts::PI),
+            wf: T::from_usize(sensor.width),
+            hf: T::from_usize(sensor.height),
+            fov: T::from_f64(fov_down.abs() + fov_up.abs()),
+            fov_down_abs: T::from_f64(fov_down.abs()),
+            w: sensor.width,
+            h: sensor.height,
+        }
+    }
+
+    /// Pixel index of a point of range `r` (in range, checked by the caller).
+    #[inline]
+    fn pixel(&self, x: T, y: T, z: T, r: T) -> usize {
+        let yaw = y.atan2(x).neg();
+        let pitch = (z / r).asin();
+        let u = (T::HALF * (yaw / self.pi + T::ONE)) * self.wf;
+        let v = (T::ONE - (pitch + self.fov_down_abs) / self.fov) * self.hf;
+        v.floor_clamped(self.h) * self.w + u.floor_clamped(self.w)
+    }
+}
+
+/// Nearest wins: `r` into pixel `idx` of `data` (empty pixels are negative).
+#[inline]
+fn keep_nearest<T: Real>(data: &mut [T], idx: usize, r: T) {
+    let px = &mut data[idx];
+    if *px < T::ZERO || r < *px {
+        *px = r;
+    }
+}
+
 /// The projection, generic over the float type it runs in; `out` holds the ranges.
 fn project_into<T: Real>(points: impl Iterator<Item = [T; 3]>, sensor: &SensorProfile, max_range: f64, out: &mut [T]) {
-    let (h, w) = (sensor.height, sensor.width);
-    let fov_up = sensor.fov_up / 180.0 * std::f64::consts::PI;
-    let fov_down = sensor.fov_down / 180.0 * std::f64::consts::PI;
-    let fov = T::from_f64(fov_down.abs() + fov_up.abs());
-    let fov_down_abs = T::from_f64(fov_down.abs());
-    let pi = T::from_f64(std::f64::consts::PI);
+    let lit = Literal::<T>::new(sensor);
     let max_range = T::from_f64(max_range);
-    let (wf, hf) = (T::from_usize(w), T::from_usize(h));
     for p in out.iter_mut() {
         *p = T::from_f64(-1.0);
     }
@@ -132,15 +174,20 @@ fn project_into<T: Real>(points: impl Iterator<Item = [T; 3]>, sensor: &SensorPr
         if !(r > T::ZERO && r < max_range) {
             continue;
         }
-        let yaw = y.atan2(x).neg();
-        let pitch = (z / r).asin();
-        let u = (T::HALF * (yaw / pi + T::ONE)) * wf;
-        let v = (T::ONE - (pitch + fov_down_abs) / fov) * hf;
-        let (u, v) = (u.floor_clamped(w), v.floor_clamped(h));
-        let px = &mut out[v * w + u];
-        if *px < T::ZERO || r < *px {
-            *px = r;
-        }
+        keep_nearest(out, lit.pixel(x, y, z, r), r);
+    }
+}
+
+/// Pass 2 of the fast projections: scatters a block of points by their pass-1 codes, sending
+/// [`EXACT`] ones through the literal expression.
+fn scatter<T: Real>(pts: &[[T; 3]], code: &[u32], range: &[T], lit: &Literal<T>, data: &mut [T]) {
+    for ((&[x, y, z], &c), &r) in pts.iter().zip(code).zip(range) {
+        let idx = match c {
+            SKIP => continue,
+            EXACT => lit.pixel(x, y, z, r),
+            idx => idx as usize,
+        };
+        keep_nearest(data, idx, r);
     }
 }
 
@@ -154,25 +201,8 @@ fn project_into<T: Real>(points: impl Iterator<Item = [T; 3]>, sensor: &SensorPr
 pub fn project(cloud: &PointCloud, sensor: &SensorProfile, max_range: f32) -> RangeImage {
     let (h, w) = (sensor.height, sensor.width);
     let mut data = vec![-1f32; h * w];
-    let fov_up = sensor.fov_up / 180.0 * std::f64::consts::PI;
-    let fov_down = sensor.fov_down / 180.0 * std::f64::consts::PI;
-    let fov_abs = fov_down.abs() + fov_up.abs();
-    let fov = fov_abs as f32;
-    let fov_down_abs = fov_down.abs() as f32;
-    let pi = std::f64::consts::PI as f32;
-    let (wf, hf) = (w as f32, h as f32);
-    let consts = PixelConsts {
-        w: w as f64,
-        h: h as f64,
-        fov_down: fov_down.abs(),
-        fov: fov_abs,
-        max_range,
-        max_range_f64: max_range as f64,
-        // margins in pixel units: the f32 expression's rounding error grows with the image size
-        margin_u: 1e-6 * w as f64 + 1e-4,
-        margin_v: 1e-6 * h as f64 / fov_abs.min(1.0) + 1e-4,
-    };
-    let exact = ExactConsts { pi, wf, hf, fov, fov_down_abs, w, h };
+    let consts = PixelConsts::new(sensor, max_range as f64);
+    let exact = Literal::<f32>::new(sensor);
     // large clouds are split across threads, each with its own image, merged nearest-wins
     let parts = if cloud.xyz.len() >= 50_000 { rayon::current_num_threads().clamp(1, 8) } else { 1 };
     if parts == 1 {
@@ -200,43 +230,16 @@ pub fn project(cloud: &PointCloud, sensor: &SensorProfile, max_range: f32) -> Ra
     RangeImage { h, w, data }
 }
 
-#[derive(Clone, Copy)]
-struct ExactConsts {
-    pi: f32,
-    wf: f32,
-    hf: f32,
-    fov: f32,
-    fov_down_abs: f32,
-    w: usize,
-    h: usize,
-}
-
 /// Projects points into `data` (nearest wins), in blocks: pass 1 computes codes and ranges
 /// vectorized, pass 2 scatters, sending rare boundary points through the literal f32 path.
-fn project_part(points: &[[f32; 3]], data: &mut [f32], consts: PixelConsts, e: ExactConsts) {
+fn project_part(points: &[[f32; 3]], data: &mut [f32], consts: PixelConsts, e: Literal<f32>) {
     const BLOCK: usize = 4096;
     let n = BLOCK.min(points.len());
     let (mut code, mut range) = (vec![0u32; n], vec![0f32; n]);
     for pts in points.chunks(BLOCK) {
         let (code, range) = (&mut code[..pts.len()], &mut range[..pts.len()]);
         pixel_codes(pts, code, range, consts);
-        for ((&[x, y, z], &c), &r) in pts.iter().zip(code.iter()).zip(range.iter()) {
-            let idx = match c {
-                SKIP => continue,
-                EXACT => {
-                    let yaw = -((y as f64).atan2(x as f64) as f32);
-                    let pitch = ((z / r) as f64).asin() as f32;
-                    let u = (0.5 * (yaw / e.pi + 1.0)) * e.wf;
-                    let v = (1.0 - (pitch + e.fov_down_abs) / e.fov) * e.hf;
-                    v.floor_clamped(e.h) * e.w + u.floor_clamped(e.w)
-                }
-                idx => idx as usize,
-            };
-            let px = &mut data[idx];
-            if *px < 0.0 || r < *px {
-                *px = r;
-            }
-        }
+        scatter(pts, code, range, &e, data);
     }
 }
 
@@ -257,6 +260,26 @@ struct PixelConsts {
     max_range_f64: f64,
     margin_u: f64,
     margin_v: f64,
+}
+
+impl PixelConsts {
+    fn new(sensor: &SensorProfile, max_range: f64) -> PixelConsts {
+        let fov_up = sensor.fov_up / 180.0 * std::f64::consts::PI;
+        let fov_down = sensor.fov_down / 180.0 * std::f64::consts::PI;
+        let fov = fov_down.abs() + fov_up.abs();
+        let (w, h) = (sensor.width as f64, sensor.height as f64);
+        PixelConsts {
+            w,
+            h,
+            fov_down: fov_down.abs(),
+            fov,
+            max_range: max_range as f32,
+            max_range_f64: max_range,
+            // margins in pixel units: the f32 expression's rounding error grows with the image size
+            margin_u: 1e-6 * w + 1e-4,
+            margin_v: 1e-6 * h / fov.min(1.0) + 1e-4,
+        }
+    }
 }
 
 /// Pixel index (or [`SKIP`] / [`EXACT`]) and f32 range of each point: explicit AVX2 when the
@@ -388,7 +411,6 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn pixel_codes(pts: &[[f32; 3]], code: &mut [u32], range: &mut [f32], c: PixelConsts) -> usize {
         let n4 = pts.len() / 4 * 4;
-        let k = c;
         for i in (0..n4).step_by(4) {
             let p = &pts[i..i + 4];
             let xs = _mm_set_ps(p[3][0], p[2][0], p[1][0], p[0][0]);
@@ -402,7 +424,7 @@ mod avx2 {
                 _mm_cmplt_ps(r, _mm_set1_ps(c.max_range)),
             ));
             let (x, y, z) = (_mm256_cvtps_pd(xs), _mm256_cvtps_pd(ys), _mm256_cvtps_pd(zs));
-            let (idx, ok) = pixel_lanes(x, y, z, &k);
+            let (idx, ok) = pixel_lanes(x, y, z, &c);
             store_codes(&mut code[i..i + 4], idx, valid, ok);
         }
         n4
@@ -410,32 +432,35 @@ mod avx2 {
 }
 
 fn pixel_codes_scalar(pts: &[[f32; 3]], code: &mut [u32], range: &mut [f32], c: PixelConsts) {
-    let (wi, hi) = (c.w as i32, c.h as i32);
     for ((p, code), range) in pts.iter().zip(code.iter_mut()).zip(range.iter_mut()) {
         let (x, y, z) = (p[0], p[1], p[2]);
         let r = ((x * x + y * y) + z * z).sqrt();
-        let (xd, yd, zd) = (x as f64, y as f64, z as f64);
-        let yaw = -fast_atan2(yd, xd);
-        // asin(z / r) = atan2(z, hypot(x, y)); the reference's f32 rounding of z / r moves the
-        // pitch by ~1e-8 rad, far inside the margin
-        let pitch = fast_atan_ratio(zd.abs(), (xd * xd + yd * yd).sqrt()).copysign(zd);
-        let u = 0.5 * (yaw / std::f64::consts::PI + 1.0) * c.w;
-        let v = (1.0 - (pitch + c.fov_down) / c.fov) * c.h;
-        // truncation agrees with floor wherever the clamp to the image does not apply
-        let (ut, vt) = (u.clamp(-1.0, c.w) as i32, v.clamp(-1.0, c.h) as i32);
-        let (du, dv) = ((u - ut as f64).abs(), (v - vt as f64).abs());
-        let boundary = !(du >= c.margin_u && du <= 1.0 - c.margin_u && dv >= c.margin_v && dv <= 1.0 - c.margin_v);
-        let exact = boundary | (x == 0.0);
-        let idx = (vt.clamp(0, hi - 1) * wi + ut.clamp(0, wi - 1)) as u32;
-        let valid = r > 0.0 && r < c.max_range;
-        *code = if !valid {
-            SKIP
-        } else if exact {
-            EXACT
-        } else {
-            idx
-        };
+        *code = fast_code(x as f64, y as f64, z as f64, r > 0.0 && r < c.max_range, &c);
         *range = r;
+    }
+}
+
+/// The pass-1 code of one point from the fast angles: [`SKIP`] unless `valid` (in range),
+/// [`EXACT`] near a pixel boundary or on the x = 0 plane, else the pixel.
+#[inline]
+fn fast_code(x: f64, y: f64, z: f64, valid: bool, c: &PixelConsts) -> u32 {
+    let (wi, hi) = (c.w as i32, c.h as i32);
+    let yaw = -fast_atan2(y, x);
+    // asin(z / r) = atan2(z, hypot(x, y)); the reference's f32 rounding of z / r moves the
+    // pitch by ~1e-8 rad, far inside the margin
+    let pitch = fast_atan_ratio(z.abs(), (x * x + y * y).sqrt()).copysign(z);
+    let u = 0.5 * (yaw / std::f64::consts::PI + 1.0) * c.w;
+    let v = (1.0 - (pitch + c.fov_down) / c.fov) * c.h;
+    // truncation agrees with floor wherever the clamp to the image does not apply
+    let (ut, vt) = (u.clamp(-1.0, c.w) as i32, v.clamp(-1.0, c.h) as i32);
+    let (du, dv) = ((u - ut as f64).abs(), (v - vt as f64).abs());
+    let safe = x != 0.0 && du >= c.margin_u && du <= 1.0 - c.margin_u && dv >= c.margin_v && dv <= 1.0 - c.margin_v;
+    if !valid {
+        SKIP
+    } else if !safe {
+        EXACT
+    } else {
+        (vt.clamp(0, hi - 1) * wi + ut.clamp(0, wi - 1)) as u32
     }
 }
 
@@ -460,23 +485,10 @@ pub fn project_f64(points: &[[f64; 3]], sensor: &SensorProfile, max_range: f64) 
 /// [`project_f64_exact`]'s. This is most of the overlap ground truth's time: the literal path
 /// would make two libm calls per point, for every pair of scans.
 pub fn project_f64_points(points: impl Iterator<Item = [f64; 3]>, sensor: &SensorProfile, max_range: f64) -> Vec<f64> {
-    use std::f64::consts::PI;
     const BLOCK: usize = 4096;
-    let (h, w) = (sensor.height, sensor.width);
-    let mut data = vec![-1f64; h * w];
-    let fov_down = (sensor.fov_down / 180.0 * PI).abs();
-    let fov = fov_down + (sensor.fov_up / 180.0 * PI).abs();
-    let (wf, hf) = (w as f64, h as f64);
-    let c = PixelConsts {
-        w: wf,
-        h: hf,
-        fov_down,
-        fov,
-        max_range: max_range as f32,
-        max_range_f64: max_range,
-        margin_u: 1e-6 * wf + 1e-4,
-        margin_v: 1e-6 * hf / fov.min(1.0) + 1e-4,
-    };
+    let mut data = vec![-1f64; sensor.height * sensor.width];
+    let c = PixelConsts::new(sensor, max_range);
+    let lit = Literal::<f64>::new(sensor);
     let mut points = points.peekable();
     let (mut block, mut code, mut range) = (Vec::with_capacity(BLOCK), vec![0u32; BLOCK], vec![0f64; BLOCK]);
     while points.peek().is_some() {
@@ -484,23 +496,7 @@ pub fn project_f64_points(points: impl Iterator<Item = [f64; 3]>, sensor: &Senso
         block.extend(points.by_ref().take(BLOCK));
         let n = block.len();
         pixel_codes_f64(&block, &mut code[..n], &mut range[..n], c);
-        for ((&[x, y, z], &k), &r) in block.iter().zip(&code[..n]).zip(&range[..n]) {
-            let idx = match k {
-                SKIP => continue,
-                EXACT => {
-                    let yaw = -y.atan2(x);
-                    let pitch = (z / r).asin();
-                    let u = (0.5 * (yaw / PI + 1.0)) * wf;
-                    let v = (1.0 - (pitch + fov_down) / fov) * hf;
-                    v.floor_clamped(h) * w + u.floor_clamped(w)
-                }
-                idx => idx as usize,
-            };
-            let px = &mut data[idx];
-            if *px < 0.0 || r < *px {
-                *px = r;
-            }
-        }
+        scatter(&block, &code[..n], &range[..n], &lit, &mut data);
     }
     data
 }
@@ -513,24 +509,9 @@ fn pixel_codes_f64(pts: &[[f64; 3]], code: &mut [u32], range: &mut [f64], c: Pix
         // SAFETY: the CPU has the features the function is compiled for.
         done = unsafe { avx2::pixel_codes_f64(pts, code, range, c) };
     }
-    let (wi, hi) = (c.w as i32, c.h as i32);
-    for ((p, code), range) in pts[done..].iter().zip(&mut code[done..]).zip(&mut range[done..]) {
-        let [x, y, z] = *p;
+    for ((&[x, y, z], code), range) in pts[done..].iter().zip(&mut code[done..]).zip(&mut range[done..]) {
         let r = ((x * x + y * y) + z * z).sqrt();
-        let yaw = -fast_atan2(y, x);
-        let pitch = fast_atan_ratio(z.abs(), (x * x + y * y).sqrt()).copysign(z);
-        let u = 0.5 * (yaw / std::f64::consts::PI + 1.0) * c.w;
-        let v = (1.0 - (pitch + c.fov_down) / c.fov) * c.h;
-        let (ut, vt) = (u.clamp(-1.0, c.w) as i32, v.clamp(-1.0, c.h) as i32);
-        let (du, dv) = ((u - ut as f64).abs(), (v - vt as f64).abs());
-        let safe = x != 0.0 && du >= c.margin_u && du <= 1.0 - c.margin_u && dv >= c.margin_v && dv <= 1.0 - c.margin_v;
-        *code = if !(r > 0.0 && r < c.max_range_f64) {
-            SKIP
-        } else if !safe {
-            EXACT
-        } else {
-            (vt.clamp(0, hi - 1) * wi + ut.clamp(0, wi - 1)) as u32
-        };
+        *code = fast_code(x, y, z, r > 0.0 && r < c.max_range_f64, &c);
         *range = r;
     }
 }
