@@ -146,6 +146,12 @@ fn images(seq: &Sequence, pre: &Preprocess, limits: &DecodeLimits, label: &str) 
 }
 
 /// Loads the training sequences: images and cached overlap positives.
+/// The distance beyond which frames are negatives unchecked: `--negative-distance`, by default
+/// twice `--gt-radius`, and never inside the radius (where overlap is known).
+fn negative_distance(a: &Args) -> f64 {
+    a.negative_distance.unwrap_or(2.0 * a.gt_radius).max(a.gt_radius)
+}
+
 fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimits) -> anyhow::Result<TrainSet> {
     let params = overlap_params(a, pre);
     let (h, w) = (pre.sensor.height, pre.sensor.width);
@@ -157,7 +163,7 @@ fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimit
         sequence: Vec::new(),
         position: Vec::new(),
         radius: a.gt_radius,
-        negative_distance: a.negative_distance.unwrap_or(2.0 * a.gt_radius).max(a.gt_radius),
+        negative_distance: negative_distance(a),
     };
     for (dir, seq) in a.train.iter().zip(seqs) {
         let start = set.positives.len();
@@ -268,7 +274,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "seed": a.seed, "positives": a.positives, "negatives": a.negatives, "margin": a.margin,
         "lr": a.lr, "lr_step": a.lr_step, "lr_gamma": a.lr_gamma,
         "overlap_threshold": a.overlap_threshold, "tau": a.tau, "gt_radius": a.gt_radius,
-        "negative_distance": a.negative_distance.unwrap_or(2.0 * a.gt_radius),
+        "negative_distance": negative_distance(&a),
     });
     let (mut trainer, mut pos) = match &a.resume {
         Some(p) => {
