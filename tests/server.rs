@@ -11,12 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// Plain HTTP/1.1, as curl speaks it.
-trait Http {
-    fn http(&self, method: &str, path: &str, ctype: &str, body: &[u8]) -> (u16, String);
-    fn json(&self, method: &str, path: &str, body: &serde_json::Value) -> (u16, serde_json::Value);
-}
-
-impl Http for Server {
+impl Server {
     /// A minimal HTTP/1.1 request: (status, body).
     fn http(&self, method: &str, path: &str, ctype: &str, body: &[u8]) -> (u16, String) {
         let mut s = TcpStream::connect(&self.http).unwrap();
