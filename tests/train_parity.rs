@@ -41,12 +41,7 @@ fn loss_and_every_gradient_match_pytorch() {
         };
         let e = rel_err(got, want);
         report.push(format!("{tensor}: {e:.2e}"));
-        // The cluster-bias gradient is a sum over 900 tokens of softmax-backward rows that each
-        // sum to zero: summing |terms| gives ~1000x the result, so the reference's own f32
-        // rounding and the last-bit differences of its forward pass show up at ~3e-3 there.
-        // Ours moves by 3e-5 between f32 and f64 accumulation, so the gap is the reference's.
-        let tol = if tensor == "net_vlad.cluster_biases" { 5e-3 } else { 1e-3 };
-        assert!(e < tol, "gradient of {tensor}: relative error {e} (all: {report:?})");
+        assert!(e < 1e-3, "gradient of {tensor}: relative error {e} (all: {report:?})");
         checked += 1;
     }
     assert_eq!(checked, Variant::Kitti64.tensors().len(), "every used tensor has a golden gradient");

@@ -48,12 +48,13 @@ pub struct Tape {
     /// convLast2 after ReLU, before the L2 normalization (`N x 1024`), and after it.
     pub(crate) g: Vec<f32>,
     pub(crate) gn: Vec<f32>,
-    /// NetVLAD: soft assignments (`N x 64`), their per-image sums, the per-cluster norms before
-    /// intra-normalization, the norm before the global normalization, the normalized VLAD
-    /// (`B x 65536`), hidden1's output, the gate logits and the gated output before the final L2.
+    /// NetVLAD: soft assignments (`N x 64`), their per-image sums, the VLAD before
+    /// intra-normalization (`B x 65536`), the norm before the global normalization, the
+    /// normalized VLAD (`B x 65536`), hidden1's output, the gate logits and the gated output
+    /// before the final L2.
     pub(crate) act: Vec<f32>,
     pub(crate) asum: Vec<f32>,
-    pub(crate) colnorm: Vec<f32>,
+    pub(crate) vlad_raw: Vec<f32>,
     pub(crate) vnorm: Vec<f32>,
     pub(crate) v2: Vec<f32>,
     pub(crate) o: Vec<f32>,
@@ -388,7 +389,6 @@ impl NetVlad {
             rm(&self.hidden1, flat, DESC_DIM).transpose(),
         );
         let mut dvlad = vec![0f32; flat];
-        let mut v1 = vec![0f32; flat];
         let mut da = vec![0f32; w * CLUSTERS];
         for s in 0..b {
             let v2 = &tape.v2[s * flat..(s + 1) * flat];
@@ -399,19 +399,28 @@ impl NetVlad {
             let dot = v2.iter().zip(dv2).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>() as f32;
             for i in 0..flat {
                 dvlad[i] = (dv2[i] - v2[i] * dot) / vn;
-                v1[i] = v2[i] * vn;
             }
-            // intra-normalization: each cluster's column over the features
-            let colnorm = &tape.colnorm[s * CLUSTERS..(s + 1) * CLUSTERS];
+            // intra-normalization: each cluster's column c over the features, against the VLAD
+            // exactly as the forward pass computed it. Further down, the cluster-bias gradient
+            // sums terms whose total is raw_c . draw_c, which is zero by construction; draw_c must
+            // be orthogonal to that very column (norm and dot in f64), or the zero comes back as
+            // rounding noise as large as the gradient's smaller entries (3e-3 relative to PyTorch
+            // in f64 when this projected against the normalized VLAD times its norm).
+            let raw = &tape.vlad_raw[s * flat..(s + 1) * flat];
+            let mut norm2 = [0f64; CLUSTERS];
             let mut cdot = [0f64; CLUSTERS];
-            for (vr, dr) in v1.chunks_exact(CLUSTERS).zip(dvlad.chunks_exact(CLUSTERS)) {
+            for (vr, dr) in raw.chunks_exact(CLUSTERS).zip(dvlad.chunks_exact(CLUSTERS)) {
                 for c in 0..CLUSTERS {
+                    norm2[c] += vr[c] as f64 * vr[c] as f64;
                     cdot[c] += vr[c] as f64 * dr[c] as f64;
                 }
             }
-            for (vr, dr) in v1.chunks_exact(CLUSTERS).zip(dvlad.chunks_exact_mut(CLUSTERS)) {
+            // F.normalize divides by max(|raw|, 1e-12), as the forward pass does
+            let norm = norm2.map(|n| n.sqrt().max(1e-12));
+            let proj: [f64; CLUSTERS] = std::array::from_fn(|c| cdot[c] / (norm[c] * norm[c]));
+            for (vr, dr) in raw.chunks_exact(CLUSTERS).zip(dvlad.chunks_exact_mut(CLUSTERS)) {
                 for c in 0..CLUSTERS {
-                    dr[c] = (dr[c] - vr[c] * cdot[c] as f32) / colnorm[c];
+                    dr[c] = ((dr[c] as f64 - vr[c] as f64 * proj[c]) / norm[c]) as f32;
                 }
             }
             // vlad = x^T a - asum * W2

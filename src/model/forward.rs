@@ -413,7 +413,7 @@ impl NetVlad {
         if let Some(t) = tape.as_mut() {
             t.act.resize(b * w * CLUSTERS, 0.0);
             t.asum.resize(b * CLUSTERS, 0.0);
-            t.colnorm.resize(b * CLUSTERS, 0.0);
+            t.vlad_raw.resize(b * flat, 0.0);
             t.vnorm.resize(b, 0.0);
         }
         bufs.act.resize(w * CLUSTERS, 0.0);
@@ -452,6 +452,9 @@ impl NetVlad {
                     *v -= a * w2;
                 }
             }
+            if let Some(t) = tape.as_mut() {
+                t.vlad_raw[s * flat..(s + 1) * flat].copy_from_slice(vlad);
+            }
             // normalize each cluster's column over the features, then the flattened whole
             let mut norms = [0f32; CLUSTERS];
             for vrow in vlad.chunks_exact(CLUSTERS) {
@@ -468,9 +471,6 @@ impl NetVlad {
             if let Some(t) = tape.as_mut() {
                 t.act[s * w * CLUSTERS..(s + 1) * w * CLUSTERS].copy_from_slice(&bufs.act);
                 t.asum[s * CLUSTERS..(s + 1) * CLUSTERS].copy_from_slice(&asum);
-                for (c, n) in t.colnorm[s * CLUSTERS..(s + 1) * CLUSTERS].iter_mut().zip(&norms) {
-                    *c = n.sqrt().max(1e-12);
-                }
                 t.vnorm[s] = vlad.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
             }
             kernels::l2_normalize_rows(vlad, flat);
