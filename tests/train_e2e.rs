@@ -98,4 +98,23 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
         .arg(&desc)
         .arg(s2.join("velodyne/000000.bin")));
     assert!(desc.is_file());
+
+    // two sessions of the town in one frame: each session's frames also get positives among the
+    // other's scans of the same place (cached per pair of sequences), which tuples then draw from
+    let shared = tmp.path().join("shared");
+    let mut c = overlapd();
+    c.arg("train").arg("--train").arg(&s1).arg(&s2).arg("--shared-frame").arg("--sensor").arg(&sensor);
+    run(c.arg("--out").arg(&shared).args(["--max-tuples", "2", "--epochs", "1"]));
+    assert_eq!(log(&shared)["settings"]["shared_frame"], true);
+    for dir in [&s1, &s2] {
+        let cache = std::fs::read_dir(dir.join("overlapd-gt"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.file_name().unwrap().to_string_lossy().starts_with("positives_in_"))
+            .expect("cross-session positives cached");
+        let cross: Vec<Vec<usize>> = serde_json::from_slice(&std::fs::read(&cache).unwrap()).unwrap();
+        let with = cross.iter().filter(|c| !c.is_empty()).count();
+        assert!(with >= cross.len() / 4, "{with} of {} frames have positives in the other session", cross.len());
+        assert!(cross.iter().flatten().all(|&j| j < 240), "positions within the other session");
+    }
 }

@@ -83,6 +83,12 @@ pub struct Args {
     /// --gt-radius and this are never negatives (their overlap is unknown) [default: 2 x --gt-radius].
     #[arg(long)]
     pub negative_distance: Option<f64>,
+    /// The --train sequences' poses are in one frame (sessions of one `overlapd simulate` town,
+    /// or drives registered to one map): positives and negatives are drawn from all of them, so a
+    /// query's positives include the other drives' scans of its place. Without it, each
+    /// sequence's poses are its own and tuples stay within a sequence.
+    #[arg(long)]
+    pub shared_frame: bool,
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -165,26 +171,47 @@ fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimit
         radius: a.gt_radius,
         negative_distance: negative_distance(a),
     };
-    for (dir, seq) in a.train.iter().zip(seqs) {
-        let start = set.positives.len();
+    let starts: Vec<usize> = seqs.iter().scan(0, |n, s| Some(std::mem::replace(n, *n + s.frames.len()))).collect();
+    let total: usize = seqs.iter().map(|s| s.frames.len()).sum();
+    let settings = format!(
+        "tau{}_max{}_thr{}_r{}_{}",
+        a.tau,
+        a.overlap_max_range,
+        a.overlap_threshold,
+        a.gt_radius,
+        pre.sensor.describe().replace(':', "_")
+    );
+    for (i, (dir, seq)) in a.train.iter().zip(seqs).enumerate() {
         let n = seq.frames.len();
-        let key = format!(
-            "positives_tau{}_max{}_thr{}_r{}_{}",
-            a.tau,
-            a.overlap_max_range,
-            a.overlap_threshold,
-            a.gt_radius,
-            pre.sensor.describe().replace(':', "_")
-        );
-        let cache = overlapd::eval::cache_path(dir, &a.out, &key);
-        let pos = overlapd::eval::cached_gt(&cache, n, || {
-            let pb = super::common::progress(n as u64, "overlap");
-            let p = overlap::positives(seq, &params, a.overlap_threshold, a.gt_radius, &|| pb.inc(1));
-            pb.finish_and_clear();
-            p
-        })?;
-        set.positives.extend(pos.into_iter().map(|p| p.into_iter().map(|j| j + start).collect::<Vec<_>>()));
-        set.sequence.extend(std::iter::repeat_n(start..start + n, n));
+        let mut pos = vec![Vec::new(); n];
+        // positives within the sequence, then (shared frame) in each other sequence, each
+        // cached beside the query sequence; the other sequence is in the key by its path
+        let others: Vec<usize> = if a.shared_frame { (0..seqs.len()).collect() } else { vec![i] };
+        for j in others {
+            let key = match j == i {
+                true => format!("positives_{settings}"),
+                false => {
+                    let other = a.train[j].canonicalize().unwrap_or(a.train[j].clone()).display().to_string();
+                    format!("positives_in_{:016x}_{settings}", overlapd::model::weights::fnv1a64(other.as_bytes()))
+                }
+            };
+            let cache = overlapd::eval::cache_path(dir, &a.out, &key);
+            let label = if j == i { "overlap".to_string() } else { format!("overlap {}/{}", i + 1, j + 1) };
+            let found = overlapd::eval::cached_gt(&cache, n, || {
+                let pb = super::common::progress(n as u64, &label);
+                let p =
+                    overlap::positives_between(seq, &seqs[j], &params, a.overlap_threshold, a.gt_radius, &|| pb.inc(1));
+                pb.finish_and_clear();
+                p
+            })?;
+            for (p, f) in pos.iter_mut().zip(found) {
+                p.extend(f.into_iter().map(|k| k + starts[j]));
+            }
+        }
+        pos.iter_mut().for_each(|p| p.sort_unstable());
+        set.positives.extend(pos);
+        let pool = if a.shared_frame { 0..total } else { starts[i]..starts[i] + n };
+        set.sequence.extend(std::iter::repeat_n(pool, n));
         set.position.extend(seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]));
         set.images.extend(images(seq, pre, limits, "images")?);
     }
@@ -260,7 +287,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .train
         .iter()
         .map(|d| {
-            let s = Sequence::open(d, PoseFrame::FirstFrame, None)?;
+            let frame = if a.shared_frame { PoseFrame::Absolute } else { PoseFrame::FirstFrame };
+            let s = Sequence::open(d, frame, None)?;
             anyhow::ensure!(!s.frames.is_empty(), "--train {}: no scans in velodyne/", d.display());
             Ok(s)
         })
@@ -268,7 +296,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(v) = &a.val {
         Sequence::open(v, PoseFrame::FirstFrame, None)?;
     }
-    let settings = serde_json::json!({
+    let mut settings = serde_json::json!({
         "train": a.train.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         "sensor": pre.sensor.describe(), "max_range": pre.max_range, "png8": pre.png8,
         "seed": a.seed, "positives": a.positives, "negatives": a.negatives, "margin": a.margin,
@@ -276,6 +304,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "overlap_threshold": a.overlap_threshold, "tau": a.tau, "gt_radius": a.gt_radius,
         "negative_distance": negative_distance(&a),
     });
+    // only when set, so that checkpoints written before the flag existed still resume
+    if a.shared_frame {
+        settings["shared_frame"] = true.into();
+    }
     let (mut trainer, mut pos) = match &a.resume {
         Some(p) => {
             let (t, pos) = train::load_checkpoint(p)?;

@@ -157,30 +157,103 @@ pub fn positives(
     radius: f64,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<Vec<usize>>> {
-    let clouds: Vec<Vec<[f32; 3]>> = seq
+    positives_between(seq, seq, p, threshold, radius, progress)
+}
+
+/// [`positives`] of the frames of `queries` among the frames of `refs` (positions in
+/// `refs.frames`), for two drives whose poses share one frame. With `queries` and `refs` the same
+/// sequence, a frame is not its own positive. The reference clouds are decoded once and kept in
+/// memory (f32); each query cloud is decoded when its turn comes.
+pub fn positives_between(
+    queries: &Sequence,
+    refs: &Sequence,
+    p: &OverlapParams,
+    threshold: f64,
+    radius: f64,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<Vec<usize>>> {
+    let same = std::ptr::eq(queries, refs);
+    let clouds: Vec<Vec<[f32; 3]>> = refs
         .frames
         .par_iter()
         .map(|f| Ok(load_points(&f.path)?.into_iter().map(|q| [q[0] as f32, q[1] as f32, q[2] as f32]).collect()))
         .collect::<Result<_>>()?;
-    let pos: Vec<[f64; 3]> = seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]).collect();
-    let f64s = |c: &[[f32; 3]]| -> Vec<[f64; 3]> { c.iter().map(|&q| widen(q)).collect() };
-    Ok((0..seq.frames.len())
-        .into_par_iter()
-        .map(|i| {
-            let q = query_image(&f64s(&clouds[i]), p);
-            let out = (0..seq.frames.len())
-                .filter(|&j| j != i && (0..3).map(|k| (pos[i][k] - pos[j][k]).powi(2)).sum::<f64>().sqrt() <= radius)
-                .filter(|&j| {
-                    let points = clouds[j].iter().map(|&q| widen(q));
-                    overlap_points(&q, &seq.frames[i].pose, points, &seq.frames[j].pose, p) > threshold
-                })
+    let position = |f: &super::dataset::Frame| [f.pose[0][3], f.pose[1][3], f.pose[2][3]];
+    let pos: Vec<[f64; 3]> = refs.frames.iter().map(position).collect();
+    queries
+        .frames
+        .par_iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let at = position(f);
+            let near: Vec<usize> = (0..refs.frames.len())
+                .filter(|&j| !(same && j == i))
+                .filter(|&j| (0..3).map(|k| (at[k] - pos[j][k]).powi(2)).sum::<f64>().sqrt() <= radius)
                 .collect();
+            let out = if near.is_empty() {
+                near
+            } else {
+                let points = if same { clouds[i].iter().map(|&q| widen(q)).collect() } else { load_points(&f.path)? };
+                let q = query_image(&points, p);
+                near.into_iter()
+                    .filter(|&j| {
+                        let points = clouds[j].iter().map(|&q| widen(q));
+                        overlap_points(&q, &f.pose, points, &refs.frames[j].pose, p) > threshold
+                    })
+                    .collect()
+            };
             progress();
-            out
+            Ok(out)
         })
-        .collect())
+        .collect()
 }
 
 fn widen(q: [f32; 3]) -> [f64; 3] {
     [q[0] as f64, q[1] as f64, q[2] as f64]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::dataset::PoseFrame;
+    use crate::sim::{lidar::Lidar, write_sequence, SimConfig};
+
+    fn drive(dir: &std::path::Path, session: u64, frames: usize) -> Sequence {
+        let cfg = SimConfig { seed: 4, session, frames, step: 3.0, lidar: Lidar::new(SensorProfile::haomo32()) };
+        write_sequence(dir, &cfg, &|| ()).unwrap();
+        Sequence::open(dir, PoseFrame::Absolute, None).unwrap()
+    }
+
+    #[test]
+    fn positives_between_two_drives_follow_the_same_rules_as_within_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let one = drive(&tmp.path().join("s1"), 1, 24);
+        let p = OverlapParams { sensor: SensorProfile::haomo32(), ..OverlapParams::default() };
+        let within = positives(&one, &p, 0.3, 15.0, &|| ()).unwrap();
+        // the same drive as a second sequence: query clouds decoded on the fly instead of
+        // taken from the reference set, and a frame now finds itself (overlap 1)
+        let copy = one.clone();
+        let between = positives_between(&one, &copy, &p, 0.3, 15.0, &|| ()).unwrap();
+        for (i, (w, b)) in within.iter().zip(&between).enumerate() {
+            let mut want = w.clone();
+            want.push(i);
+            want.sort_unstable();
+            assert_eq!(b, &want, "frame {i}");
+        }
+        assert!(within.iter().any(|w| w.len() >= 2), "consecutive frames 3 m apart overlap");
+        // session 2 starts half a 223 m lap on and drives the other way, with its own parked
+        // cars: the two 72 m drives share about 33 m of street, and positives lie within the radius
+        let two = drive(&tmp.path().join("s2"), 2, 24);
+        let cross = positives_between(&two, &one, &p, 0.3, 15.0, &|| ()).unwrap();
+        assert_eq!(cross.len(), two.frames.len());
+        let found = cross.iter().filter(|c| !c.is_empty()).count();
+        assert!((5..=16).contains(&found), "{found} of 24 session-2 frames have positives in session 1: {cross:?}");
+        for (f, c) in two.frames.iter().zip(&cross) {
+            for &j in c {
+                let g = &one.frames[j].pose;
+                let d = (0..3).map(|k| (f.pose[k][3] - g[k][3]).powi(2)).sum::<f64>().sqrt();
+                assert!(d <= 15.0, "a positive {d} m away");
+            }
+        }
+    }
 }
