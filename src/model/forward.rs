@@ -416,64 +416,82 @@ impl NetVlad {
             t.vlad_raw.resize(b * flat, 0.0);
             t.vnorm.resize(b, 0.0);
         }
-        bufs.act.resize(w * CLUSTERS, 0.0);
+        bufs.act.resize(b * w * CLUSTERS, 0.0);
         bufs.vlad.resize(b * flat, 0.0);
-        for s in 0..b {
-            let xs = rm(&x[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES], w, VLAD_FEATURES);
-            // soft assignment: softmax(x W + b) over clusters
-            matmul(
-                rm_mut(&mut bufs.act, w, CLUSTERS),
-                Accum::Replace,
-                xs,
-                rm(&self.cluster_w, VLAD_FEATURES, CLUSTERS),
-                1.0,
-                par(),
-            );
-            kernels::add_bias_rows(&mut bufs.act, &self.cluster_b);
-            kernels::softmax_rows(&mut bufs.act, CLUSTERS, 1.0);
-            // vlad (features x clusters) = x^T a - sum(a) * W2
-            let vlad = &mut bufs.vlad[s * flat..(s + 1) * flat];
-            matmul(
-                rm_mut(vlad, VLAD_FEATURES, CLUSTERS),
-                Accum::Replace,
-                xs.transpose(),
-                rm(&bufs.act, w, CLUSTERS),
-                1.0,
-                par(),
-            );
-            let mut asum = [0f32; CLUSTERS];
-            for row in bufs.act.chunks_exact(CLUSTERS) {
-                for (a, r) in asum.iter_mut().zip(row) {
-                    *a += r;
+        // soft assignment of every token: softmax(x W + b) over clusters, per block of rows
+        row_blocks_matmul(
+            &mut bufs.act,
+            false,
+            rm(&x[..b * w * VLAD_FEATURES], b * w, VLAD_FEATURES),
+            rm(&self.cluster_w, VLAD_FEATURES, CLUSTERS),
+            |rows| {
+                kernels::add_bias_rows(rows, &self.cluster_b);
+                kernels::softmax_rows(rows, CLUSTERS, 1.0);
+            },
+        );
+        // per image, vlad (features x clusters) = x^T a - sum(a) * W2: images in parallel, each
+        // a sequential product (one image: a parallel product)
+        let inner = if b > 1 { Par::Seq } else { par() };
+        let sums: Vec<[f32; CLUSTERS]> = bufs
+            .vlad
+            .par_chunks_mut(flat)
+            .zip(bufs.act.par_chunks(w * CLUSTERS))
+            .enumerate()
+            .map(|(s, (vlad, act))| {
+                let xs = rm(&x[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES], w, VLAD_FEATURES);
+                matmul(
+                    rm_mut(vlad, VLAD_FEATURES, CLUSTERS),
+                    Accum::Replace,
+                    xs.transpose(),
+                    rm(act, w, CLUSTERS),
+                    1.0,
+                    inner,
+                );
+                let mut asum = [0f32; CLUSTERS];
+                for row in act.chunks_exact(CLUSTERS) {
+                    for (a, r) in asum.iter_mut().zip(row) {
+                        *a += r;
+                    }
                 }
-            }
-            for (vrow, w2row) in vlad.chunks_exact_mut(CLUSTERS).zip(self.cluster_w2.chunks_exact(CLUSTERS)) {
-                for ((v, a), w2) in vrow.iter_mut().zip(&asum).zip(w2row) {
-                    *v -= a * w2;
+                for (vrow, w2row) in vlad.chunks_exact_mut(CLUSTERS).zip(self.cluster_w2.chunks_exact(CLUSTERS)) {
+                    for ((v, a), w2) in vrow.iter_mut().zip(&asum).zip(w2row) {
+                        *v -= a * w2;
+                    }
                 }
+                asum
+            })
+            .collect();
+        if let Some(t) = tape.as_mut() {
+            t.act.copy_from_slice(&bufs.act);
+            t.vlad_raw.copy_from_slice(&bufs.vlad);
+            for (dst, a) in t.asum.chunks_exact_mut(CLUSTERS).zip(&sums) {
+                dst.copy_from_slice(a);
             }
-            if let Some(t) = tape.as_mut() {
-                t.vlad_raw[s * flat..(s + 1) * flat].copy_from_slice(vlad);
-            }
-            // normalize each cluster's column over the features, then the flattened whole
-            let mut norms = [0f32; CLUSTERS];
-            for vrow in vlad.chunks_exact(CLUSTERS) {
-                for (nrm, v) in norms.iter_mut().zip(vrow) {
-                    *nrm += v * v;
+        }
+        // normalize each cluster's column over the features, then the flattened whole
+        let vnorm: Vec<f32> = bufs
+            .vlad
+            .par_chunks_mut(flat)
+            .map(|vlad| {
+                let mut norms = [0f32; CLUSTERS];
+                for vrow in vlad.chunks_exact(CLUSTERS) {
+                    for (nrm, v) in norms.iter_mut().zip(vrow) {
+                        *nrm += v * v;
+                    }
                 }
-            }
-            let inv: Vec<f32> = norms.iter().map(|n| 1.0 / n.sqrt().max(1e-12)).collect();
-            for vrow in vlad.chunks_exact_mut(CLUSTERS) {
-                for (v, i) in vrow.iter_mut().zip(&inv) {
-                    *v *= i;
+                let inv: Vec<f32> = norms.iter().map(|n| 1.0 / n.sqrt().max(1e-12)).collect();
+                for vrow in vlad.chunks_exact_mut(CLUSTERS) {
+                    for (v, i) in vrow.iter_mut().zip(&inv) {
+                        *v *= i;
+                    }
                 }
-            }
-            if let Some(t) = tape.as_mut() {
-                t.act[s * w * CLUSTERS..(s + 1) * w * CLUSTERS].copy_from_slice(&bufs.act);
-                t.asum[s * CLUSTERS..(s + 1) * CLUSTERS].copy_from_slice(&asum);
-                t.vnorm[s] = vlad.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-            }
-            kernels::l2_normalize_rows(vlad, flat);
+                let n = vlad.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+                kernels::l2_normalize_rows(vlad, flat);
+                n
+            })
+            .collect();
+        if let Some(t) = tape.as_mut() {
+            t.vnorm.copy_from_slice(&vnorm);
         }
         // hidden1: B x 65536 @ 65536 x 256. The 67 MB matrix is read once for the whole batch;
         // the reduction dimension is split across threads so they stream it in parallel.

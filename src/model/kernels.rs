@@ -271,11 +271,18 @@ mod avx2 {
     pub unsafe fn softmax_row(row: &mut [f32], scale: f32) {
         let n8 = row.len() / 8 * 8;
         let p = row.as_mut_ptr();
-        let mut m = _mm256_set1_ps(f32::NEG_INFINITY);
-        for i in (0..n8).step_by(8) {
-            m = _mm256_max_ps(m, _mm256_loadu_ps(p.add(i)));
+        // the maximum is exact in any order: four chains, so that it runs at load speed
+        let mut m = [_mm256_set1_ps(f32::NEG_INFINITY); 4];
+        let n32 = n8 / 32 * 32;
+        for i in (0..n32).step_by(32) {
+            for (j, mj) in m.iter_mut().enumerate() {
+                *mj = _mm256_max_ps(*mj, _mm256_loadu_ps(p.add(i + 8 * j)));
+            }
         }
-        let mut mx = hmax(m);
+        for i in (n32..n8).step_by(8) {
+            m[0] = _mm256_max_ps(m[0], _mm256_loadu_ps(p.add(i)));
+        }
+        let mut mx = hmax(_mm256_max_ps(_mm256_max_ps(m[0], m[1]), _mm256_max_ps(m[2], m[3])));
         for &v in &row[n8..] {
             mx = mx.max(v);
         }
