@@ -47,6 +47,17 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     let e =
         fails(&mut train(&["--init", "random:7:kitti64", "--epochs", "1"], &sensor, &s1, &s2, &tmp.path().join("x")));
     assert!(e.contains("kitti64") && e.contains("32 rows"), "{e}");
+    let e = fails(
+        overlapd()
+            .arg("train")
+            .arg("--train")
+            .arg(&s1)
+            .arg(&s1)
+            .arg("--shared-frame")
+            .arg("--out")
+            .arg(tmp.path().join("x")),
+    );
+    assert!(e.contains("one sequence") && e.contains("s1"), "{e}");
 
     let full = tmp.path().join("full");
     run(&mut train(&["--epochs", "3"], &sensor, &s1, &s2, &full));

@@ -196,7 +196,8 @@ fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimit
                 }
             };
             let cache = overlapd::eval::cache_path(dir, &a.out, &key);
-            let label = if j == i { "overlap".to_string() } else { format!("overlap {}/{}", i + 1, j + 1) };
+            let name = |k: usize| a.train[k].file_name().unwrap_or_default().to_string_lossy().into_owned();
+            let label = if j == i { "overlap".to_string() } else { format!("overlap {} in {}", name(i), name(j)) };
             let found = overlapd::eval::cached_gt(&cache, n, || {
                 let pb = super::common::progress(n as u64, &label);
                 let p =
@@ -293,6 +294,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             Ok(s)
         })
         .collect::<anyhow::Result<_>>()?;
+    if a.shared_frame {
+        let mut seen = std::collections::BTreeMap::new();
+        for d in &a.train {
+            let c = d.canonicalize().unwrap_or(d.clone());
+            if let Some(first) = seen.insert(c, d) {
+                anyhow::bail!(
+                    "--train {} and {} are one sequence; with --shared-frame its scans would be their own positives",
+                    first.display(),
+                    d.display()
+                );
+            }
+        }
+    }
     if let Some(v) = &a.val {
         Sequence::open(v, PoseFrame::FirstFrame, None)?;
     }

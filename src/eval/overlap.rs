@@ -161,8 +161,8 @@ pub fn positives(
 }
 
 /// [`positives`] of the frames of `queries` among the frames of `refs` (positions in
-/// `refs.frames`), for two drives whose poses share one frame. With `queries` and `refs` the same
-/// sequence, a frame is not its own positive. The reference clouds are decoded once and kept in
+/// `refs.frames`), for two drives whose poses share one frame. When `queries` and `refs` are one
+/// reference to one sequence (as [`positives`] passes it), a frame is not its own positive. The reference clouds are decoded once and kept in
 /// memory (f32); each query cloud is decoded when its turn comes.
 pub fn positives_between(
     queries: &Sequence,
