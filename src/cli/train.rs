@@ -213,7 +213,7 @@ fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimit
         set.positives.extend(pos);
         let pool = if a.shared_frame { 0..total } else { starts[i]..starts[i] + n };
         set.sequence.extend(std::iter::repeat_n(pool, n));
-        set.position.extend(seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]));
+        set.position.extend(seq.frames.iter().map(|f| f.position()));
         set.images.extend(images(seq, pre, limits, "images")?);
     }
     Ok(set)

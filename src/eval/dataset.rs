@@ -149,6 +149,18 @@ pub struct Frame {
     pub time: Option<f64>,
 }
 
+impl Frame {
+    /// The LiDAR's position, metres.
+    pub fn position(&self) -> [f64; 3] {
+        [self.pose[0][3], self.pose[1][3], self.pose[2][3]]
+    }
+}
+
+/// Euclidean distance between two positions, metres.
+pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
+}
+
 /// A sequence in the KITTI layout.
 #[derive(Clone, Debug)]
 pub struct Sequence {

@@ -5,7 +5,7 @@
 //! valid counts ([`Normalization::Min`], the paper's Eq. 7). The whole computation runs in f64,
 //! as the reference's `load_vertex` yields float64 points.
 
-use super::dataset::{apply, inv_rigid, mul, Pose, Sequence};
+use super::dataset::{apply, distance, inv_rigid, mul, Frame, Pose, Sequence};
 use crate::error::Result;
 use crate::scan::project::{project_f64, project_f64_points};
 use crate::scan::{decode_file, DecodeLimits, Decoded, SensorProfile};
@@ -121,16 +121,12 @@ pub fn loop_ground_truth(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<Vec<usize>>> {
     let n = seq.frames.len();
-    let pos: Vec<[f64; 3]> = seq.frames.iter().map(|f| [f.pose[0][3], f.pose[1][3], f.pose[2][3]]).collect();
+    let pos: Vec<[f64; 3]> = seq.frames.iter().map(Frame::position).collect();
     (0..n)
         .into_par_iter()
         .map(|i| {
-            let cands: Vec<usize> = (0..i.saturating_sub(exclude_recent))
-                .filter(|&j| {
-                    let d = (0..3).map(|k| (pos[i][k] - pos[j][k]).powi(2)).sum::<f64>().sqrt();
-                    d <= radius
-                })
-                .collect();
+            let cands: Vec<usize> =
+                (0..i.saturating_sub(exclude_recent)).filter(|&j| distance(pos[i], pos[j]) <= radius).collect();
             let mut gt = Vec::new();
             if !cands.is_empty() {
                 let q = query_image(&load_points(&seq.frames[i].path)?, p);
@@ -162,8 +158,9 @@ pub fn positives(
 
 /// [`positives`] of the frames of `queries` among the frames of `refs` (positions in
 /// `refs.frames`), for two drives whose poses share one frame. When `queries` and `refs` are one
-/// reference to one sequence (as [`positives`] passes it), a frame is not its own positive. The reference clouds are decoded once and kept in
-/// memory (f32); each query cloud is decoded when its turn comes.
+/// reference to one sequence (as [`positives`] passes it), a frame is not its own positive. The
+/// reference clouds are decoded once and kept in memory (f32); each query cloud is decoded when
+/// its turn comes.
 pub fn positives_between(
     queries: &Sequence,
     refs: &Sequence,
@@ -178,18 +175,15 @@ pub fn positives_between(
         .par_iter()
         .map(|f| Ok(load_points(&f.path)?.into_iter().map(|q| [q[0] as f32, q[1] as f32, q[2] as f32]).collect()))
         .collect::<Result<_>>()?;
-    let position = |f: &super::dataset::Frame| [f.pose[0][3], f.pose[1][3], f.pose[2][3]];
-    let pos: Vec<[f64; 3]> = refs.frames.iter().map(position).collect();
+    let pos: Vec<[f64; 3]> = refs.frames.iter().map(Frame::position).collect();
     queries
         .frames
         .par_iter()
         .enumerate()
         .map(|(i, f)| {
-            let at = position(f);
-            let near: Vec<usize> = (0..refs.frames.len())
-                .filter(|&j| !(same && j == i))
-                .filter(|&j| (0..3).map(|k| (at[k] - pos[j][k]).powi(2)).sum::<f64>().sqrt() <= radius)
-                .collect();
+            let at = f.position();
+            let near: Vec<usize> =
+                (0..refs.frames.len()).filter(|&j| !(same && j == i) && distance(at, pos[j]) <= radius).collect();
             let out = if near.is_empty() {
                 near
             } else {
@@ -250,8 +244,7 @@ mod tests {
         assert!((5..=16).contains(&found), "{found} of 24 session-2 frames have positives in session 1: {cross:?}");
         for (f, c) in two.frames.iter().zip(&cross) {
             for &j in c {
-                let g = &one.frames[j].pose;
-                let d = (0..3).map(|k| (f.pose[k][3] - g[k][3]).powi(2)).sum::<f64>().sqrt();
+                let d = distance(f.position(), one.frames[j].position());
                 assert!(d <= 15.0, "a positive {d} m away");
             }
         }

@@ -41,7 +41,7 @@ impl TrainSet {
         if f == q || self.positives[q].binary_search(&f).is_ok() {
             return false;
         }
-        let d = (0..3).map(|k| (self.position[q][k] - self.position[f][k]).powi(2)).sum::<f64>().sqrt();
+        let d = crate::eval::dataset::distance(self.position[q], self.position[f]);
         d <= self.radius || d > self.negative_distance
     }
 
