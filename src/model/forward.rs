@@ -468,7 +468,9 @@ impl NetVlad {
                 dst.copy_from_slice(a);
             }
         }
-        // normalize each cluster's column over the features, then the flattened whole
+        // normalize each cluster's column over the features, then the flattened whole (its norm
+        // kept for training only)
+        let keep = tape.is_some();
         let vnorm: Vec<f32> = bufs
             .vlad
             .par_chunks_mut(flat)
@@ -485,7 +487,7 @@ impl NetVlad {
                         *v *= i;
                     }
                 }
-                let n = vlad.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+                let n = if keep { vlad.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12) } else { 0.0 };
                 kernels::l2_normalize_rows(vlad, flat);
                 n
             })
