@@ -16,12 +16,18 @@ fn simulated_loop_closure_beats_a_shuffled_control() {
     let seq = tmp.path().join("town");
     // 3 laps of 2 m steps: forward, a lane over, then reverse
     run(overlapd()
-        .args(["simulate", "--frames", "330", "--step", "2", "--sensor", "haomo32", "--seed", "3", "--out"])
+        .args([
+            "simulate", "--world", "town", "--frames", "330", "--step", "2", "--sensor", "haomo32", "--seed", "3",
+            "--out",
+        ])
         .arg(&seq));
     // deterministic: the same seed writes the same bytes
     let again = tmp.path().join("again");
     run(overlapd()
-        .args(["simulate", "--frames", "3", "--step", "2", "--sensor", "haomo32", "--seed", "3", "--out"])
+        .args([
+            "simulate", "--world", "town", "--frames", "3", "--step", "2", "--sensor", "haomo32", "--seed", "3",
+            "--out",
+        ])
         .arg(&again));
     assert_eq!(
         std::fs::read(seq.join("velodyne/000002.bin")).unwrap(),

@@ -33,7 +33,20 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
     for (dir, session) in [(&s1, "1"), (&s2, "2")] {
         run(overlapd()
-            .args(["simulate", "--frames", "240", "--step", "2", "--seed", "5", "--session", session, "--sensor"])
+            .args([
+                "simulate",
+                "--world",
+                "town",
+                "--frames",
+                "240",
+                "--step",
+                "2",
+                "--seed",
+                "5",
+                "--session",
+                session,
+                "--sensor",
+            ])
             .arg(&sensor)
             .arg("--out")
             .arg(dir));

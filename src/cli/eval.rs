@@ -3,10 +3,11 @@
 
 use super::common::PreprocessArgs;
 use anyhow::Context;
-use overlapd::eval::dataset::{PoseFrame, Sequence};
+use overlapd::eval::dataset::{planar_distance, PoseFrame, Sequence};
 use overlapd::eval::metrics::{self, Candidates, LoopClosure};
 use overlapd::eval::overlap::{self, Normalization, OverlapParams};
 use overlapd::eval::report;
+use overlapd::eval::scan_context::{self, ScanContext};
 use overlapd::index::{Filter, Index};
 use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM};
 use rayon::prelude::*;
@@ -65,9 +66,87 @@ pub struct Args {
     /// Largest N of Recall@N (at least 1% of the database is always computed).
     #[arg(long, default_value_t = 25)]
     pub k: usize,
+    /// A classic baseline evaluated beside the model on the same queries, ground truth and
+    /// metrics: scan-context (Kim and Kim 2018; 20 rings x 60 sectors to 80 m, ring-key
+    /// candidates, column-shift cosine distance). Needs the point clouds.
+    #[arg(long, value_parser = ["scan-context"])]
+    pub baseline: Option<String>,
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+}
+
+/// Scan Context descriptors of a sequence's scans.
+fn scan_contexts(seq: &Sequence, label: &str) -> anyhow::Result<Vec<ScanContext>> {
+    let pb = super::common::progress(seq.frames.len() as u64, label);
+    let out = seq
+        .frames
+        .par_iter()
+        .map(|f| {
+            let pts = overlap::load_points(&f.path)?;
+            pb.inc(1);
+            Ok(ScanContext::new(&pts))
+        })
+        .collect::<overlapd::Result<Vec<_>>>()
+        .context("--baseline scan-context reads the point clouds")?;
+    pb.finish_and_clear();
+    Ok(out)
+}
+
+/// The heading of a LiDAR pose (its x axis in the world), radians.
+fn heading(p: &overlapd::eval::dataset::Pose) -> f64 {
+    p[1][0].atan2(p[0][0])
+}
+
+/// Recall@1 split by revisit direction: a query is a same-direction revisit when its nearest
+/// true reference (planar distance) faces within 90 degrees of it, else a reverse revisit.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+struct DirectionSplit {
+    same_direction_queries: usize,
+    recall_at_1_same_direction: f64,
+    reverse_queries: usize,
+    recall_at_1_reverse: f64,
+}
+
+/// Per query with a true reference: whether the nearest one is a reverse revisit.
+fn reverse_revisits(q: &Sequence, db: &Sequence, truth: &[Vec<usize>]) -> Vec<Option<bool>> {
+    q.frames
+        .iter()
+        .zip(truth)
+        .map(|(f, t)| {
+            let nearest = t.iter().min_by(|&&a, &&b| {
+                let d = |j: usize| planar_distance(f.position(), db.frames[j].position());
+                d(a).total_cmp(&d(b))
+            })?;
+            let mut dh = (heading(&f.pose) - heading(&db.frames[*nearest].pose)).rem_euclid(std::f64::consts::TAU);
+            if dh > std::f64::consts::PI {
+                dh = std::f64::consts::TAU - dh;
+            }
+            Some(dh > std::f64::consts::FRAC_PI_2)
+        })
+        .collect()
+}
+
+fn direction_split(reverse: &[Option<bool>], truth: &[Vec<usize>], cands: &[Candidates]) -> DirectionSplit {
+    let recall = |want: bool| {
+        let qs: Vec<usize> = (0..reverse.len()).filter(|&i| reverse[i] == Some(want)).collect();
+        let hits = qs.iter().filter(|&&i| cands[i].first().is_some_and(|c| truth[i].contains(&c.0))).count();
+        (qs.len(), if qs.is_empty() { 0.0 } else { hits as f64 / qs.len() as f64 })
+    };
+    let ((sn, sr), (rn, rr)) = (recall(false), recall(true));
+    DirectionSplit {
+        same_direction_queries: sn,
+        recall_at_1_same_direction: sr,
+        reverse_queries: rn,
+        recall_at_1_reverse: rr,
+    }
+}
+
+/// What one method (the model or the baseline) scored.
+struct Scored {
+    label: String,
+    metrics: LoopClosure,
+    directions: Option<DirectionSplit>,
 }
 
 fn describe_sequence(
@@ -134,7 +213,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     timings.insert("describe_s", t.elapsed().as_secs_f64());
     let index = Index::from_rows(db);
-    let (title, m) = if let Some(qdir) = &a.query_seq {
+    let (title, scored) = if let Some(qdir) = &a.query_seq {
         let qseq = Sequence::open(qdir, PoseFrame::Absolute, a.query_lidar_poses.as_deref())?;
         let mut q = qseq.clone();
         q.frames = qseq.frames.iter().step_by(10).cloned().collect();
@@ -149,10 +228,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .iter()
                 .map(|f| {
                     (0..seq.frames.len())
-                        .filter(|&j| {
-                            let p = &seq.frames[j].pose;
-                            ((p[0][3] - f.pose[0][3]).powi(2) + (p[1][3] - f.pose[1][3]).powi(2)).sqrt() < d
-                        })
+                        .filter(|&j| planar_distance(seq.frames[j].position(), f.position()) < d)
                         .collect()
                 })
                 .collect(),
@@ -200,7 +276,26 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let cands: Vec<Candidates> =
             hits.into_iter().map(|h| h.into_iter().map(|h| (h.row, h.dist2)).collect()).collect();
         timings.insert("search_s", t.elapsed().as_secs_f64());
-        ("place recognition".to_string(), metrics::place_recognition(seq.frames.len(), &truth, &cands, k))
+        let reverse = reverse_revisits(&q, &seq, &truth);
+        let mut scored = vec![Scored {
+            label: model_label(model.as_ref()),
+            metrics: metrics::place_recognition(seq.frames.len(), &truth, &cands, k),
+            directions: Some(direction_split(&reverse, &truth, &cands)),
+        }];
+        if a.baseline.is_some() {
+            let t = Instant::now();
+            let db_sc = scan_contexts(&seq, "scan context")?;
+            let q_sc = scan_contexts(&q, "scan context queries")?;
+            let cands: Vec<Candidates> =
+                q_sc.par_iter().map(|s| scan_context::search(s, &db_sc, db_sc.len(), k)).collect();
+            timings.insert("baseline_s", t.elapsed().as_secs_f64());
+            scored.push(Scored {
+                label: "Scan Context".into(),
+                metrics: metrics::place_recognition(seq.frames.len(), &truth, &cands, k),
+                directions: Some(direction_split(&reverse, &truth, &cands)),
+            });
+        }
+        ("place recognition".to_string(), scored)
     } else {
         let n = seq.frames.len();
         let t = Instant::now();
@@ -229,33 +324,62 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let t = Instant::now();
         let cands = overlapd::eval::loop_candidates(&index, a.exclude_recent, k);
         timings.insert("search_s", t.elapsed().as_secs_f64());
-        ("loop closure".to_string(), metrics::loop_closure(n, &gt, &cands, k))
+        let mut scored = vec![Scored {
+            label: model_label(model.as_ref()),
+            metrics: metrics::loop_closure(n, &gt, &cands, k),
+            directions: None,
+        }];
+        if a.baseline.is_some() {
+            let t = Instant::now();
+            let sc = scan_contexts(&seq, "scan context")?;
+            let cands: BTreeMap<usize, Candidates> = (0..n)
+                .into_par_iter()
+                .filter_map(|i| {
+                    let db = i.checked_sub(a.exclude_recent).filter(|&d| d > 0)?;
+                    Some((i, scan_context::search(&sc[i], &sc, db, k)))
+                })
+                .collect();
+            timings.insert("baseline_s", t.elapsed().as_secs_f64());
+            scored.push(Scored {
+                label: "Scan Context".into(),
+                metrics: metrics::loop_closure(n, &gt, &cands, k),
+                directions: None,
+            });
+        }
+        ("loop closure".to_string(), scored)
     };
     let name = a.seq_dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    print!("{}", report::table(&format!("{title} on {name} ({} scans)", seq.frames.len()), &m));
+    println!("{title} on {name} ({} scans)", seq.frames.len());
+    print!("{}", report::table(&scored.iter().map(|s| (s.label.as_str(), &s.metrics)).collect::<Vec<_>>()));
+    for s in scored.iter().filter(|s| s.directions.is_some()) {
+        let d = s.directions.unwrap();
+        println!(
+            "  {:<14} Recall@1 same direction {:.4} ({} queries), reverse {:.4} ({} queries)",
+            s.label, d.recall_at_1_same_direction, d.same_direction_queries, d.recall_at_1_reverse, d.reverse_queries
+        );
+    }
     for (k, v) in &timings {
         println!("  {k:<16} {v:.2}");
     }
-    write_report(&a, &m, &title, &timings, model.as_ref())?;
+    write_report(&a, &scored, &title, &timings, model.as_ref())?;
     Ok(())
 }
 
-fn write_report(
-    a: &Args,
-    m: &LoopClosure,
-    title: &str,
-    timings: &BTreeMap<&str, f64>,
-    model: Option<&Model>,
-) -> anyhow::Result<()> {
+fn model_label(model: Option<&Model>) -> String {
+    match model {
+        Some(m) if m.untrained => format!("overlapd {} (untrained)", m.source),
+        Some(_) => "overlapd".to_string(),
+        None => "overlapd (descriptors)".to_string(),
+    }
+}
+
+/// The figures of one method, as `report.json` holds them.
+fn metrics_json(s: &Scored) -> serde_json::Value {
+    let m = &s.metrics;
     let recall_at: serde_json::Map<String, serde_json::Value> =
         m.recall_at.iter().map(|(n, r)| (n.to_string(), (*r).into())).collect();
-    let report = serde_json::json!({
-        "protocol": title,
-        "sequence": a.seq_dir.display().to_string(),
-        "query_sequence": a.query_seq.as_ref().map(|p| p.display().to_string()),
-        "weights": model.map(|m| m.source.clone()),
-        "untrained": model.map(|m| m.untrained),
-        "fingerprint": model.map(|m| m.fingerprint.canonical()),
+    let mut v = serde_json::json!({
+        "method": s.label,
         "auc": m.auc,
         "f1_max": m.f1_max,
         "recall_at_1": m.recall_at_1,
@@ -263,12 +387,42 @@ fn write_report(
         "recall_at_1_percent_n": m.recall_at_1_percent_n,
         "recall_at": recall_at,
         "num_queries": m.num_queries,
+    });
+    if let Some(d) = s.directions {
+        v["by_direction"] = serde_json::to_value(d).expect("serializable");
+    }
+    v
+}
+
+fn write_report(
+    a: &Args,
+    scored: &[Scored],
+    title: &str,
+    timings: &BTreeMap<&str, f64>,
+    model: Option<&Model>,
+) -> anyhow::Result<()> {
+    let mut report = metrics_json(&scored[0]);
+    let extra = serde_json::json!({
+        "protocol": title,
+        "sequence": a.seq_dir.display().to_string(),
+        "query_sequence": a.query_seq.as_ref().map(|p| p.display().to_string()),
+        "distance_threshold": a.distance_threshold,
+        "weights": model.map(|m| m.source.clone()),
+        "untrained": model.map(|m| m.untrained),
+        "fingerprint": model.map(|m| m.fingerprint.canonical()),
         "overlap": {"tau": a.tau, "normalization": a.normalization, "threshold": a.overlap_threshold, "max_range": a.overlap_max_range, "radius": a.gt_radius},
         "timings_s": timings,
     });
+    for (k, v) in extra.as_object().unwrap() {
+        report[k] = v.clone();
+    }
+    if let Some(b) = scored.get(1) {
+        report["baseline"] = metrics_json(b);
+    }
     let p = a.out.join("report.json");
     std::fs::write(&p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;
-    report::plot_pr(&a.out.join("pr_curve.png"), m, title)?;
-    report::plot_recall(&a.out.join("recall_at_n.png"), m, title)?;
+    let series: Vec<(&str, &LoopClosure)> = scored.iter().map(|s| (s.label.as_str(), &s.metrics)).collect();
+    report::plot_pr(&a.out.join("pr_curve.png"), &series, title)?;
+    report::plot_recall(&a.out.join("recall_at_n.png"), &series, title)?;
     Ok(())
 }

@@ -1,7 +1,7 @@
-//! `overlapd simulate`: a procedural drive in the KITTI layout.
+//! `overlapd simulate`: a procedural drive through a city (or the small town) in the KITTI layout.
 
 use overlapd::scan::SensorProfile;
-use overlapd::sim::{write_sequence, Lidar, SimConfig};
+use overlapd::sim::{write_sequence, Lidar, SimConfig, World};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -10,15 +10,20 @@ pub struct Args {
     /// Output directory (velodyne/, poses.txt, calib.txt, times.txt).
     #[arg(long)]
     pub out: PathBuf,
-    /// Town seed: the same seed gives the same town, drive and scans.
+    /// World seed: the same seed gives the same city (or town), and with the same session the
+    /// same drive and scans.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// city: at least 16 blocks over at least 500 x 500 m, each session a random walk over its
+    /// streets; town: one block circled in three lanes (the small world of the first tests).
+    #[arg(long, default_value = "city", value_parser = ["city", "town"])]
+    pub world: String,
     #[arg(long, default_value_t = 1000)]
     pub frames: usize,
     /// Sensor profile: kitti64, haomo32, or a TOML file.
     #[arg(long, default_value = "kitti64")]
     pub sensor: String,
-    /// Session of the town: another drive and other parked cars in the same town.
+    /// Session: another drive and other parked and moving cars in the same world.
     #[arg(long, default_value_t = 1)]
     pub session: u64,
     /// Metres between frames.
@@ -27,6 +32,9 @@ pub struct Args {
     /// Azimuth steps per revolution (at least 1800).
     #[arg(long, default_value_t = 1800)]
     pub azimuth_steps: usize,
+    /// Write poses.txt, calib.txt and times.txt only (no scans): to look at a route quickly.
+    #[arg(long)]
+    pub poses_only: bool,
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -36,7 +44,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
     let mut lidar = Lidar::new(SensorProfile::parse(&a.sensor)?);
     lidar.azimuth_steps = a.azimuth_steps;
-    let cfg = SimConfig { seed: a.seed, session: a.session, frames: a.frames, step: a.step, lidar };
+    let cfg = SimConfig {
+        world: World::parse(&a.world)?,
+        seed: a.seed,
+        session: a.session,
+        frames: a.frames,
+        step: a.step,
+        lidar,
+        poses_only: a.poses_only,
+    };
     let pb = super::common::progress(a.frames as u64, "simulate");
     let t = Instant::now();
     write_sequence(&a.out, &cfg, &|| pb.inc(1))?;

@@ -9,7 +9,7 @@ use overlapd::eval::{metrics, report};
 use overlapd::index::Index;
 use overlapd::model::{Model, Network, Weights, WeightsSpec, Workspace, DESC_DIM};
 use overlapd::scan::{DecodeLimits, Preprocess};
-use overlapd::train::{self, Adam, Position, TrainSet, Trainer};
+use overlapd::train::{self, Adam, PlaceSet, Position, TrainSet, Trainer};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -18,12 +18,45 @@ use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Training sequences (KITTI layout: velodyne/, poses.txt, calib.txt).
+    /// Training sequences (KITTI layout: velodyne/, poses.txt, calib.txt). With --loss
+    /// batch-hard, a comma-separated value is one group of sequences whose poses share a frame
+    /// (the sessions of one simulated city): `--train c1s1,c1s2 c2s1,c2s2`.
     #[arg(long = "train", required = true, num_args = 1..)]
     pub train: Vec<PathBuf>,
-    /// A validation sequence: loop-closure Recall@1 after every epoch.
+    /// A validation sequence: loop-closure Recall@1 after every epoch (with --val-query: the
+    /// database of place recognition).
     #[arg(long)]
     pub val: Option<PathBuf>,
+    /// Validation across drives: every 10th scan of this sequence queries --val (poses in one
+    /// frame); Recall@1 with a true match within --val-distance metres.
+    #[arg(long, requires = "val")]
+    pub val_query: Option<PathBuf>,
+    #[arg(long, default_value_t = 10.0)]
+    pub val_distance: f64,
+    /// Also validate every this many steps (0: after every epoch only).
+    #[arg(long, default_value_t = 0)]
+    pub val_every: usize,
+    /// triplet: the reference trainer (a query, --positives by overlap, --negatives, its
+    /// triplet loss). batch-hard: batches of --batch-places anchors with one positive each,
+    /// every image an anchor, the hardest positive (within --pos-radius) against the hardest
+    /// negative (beyond --neg-radius, or another group) in the batch; poses, no overlap.
+    #[arg(long, default_value = "triplet", value_parser = ["triplet", "batch-hard"])]
+    pub loss: String,
+    /// batch-hard: anchors per batch (a batch holds twice as many images).
+    #[arg(long, default_value_t = 16)]
+    pub batch_places: usize,
+    /// batch-hard: frames of a group closer than this (metres) are positives.
+    #[arg(long, default_value_t = 7.0)]
+    pub pos_radius: f64,
+    /// batch-hard: frames of a group farther than this (metres) are negatives.
+    #[arg(long, default_value_t = 20.0)]
+    pub neg_radius: f64,
+    /// Linear learning-rate warm-up over this many steps (0: none).
+    #[arg(long, default_value_t = 0)]
+    pub warmup: usize,
+    /// Clip the gradient to this global L2 norm (0: no clipping).
+    #[arg(long, default_value_t = 0.0)]
+    pub clip_grad: f32,
     /// Output directory: epoch-NNN.safetensors, last, train.json, loss.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -35,7 +68,8 @@ pub struct Args {
     /// Epochs to train (in total, counting those a resumed run already did).
     #[arg(long, default_value_t = 10)]
     pub epochs: usize,
-    /// At most this many tuples per epoch (0: every usable query).
+    /// At most this many tuples per epoch (0: every usable query); with --loss batch-hard, the
+    /// batches per epoch (0: as many as cover the frames once).
     #[arg(long, default_value_t = 0)]
     pub max_tuples: usize,
     /// Learning rate (the reference trainer: 5e-6).
@@ -89,6 +123,10 @@ pub struct Args {
     /// sequence's poses are its own and tuples stay within a sequence.
     #[arg(long)]
     pub shared_frame: bool,
+    /// Stop after this many minutes of training (a checkpoint and final weights are written,
+    /// as at the end of an epoch); 0: no limit.
+    #[arg(long, default_value_t = 0.0)]
+    pub max_minutes: f64,
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -102,6 +140,22 @@ struct StepLog {
     loss: f64,
     grad_norm: f64,
     lr: f64,
+    /// Seconds since the run (or the resumed part of it) started.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    elapsed_s: Option<f64>,
+    /// batch-hard: anchors with a loss above zero, of those with a positive and a negative.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    active: Option<(usize, usize)>,
+}
+
+/// A validation during an epoch (--val-every).
+#[derive(serde::Serialize, serde::Deserialize, Clone)]
+struct ValLog {
+    step: u64,
+    epoch: usize,
+    tuple: usize,
+    recall_at_1: f64,
+    elapsed_s: f64,
 }
 
 #[derive(serde::Serialize, serde::Deserialize, Clone)]
@@ -122,6 +176,8 @@ struct TrainLog {
     skipped_queries: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
     val_recall_at_1_initial: Option<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    val: Vec<ValLog>,
     epochs: Vec<EpochLog>,
     steps: Vec<StepLog>,
 }
@@ -219,16 +275,50 @@ fn train_set(a: &Args, seqs: &[Sequence], pre: &Preprocess, limits: &DecodeLimit
     Ok(set)
 }
 
-/// Validation: loop-closure Recall@1 of `net` on a sequence (frames more than 100 back).
+/// Validation: loop-closure Recall@1 of `net` on a sequence (frames more than 100 back), or
+/// place-recognition Recall@1 of every 10th scan of a query sequence against it.
 struct Validation {
     images: Vec<f32>,
+    /// Loop closure: true loops per frame. Place recognition: true references per query.
     gt: Vec<Vec<usize>>,
+    /// Place recognition: the query images (the database is `images`).
+    queries: Option<Vec<f32>>,
     h: usize,
     w: usize,
 }
 
 impl Validation {
     fn open(a: &Args, dir: &Path, pre: &Preprocess, limits: &DecodeLimits) -> anyhow::Result<Validation> {
+        if let Some(qdir) = &a.val_query {
+            let db = Sequence::open(dir, PoseFrame::Absolute, None)?;
+            let mut q = Sequence::open(qdir, PoseFrame::Absolute, None)?;
+            q.frames = q.frames.iter().step_by(10).cloned().collect();
+            let gt: Vec<Vec<usize>> = q
+                .frames
+                .iter()
+                .map(|f| {
+                    (0..db.frames.len())
+                        .filter(|&j| {
+                            overlapd::eval::dataset::planar_distance(f.position(), db.frames[j].position())
+                                < a.val_distance
+                        })
+                        .collect()
+                })
+                .collect();
+            anyhow::ensure!(
+                gt.iter().any(|g| !g.is_empty()),
+                "--val-query {}: no query scan is within {} m of a --val scan, so Recall@1 is undefined",
+                qdir.display(),
+                a.val_distance
+            );
+            return Ok(Validation {
+                images: images(&db, pre, limits, "val images")?,
+                queries: Some(images(&q, pre, limits, "val queries")?),
+                gt,
+                h: pre.sensor.height,
+                w: pre.sensor.width,
+            });
+        }
         let seq = Sequence::open(dir, PoseFrame::FirstFrame, None)?;
         let params = overlap_params(a, pre);
         let n = seq.frames.len();
@@ -247,21 +337,22 @@ impl Validation {
         );
         Ok(Validation {
             images: images(&seq, pre, limits, "val images")?,
+            queries: None,
             gt,
             h: pre.sensor.height,
             w: pre.sensor.width,
         })
     }
 
-    fn recall_at_1(&self, net: &Network) -> f64 {
+    fn describe(&self, net: &Network, images: &[f32]) -> Vec<f32> {
         let s = self.h * self.w;
-        let n = self.images.len() / s;
+        let n = images.len() / s;
         let mut ws = Workspace::default();
         let mut desc = vec![0f32; n * DESC_DIM];
         for start in (0..n).step_by(16) {
             let b = 16.min(n - start);
             net.forward(
-                &self.images[start * s..(start + b) * s],
+                &images[start * s..(start + b) * s],
                 b,
                 self.h,
                 self.w,
@@ -270,10 +361,75 @@ impl Validation {
                 None,
             );
         }
-        let index = Index::from_rows(desc);
-        let cands = overlapd::eval::loop_candidates(&index, 100, 1);
-        metrics::loop_closure(n, &self.gt, &cands, 1).recall_at_1
+        desc
     }
+
+    fn recall_at_1(&self, net: &Network) -> f64 {
+        let index = Index::from_rows(self.describe(net, &self.images));
+        match &self.queries {
+            Some(q) => {
+                let qd = self.describe(net, q);
+                let hits = index.search_batch(&qd, 1, &overlapd::index::Filter::all());
+                let cands: Vec<metrics::Candidates> =
+                    hits.into_iter().map(|h| h.into_iter().map(|h| (h.row, h.dist2)).collect()).collect();
+                metrics::place_recognition(index.len(), &self.gt, &cands, 1).recall_at_1
+            }
+            None => {
+                let cands = overlapd::eval::loop_candidates(&index, 100, 1);
+                metrics::loop_closure(index.len(), &self.gt, &cands, 1).recall_at_1
+            }
+        }
+    }
+}
+
+/// Splits the --train values: each value is a group, its comma-separated parts the sequences.
+fn train_groups(a: &Args) -> anyhow::Result<Vec<Vec<PathBuf>>> {
+    let groups: Vec<Vec<PathBuf>> = a
+        .train
+        .iter()
+        .map(|v| v.to_string_lossy().split(',').filter(|p| !p.is_empty()).map(PathBuf::from).collect())
+        .collect();
+    if a.loss != "batch-hard" && groups.iter().any(|g| g.len() > 1) {
+        anyhow::bail!(
+            "--train {}: comma-separated groups are for --loss batch-hard; the triplet loss takes              sequences one per value (with --shared-frame when their poses share a frame)",
+            a.train.iter().find(|v| v.to_string_lossy().contains(',')).unwrap().display()
+        );
+    }
+    let mut seen = std::collections::BTreeMap::new();
+    for d in groups.iter().flatten() {
+        let c = d.canonicalize().unwrap_or(d.clone());
+        if let Some(first) = seen.insert(c, d) {
+            anyhow::bail!(
+                "--train {} and {} are one sequence; its scans would be their own positives",
+                first.display(),
+                d.display()
+            );
+        }
+    }
+    Ok(groups)
+}
+
+/// The batch-hard place set: images and poses of every sequence, grouped as given.
+fn place_set(
+    a: &Args,
+    groups: &[Vec<PathBuf>],
+    seqs: &[Sequence],
+    pre: &Preprocess,
+    limits: &DecodeLimits,
+) -> anyhow::Result<PlaceSet> {
+    let mut frames = Vec::new();
+    let mut imgs = Vec::new();
+    let mut k = 0;
+    for (g, members) in groups.iter().enumerate() {
+        for dir in members {
+            let seq = &seqs[k];
+            let label = format!("images {}", dir.file_name().unwrap_or_default().to_string_lossy());
+            imgs.extend(images(seq, pre, limits, &label)?);
+            frames.extend(seq.frames.iter().enumerate().map(|(i, f)| (g, k, i, f.position())));
+            k += 1;
+        }
+    }
+    Ok(PlaceSet::new(pre.sensor.height, pre.sensor.width, imgs, &frames, a.pos_radius, a.neg_radius))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -283,32 +439,34 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.positives >= 1 && a.negatives >= 1, "--positives and --negatives must be at least 1");
     anyhow::ensure!(a.lr > 0.0 && a.lr.is_finite(), "--lr must be a positive number, got {}", a.lr);
     anyhow::ensure!(a.lr_step >= 1, "--lr-step must be at least 1");
+    let batch_hard = a.loss == "batch-hard";
+    if batch_hard {
+        anyhow::ensure!(a.batch_places >= 2, "--batch-places must be at least 2, got {}", a.batch_places);
+        anyhow::ensure!(
+            a.pos_radius > 0.0 && a.neg_radius >= a.pos_radius,
+            "--pos-radius ({}) must be positive and at most --neg-radius ({})",
+            a.pos_radius,
+            a.neg_radius
+        );
+    }
+    anyhow::ensure!(a.clip_grad >= 0.0 && a.clip_grad.is_finite(), "--clip-grad must be 0 or a positive norm");
     // everything that can be checked before any work
-    let seqs: Vec<Sequence> = a
-        .train
+    let groups = train_groups(&a)?;
+    let seqs: Vec<Sequence> = groups
         .iter()
+        .flatten()
         .map(|d| {
-            let frame = if a.shared_frame { PoseFrame::Absolute } else { PoseFrame::FirstFrame };
+            let frame = if a.shared_frame || batch_hard { PoseFrame::Absolute } else { PoseFrame::FirstFrame };
             let s = Sequence::open(d, frame, None)?;
             anyhow::ensure!(!s.frames.is_empty(), "--train {}: no scans in velodyne/", d.display());
             Ok(s)
         })
         .collect::<anyhow::Result<_>>()?;
-    if a.shared_frame {
-        let mut seen = std::collections::BTreeMap::new();
-        for d in &a.train {
-            let c = d.canonicalize().unwrap_or(d.clone());
-            if let Some(first) = seen.insert(c, d) {
-                anyhow::bail!(
-                    "--train {} and {} are one sequence; with --shared-frame its scans would be their own positives",
-                    first.display(),
-                    d.display()
-                );
-            }
-        }
-    }
     if let Some(v) = &a.val {
         Sequence::open(v, PoseFrame::FirstFrame, None)?;
+    }
+    if let Some(v) = &a.val_query {
+        Sequence::open(v, PoseFrame::Absolute, None)?;
     }
     let mut settings = serde_json::json!({
         "train": a.train.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
@@ -322,13 +480,38 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.shared_frame {
         settings["shared_frame"] = true.into();
     }
+    if batch_hard {
+        let o = settings.as_object_mut().unwrap();
+        o.insert(
+            "train".into(),
+            groups
+                .iter()
+                .map(|g| g.iter().map(|p| p.display().to_string()).collect::<Vec<_>>())
+                .collect::<Vec<_>>()
+                .into(),
+        );
+        for k in ["positives", "negatives", "overlap_threshold", "tau", "gt_radius", "negative_distance"] {
+            o.remove(k);
+        }
+        o.insert("loss".into(), "batch-hard".into());
+        o.insert("batch_places".into(), a.batch_places.into());
+        o.insert("pos_radius".into(), a.pos_radius.into());
+        o.insert("neg_radius".into(), a.neg_radius.into());
+    }
+    // schedule settings, recorded only when used (older checkpoints resume unchanged)
+    if a.warmup > 0 {
+        settings["warmup"] = a.warmup.into();
+    }
+    if a.clip_grad > 0.0 {
+        settings["clip_grad"] = (a.clip_grad as f64).into();
+    }
     let (mut trainer, mut pos) = match &a.resume {
         Some(p) => {
             let (t, pos) = train::load_checkpoint(p)?;
             let mut old = pos.settings.clone();
             let mut new = settings.clone();
             // the schedule may change on resume; the data and tuple draws may not
-            for k in ["lr", "lr_step", "lr_gamma"] {
+            for k in ["lr", "lr_step", "lr_gamma", "warmup", "clip_grad"] {
                 old.as_object_mut().map(|o| o.remove(k));
                 new.as_object_mut().map(|o| o.remove(k));
             }
@@ -374,28 +557,53 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     log.steps.retain(|s| (s.epoch, s.tuple) < (pos.epoch, pos.tuple));
     log.epochs.retain(|e| e.epoch < pos.epoch);
 
-    let set = train_set(&a, &seqs, &pre, &limits)?;
-    let queries = set.usable_queries(a.positives, a.negatives);
-    log.queries = queries.len();
-    log.skipped_queries = set.len() - queries.len();
-    anyhow::ensure!(
-        !queries.is_empty(),
-        "no usable tuples: none of the {} frames has {} positives (overlap > {}) and {} negatives \
-         (within --gt-radius with low overlap, or beyond --negative-distance); denser frames, more or \
-         longer sequences, or fewer --positives / --negatives",
-        set.len(),
-        a.positives,
-        a.overlap_threshold,
-        a.negatives
-    );
-    tracing::info!(queries = queries.len(), skipped = log.skipped_queries, "training tuples");
-    eprintln!(
-        "{} frames, {} usable queries ({} skipped: fewer than {} positives)",
-        set.len(),
-        queries.len(),
-        log.skipped_queries,
-        a.positives
-    );
+    // the reference tuples (overlap ground truth), or the batch-hard place set (poses)
+    let (set, places, queries) = if batch_hard {
+        let p = place_set(&a, &groups, &seqs, &pre, &limits)?;
+        let anchors: usize = p.anchors.iter().map(Vec::len).sum();
+        anyhow::ensure!(
+            anchors > 0,
+            "no usable anchors: none of the {} frames has another frame of its group within --pos-radius {} m \
+             (its neighbour frames aside); denser frames, revisits, or sessions of one city in one group",
+            p.len(),
+            a.pos_radius
+        );
+        log.queries = anchors;
+        log.skipped_queries = p.len() - anchors;
+        eprintln!(
+            "{} frames in {} groups, {} anchors ({} without a positive within {} m)",
+            p.len(),
+            groups.len(),
+            anchors,
+            log.skipped_queries,
+            a.pos_radius
+        );
+        (None, Some(p), Vec::new())
+    } else {
+        let set = train_set(&a, &seqs, &pre, &limits)?;
+        let queries = set.usable_queries(a.positives, a.negatives);
+        log.queries = queries.len();
+        log.skipped_queries = set.len() - queries.len();
+        anyhow::ensure!(
+            !queries.is_empty(),
+            "no usable tuples: none of the {} frames has {} positives (overlap > {}) and {} negatives \
+             (within --gt-radius with low overlap, or beyond --negative-distance); denser frames, more or \
+             longer sequences, or fewer --positives / --negatives",
+            set.len(),
+            a.positives,
+            a.overlap_threshold,
+            a.negatives
+        );
+        tracing::info!(queries = queries.len(), skipped = log.skipped_queries, "training tuples");
+        eprintln!(
+            "{} frames, {} usable queries ({} skipped: fewer than {} positives)",
+            set.len(),
+            queries.len(),
+            log.skipped_queries,
+            a.positives
+        );
+        (Some(set), None, queries)
+    };
     let val = a.val.as_ref().map(|d| Validation::open(&a, d, &pre, &limits)).transpose()?;
     if let (Some(v), None) = (&val, log.val_recall_at_1_initial) {
         let r = v.recall_at_1(&trainer.net);
@@ -409,17 +617,30 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
     }
     let last = a.out.join("last");
-    let per_epoch = if a.max_tuples > 0 { a.max_tuples.min(queries.len()) } else { queries.len() };
-    let (h, w) = (set.h, set.w);
+    let per_epoch = match &places {
+        Some(p) => match a.max_tuples {
+            0 => p.len().div_ceil(2 * a.batch_places),
+            n => n,
+        },
+        None if a.max_tuples > 0 => a.max_tuples.min(queries.len()),
+        None => queries.len(),
+    };
+    let (h, w) = (pre.sensor.height, pre.sensor.width);
+    let clip = (a.clip_grad > 0.0).then_some(a.clip_grad);
+    let started = Instant::now();
     while pos.epoch < a.epochs {
         let epoch = pos.epoch;
         let lr = a.lr * a.lr_gamma.powi((epoch / a.lr_step) as i32);
-        trainer.adam.lr = lr;
-        let order = set.epoch_order(&queries, a.seed, epoch);
+        let order = set.as_ref().map(|s| s.epoch_order(&queries, a.seed, epoch)).unwrap_or_default();
         let pb = super::common::progress(per_epoch as u64, &format!("epoch {}", epoch + 1));
         pb.set_position(pos.tuple as u64);
         let t0 = Instant::now();
+        let mut out_of_time = false;
         while pos.tuple < per_epoch {
+            if a.max_minutes > 0.0 && started.elapsed().as_secs_f64() > a.max_minutes * 60.0 {
+                out_of_time = true;
+                break;
+            }
             if stop.load(Ordering::SeqCst) {
                 pb.finish_and_clear();
                 train::save_checkpoint(&last, &trainer, &pos)?;
@@ -434,9 +655,41 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 // the conventional status of a run stopped by SIGINT
                 std::process::exit(130);
             }
-            let tuple = set.tuple(order[pos.tuple], a.positives, a.negatives, a.seed, epoch, pos.tuple);
-            let s = trainer.step(&set.batch(&tuple), h, w, a.positives, a.negatives, a.margin);
-            log.steps.push(StepLog { epoch, tuple: pos.tuple, loss: s.loss as f64, grad_norm: s.grad_norm as f64, lr });
+            // linear warm-up over the first --warmup optimizer steps
+            let step_lr = match a.warmup {
+                0 => lr,
+                n => lr * ((trainer.adam.step + 1) as f64 / n as f64).min(1.0),
+            };
+            trainer.adam.lr = step_lr;
+            let (s, active) = match (&set, &places) {
+                (Some(set), _) => {
+                    let tuple = set.tuple(order[pos.tuple], a.positives, a.negatives, a.seed, epoch, pos.tuple);
+                    let b = 1 + a.positives + a.negatives;
+                    let (kp, kn, m) = (a.positives, a.negatives, a.margin);
+                    (trainer.step_with(&set.batch(&tuple), b, h, w, clip, |d| train::triplet_loss(d, kp, kn, m)), None)
+                }
+                (None, Some(p)) => {
+                    let frames = p.batch(a.batch_places, a.seed, epoch, pos.tuple);
+                    let mut stats = None;
+                    let s = trainer.step_with(&p.inputs(&frames), frames.len(), h, w, clip, |d| {
+                        let (bh, g) =
+                            train::batch_hard_loss(d, frames.len(), |i, j| p.relation(frames[i], frames[j]), a.margin);
+                        stats = Some(bh);
+                        (bh.loss, g)
+                    });
+                    (s, stats.map(|b| (b.active, b.anchors)))
+                }
+                (None, None) => unreachable!("one kind of training data"),
+            };
+            log.steps.push(StepLog {
+                epoch,
+                tuple: pos.tuple,
+                loss: s.loss as f64,
+                grad_norm: s.grad_norm as f64,
+                lr: step_lr,
+                elapsed_s: Some(started.elapsed().as_secs_f64()),
+                active,
+            });
             pos.tuple += 1;
             let recent = &log.steps[log.steps.len().saturating_sub(50)..];
             pb.set_message(format!(
@@ -445,8 +698,41 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 recent.iter().map(|s| s.loss).sum::<f64>() / recent.len() as f64
             ));
             pb.inc(1);
+            if let Some(v) = val.as_ref().filter(|_| a.val_every > 0 && trainer.adam.step % a.val_every as u64 == 0) {
+                let r = v.recall_at_1(&trainer.net);
+                pb.println(format!("step {}: validation Recall@1 {r:.4}", trainer.adam.step));
+                log.val.push(ValLog {
+                    step: trainer.adam.step,
+                    epoch,
+                    tuple: pos.tuple,
+                    recall_at_1: r,
+                    elapsed_s: started.elapsed().as_secs_f64(),
+                });
+                // a checkpoint at every validation, so the best one can be kept
+                let weights = trainer.net.to_weights("train", false);
+                weights.save_safetensors(&a.out.join(format!("step-{:06}.safetensors", trainer.adam.step)))?;
+                train::save_checkpoint(&last, &trainer, &pos)?;
+                write_log(&a.out, &log)?;
+            }
         }
         pb.finish_and_clear();
+        if out_of_time {
+            let weights = trainer.net.to_weights("train", false);
+            let path = a.out.join(format!("step-{:06}.safetensors", trainer.adam.step));
+            weights.save_safetensors(&path)?;
+            train::save_checkpoint(&last, &trainer, &pos)?;
+            write_log(&a.out, &log)?;
+            eprintln!(
+                "--max-minutes {} reached at epoch {} tuple {} (step {}): weights in {}, resumable from {}",
+                a.max_minutes,
+                epoch + 1,
+                pos.tuple,
+                trainer.adam.step,
+                path.display(),
+                last.display()
+            );
+            return Ok(());
+        }
         let losses: Vec<f64> = log.steps.iter().filter(|s| s.epoch == epoch).map(|s| s.loss).collect();
         let mean_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
         let val_recall_at_1 = val.as_ref().map(|v| v.recall_at_1(&trainer.net));

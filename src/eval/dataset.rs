@@ -161,6 +161,11 @@ pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
     (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
 }
 
+/// Distance in the ground plane (x, y), metres: the place-recognition protocol's.
+pub fn planar_distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
 /// A sequence in the KITTI layout.
 #[derive(Clone, Debug)]
 pub struct Sequence {

@@ -5,6 +5,7 @@ pub mod dataset;
 pub mod metrics;
 pub mod overlap;
 pub mod report;
+pub mod scan_context;
 
 use crate::index::{Filter, Index};
 use metrics::Candidates;

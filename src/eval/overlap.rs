@@ -210,10 +210,18 @@ fn widen(q: [f32; 3]) -> [f64; 3] {
 mod tests {
     use super::*;
     use crate::eval::dataset::PoseFrame;
-    use crate::sim::{lidar::Lidar, write_sequence, SimConfig};
+    use crate::sim::{lidar::Lidar, write_sequence, SimConfig, World};
 
     fn drive(dir: &std::path::Path, session: u64, frames: usize) -> Sequence {
-        let cfg = SimConfig { seed: 4, session, frames, step: 3.0, lidar: Lidar::new(SensorProfile::haomo32()) };
+        let cfg = SimConfig {
+            world: World::Town,
+            seed: 4,
+            session,
+            frames,
+            step: 3.0,
+            lidar: Lidar::new(SensorProfile::haomo32()),
+            poses_only: false,
+        };
         write_sequence(dir, &cfg, &|| ()).unwrap();
         Sequence::open(dir, PoseFrame::Absolute, None).unwrap()
     }

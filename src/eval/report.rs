@@ -5,61 +5,105 @@ use crate::error::{Error, Result};
 use plotters::prelude::*;
 use std::path::Path;
 
-/// The paper's table (AUC, F1max, Recall@1, Recall@1%).
-pub fn table(title: &str, m: &LoopClosure) -> String {
-    format!(
-        "{title}\n  {:<10} {:<10} {:<10} {:<12} {}\n  {:<10.4} {:<10.4} {:<10.4} {:<12.4} {}\n",
+/// The paper's table (AUC, F1max, Recall@1, Recall@1%), a row per (label, metrics).
+pub fn table(rows: &[(&str, &LoopClosure)]) -> String {
+    let n = rows.first().map_or(1, |r| r.1.recall_at_1_percent_n);
+    let width = rows.iter().map(|r| r.0.len()).max().unwrap_or(0).max(6);
+    let mut out = format!(
+        "  {:<width$} {:<10} {:<10} {:<10} {:<12} {}\n",
+        "method",
         "AUC",
         "F1max",
         "Recall@1",
-        format!("Recall@1%({})", m.recall_at_1_percent_n),
-        "queries",
-        m.auc,
-        m.f1_max,
-        m.recall_at_1,
-        m.recall_at_1_percent,
-        m.num_queries
-    )
+        format!("Recall@1%({n})"),
+        "queries"
+    );
+    for (label, m) in rows {
+        out.push_str(&format!(
+            "  {:<width$} {:<10.4} {:<10.4} {:<10.4} {:<12.4} {}\n",
+            label, m.auc, m.f1_max, m.recall_at_1, m.recall_at_1_percent, m.num_queries
+        ));
+    }
+    out
 }
 
 fn plot_err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::invalid(path.display().to_string(), format!("writing plot: {e}"))
 }
 
-/// `pr_curve.png`: precision against recall.
-pub fn plot_pr(path: &Path, m: &LoopClosure, title: &str) -> Result<()> {
+const SERIES: [RGBColor; 3] = [BLUE, RED, GREEN];
+
+/// `pr_curve.png`: precision against recall, one curve per (label, metrics).
+pub fn plot_pr(path: &Path, series: &[(&str, &LoopClosure)], title: &str) -> Result<()> {
     let root = BitMapBackend::new(path, (800, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+    let caption = series
+        .iter()
+        .map(|(l, m)| format!("{l} AUC {:.3} F1max {:.3}", m.auc, m.f1_max))
+        .collect::<Vec<_>>()
+        .join("; ");
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("{title}: PR curve (AUC {:.3}, F1max {:.3})", m.auc, m.f1_max), ("sans-serif", 22))
+        .caption(format!("{title}: PR curve"), ("sans-serif", 22))
         .margin(15)
         .x_label_area_size(45)
         .y_label_area_size(55)
         .build_cartesian_2d(0f64..1.0, 0f64..1.02)
         .map_err(|e| plot_err(path, e))?;
-    chart.configure_mesh().x_desc("recall").y_desc("precision").draw().map_err(|e| plot_err(path, e))?;
-    let mut pts: Vec<(f64, f64)> = m.pr_curve.iter().map(|&(_, p, r)| (r, p)).collect();
-    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
-    chart.draw_series(LineSeries::new(pts, BLUE.stroke_width(2))).map_err(|e| plot_err(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc(format!("recall ({caption})"))
+        .y_desc("precision")
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    for (i, (label, m)) in series.iter().enumerate() {
+        let mut pts: Vec<(f64, f64)> = m.pr_curve.iter().map(|&(_, p, r)| (r, p)).collect();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)));
+        let color = SERIES[i % SERIES.len()];
+        chart
+            .draw_series(LineSeries::new(pts, color.stroke_width(2)))
+            .map_err(|e| plot_err(path, e))?
+            .label(*label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
     root.present().map_err(|e| plot_err(path, e))
 }
 
-/// `recall_at_n.png`: Recall@N against N.
-pub fn plot_recall(path: &Path, m: &LoopClosure, title: &str) -> Result<()> {
-    let kmax = m.recall_at.keys().max().copied().unwrap_or(1);
+/// `recall_at_n.png`: Recall@N against N, one line per (label, metrics).
+pub fn plot_recall(path: &Path, series: &[(&str, &LoopClosure)], title: &str) -> Result<()> {
+    let kmax = series.iter().flat_map(|(_, m)| m.recall_at.keys().copied()).max().unwrap_or(1);
+    let queries = series.first().map_or(0, |(_, m)| m.num_queries);
     let root = BitMapBackend::new(path, (800, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("{title}: Recall@N ({} queries)", m.num_queries), ("sans-serif", 22))
+        .caption(format!("{title}: Recall@N ({queries} queries)"), ("sans-serif", 22))
         .margin(15)
         .x_label_area_size(45)
         .y_label_area_size(55)
         .build_cartesian_2d(1usize..kmax.max(2), 0f64..1.02)
         .map_err(|e| plot_err(path, e))?;
     chart.configure_mesh().x_desc("N").y_desc("recall").draw().map_err(|e| plot_err(path, e))?;
-    let pts: Vec<(usize, f64)> = m.recall_at.iter().map(|(&n, &r)| (n, r)).collect();
-    chart.draw_series(LineSeries::new(pts.clone(), RED.stroke_width(2))).map_err(|e| plot_err(path, e))?;
-    chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, RED.filled()))).map_err(|e| plot_err(path, e))?;
+    for (i, (label, m)) in series.iter().enumerate() {
+        let color = SERIES[(i + 1) % SERIES.len()];
+        let pts: Vec<(usize, f64)> = m.recall_at.iter().map(|(&n, &r)| (n, r)).collect();
+        chart
+            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+            .map_err(|e| plot_err(path, e))?
+            .label(*label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled()))).map_err(|e| plot_err(path, e))?;
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
     root.present().map_err(|e| plot_err(path, e))
 }
 

@@ -1,9 +1,9 @@
 //! A spinning LiDAR: the profile's beams spread over its vertical field of view, at least 1 800
-//! azimuth steps, range noise and dropouts, ray-cast into a [`Town`].
+//! azimuth steps, range noise and dropouts, ray-cast into a [`Scene`].
 
 use super::drive::DrivePose;
 use super::rng::Rng;
-use super::town::Town;
+use super::scene::{Object, Scene};
 use crate::scan::SensorProfile;
 
 /// Sensor model.
@@ -26,7 +26,7 @@ impl Lidar {
     }
 
     /// One sweep from `pose`: points (x, y, z, intensity) in the sensor frame.
-    pub fn scan(&self, town: &Town, pose: &DrivePose, rng: &mut Rng) -> Vec<[f32; 4]> {
+    pub fn scan(&self, town: &Scene, pose: &DrivePose, moving: &[Object], rng: &mut Rng) -> Vec<[f32; 4]> {
         let p = &self.profile;
         let o = [pose.x, pose.y, town.ground_z(pose.x, pose.y) + self.height];
         let (ch, sh) = (pose.heading.cos(), pose.heading.sin());
@@ -40,7 +40,7 @@ impl Lidar {
                 let az = (a as f64 + rng.range(-0.1, 0.1)) / self.azimuth_steps as f64 * std::f64::consts::TAU;
                 let local = [ce * az.cos(), ce * az.sin(), se];
                 let d = [ch * local[0] - sh * local[1], sh * local[0] + ch * local[1], local[2]];
-                let Some((t, intensity)) = town.cast(o, d, self.max_range) else { continue };
+                let Some((t, intensity)) = town.cast(o, d, self.max_range, moving) else { continue };
                 if rng.f64() < self.dropout {
                     continue;
                 }

@@ -1,15 +1,19 @@
-//! Procedural drives for tests and demos: a town, a drive through it that revisits places (same
-//! direction, a lane over, reverse), and a spinning LiDAR ray-cast with the sensor profile's beams.
-//! Output is the KITTI odometry layout, deterministic in the seed.
+//! Procedural drives: cities (a street network with a random-walk drive per session, the
+//! default) or the small town of the first tests (one block circled in three lanes), and a
+//! spinning LiDAR ray-cast with the sensor profile's beams. Output is the KITTI odometry layout,
+//! deterministic in the seed.
 
+pub mod city;
 pub mod drive;
 pub mod lidar;
 pub mod rng;
+pub mod scene;
 pub mod town;
 
+pub use city::City;
 pub use drive::{Drive, DrivePose};
 pub use lidar::Lidar;
-pub use town::Town;
+pub use scene::Scene;
 
 use crate::error::{Error, Result};
 use crate::eval::dataset::{inv4, mul, Pose, IDENTITY};
@@ -25,9 +29,36 @@ pub const KITTI_TR: Pose = [
     [0.0, 0.0, 0.0, 1.0],
 ];
 
+/// Which world to simulate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum World {
+    /// A city of at least 16 blocks; each session a random walk over its streets.
+    City,
+    /// The town: one block circled in three lanes (fixed revisits, for small tests).
+    Town,
+}
+
+impl World {
+    pub fn parse(s: &str) -> Result<World> {
+        match s {
+            "city" => Ok(World::City),
+            "town" => Ok(World::Town),
+            _ => Err(Error::invalid("--world", format!("expected city or town, got {s:?}"))),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            World::City => "city",
+            World::Town => "town",
+        }
+    }
+}
+
 /// What to simulate.
 #[derive(Clone, Debug)]
 pub struct SimConfig {
+    pub world: World,
     pub seed: u64,
     /// 1 or 2 (or more): same town, own drive and parked cars.
     pub session: u64,
@@ -35,10 +66,12 @@ pub struct SimConfig {
     /// Metres between frames.
     pub step: f64,
     pub lidar: Lidar,
+    /// Write the poses (and calibration and times) only, no scans: plans a drive in milliseconds.
+    pub poses_only: bool,
 }
 
 /// The LiDAR's world pose for a drive pose.
-pub fn lidar_pose(town: &Town, p: &DrivePose, height: f64) -> Pose {
+pub fn lidar_pose(town: &Scene, p: &DrivePose, height: f64) -> Pose {
     let (c, s) = (p.heading.cos(), p.heading.sin());
     let mut t = IDENTITY;
     t[0] = [c, -s, 0.0, p.x];
@@ -69,11 +102,18 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
     }
     let velo = dir.join("velodyne");
     std::fs::create_dir_all(&velo).map_err(|e| Error::io(&velo, e))?;
-    let town = Town::generate(cfg.seed, cfg.session);
-    let drive = Drive::plan(cfg.seed, cfg.session, cfg.frames, cfg.step);
-    (0..cfg.frames).into_par_iter().try_for_each(|k| -> Result<()> {
+    let city = (cfg.world == World::City).then(|| City::generate(cfg.seed, cfg.session));
+    let town = (cfg.world == World::Town).then(|| town::generate(cfg.seed, cfg.session));
+    let scene = city.as_ref().map(|c| &c.scene).or(town.as_ref()).expect("one world");
+    let poses = match &city {
+        Some(c) => c.route(cfg.frames, cfg.step),
+        None => Drive::plan(cfg.seed, cfg.session, cfg.frames, cfg.step).poses,
+    };
+    (0..if cfg.poses_only { 0 } else { cfg.frames }).into_par_iter().try_for_each(|k| -> Result<()> {
         let mut rng = rng::Rng::new(cfg.seed, &[4, cfg.session, k as u64]);
-        let pts = cfg.lidar.scan(&town, &drive.poses[k], &mut rng);
+        let p = &poses[k];
+        let moving = city.as_ref().map(|c| c.moving_objects(k as f64 * 0.1, [p.x, p.y])).unwrap_or_default();
+        let pts = cfg.lidar.scan(scene, p, &moving, &mut rng);
         let bytes: Vec<u8> = pts.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
         let path = velo.join(format!("{k:06}.bin"));
         std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
@@ -82,18 +122,18 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
     })?;
     let tr = KITTI_TR;
     let tr_inv = inv4(&tr).expect("KITTI Tr is invertible");
-    let mut poses = String::new();
-    for p in &drive.poses {
-        let cam = mul(&mul(&tr, &lidar_pose(&town, p, cfg.lidar.height)), &tr_inv);
-        poses.push_str(&pose_line(&cam));
-        poses.push('\n');
+    let mut pose_text = String::new();
+    for p in &poses {
+        let cam = mul(&mul(&tr, &lidar_pose(scene, p, cfg.lidar.height)), &tr_inv);
+        pose_text.push_str(&pose_line(&cam));
+        pose_text.push('\n');
     }
     let write = |name: &str, text: &str| -> Result<()> {
         let p = dir.join(name);
         let mut f = std::fs::File::create(&p).map_err(|e| Error::io(&p, e))?;
         f.write_all(text.as_bytes()).map_err(|e| Error::io(&p, e))
     };
-    write("poses.txt", &poses)?;
+    write("poses.txt", &pose_text)?;
     let p_line = "7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 0.000000000000e+00 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00";
     let calib = format!("P0: {p_line}\nP1: {p_line}\nP2: {p_line}\nP3: {p_line}\nTr: {}\n", pose_line(&tr));
     write("calib.txt", &calib)?;
@@ -101,13 +141,14 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
     write("times.txt", &times)?;
     let meta = serde_json::json!({
         "generator": "overlapd simulate",
+        "world": cfg.world.name(),
         "seed": cfg.seed,
         "session": cfg.session,
         "frames": cfg.frames,
         "step_m": cfg.step,
         "sensor": cfg.lidar.profile,
         "azimuth_steps": cfg.lidar.azimuth_steps,
-        "poses": "KITTI camera poses; LiDAR poses are inv(Tr) * P_k * Tr in the town frame (shared by sessions)",
+        "poses": "KITTI camera poses; LiDAR poses are inv(Tr) * P_k * Tr in the world frame (shared by the sessions of a seed)",
     });
     write("simulation.json", &serde_json::to_string_pretty(&meta).unwrap())?;
     Ok(())

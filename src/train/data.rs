@@ -1,8 +1,10 @@
 //! Training data: the network inputs of every frame of the training sequences, the positives
 //! of each frame from overlap ground truth, and tuples drawn from them as the reference trainer
-//! draws them.
+//! draws them; or, for the batch-hard loss, places by pose distance and batches of anchors with
+//! one positive each ([`PlaceSet`]).
 
 use crate::sim::rng::Rng;
+use crate::train::loss::Relation;
 use std::ops::Range;
 
 /// Range images of every training frame with their positives (global frame ids).
@@ -95,6 +97,148 @@ impl TrainSet {
     }
 }
 
+/// Frames as places for the batch-hard loss: positives are frames of the same group (sequences
+/// whose poses share one frame, such as the sessions of one simulated city) closer than
+/// `pos_radius`, negatives are frames farther than `neg_radius` or of another group.
+pub struct PlaceSet {
+    pub h: usize,
+    pub w: usize,
+    /// `n x h x w` network inputs.
+    pub images: Vec<f32>,
+    /// Per frame: its group, its sequence (global index) and its position in that sequence.
+    pub group: Vec<usize>,
+    pub sequence: Vec<usize>,
+    pub index: Vec<usize>,
+    /// Per frame: the LiDAR position, metres.
+    pub position: Vec<[f64; 3]>,
+    pub pos_radius: f64,
+    pub neg_radius: f64,
+    /// Per frame: the frames a batch may pair it with as its positive (within `pos_radius`, not
+    /// itself or its neighbour frames).
+    pub positives: Vec<Vec<usize>>,
+    /// Per group: the frames with at least one positive (the anchors a batch draws from).
+    pub anchors: Vec<Vec<usize>>,
+}
+
+impl PlaceSet {
+    /// Indexes frames given per frame as (group, sequence, index in sequence, position).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        h: usize,
+        w: usize,
+        images: Vec<f32>,
+        frames: &[(usize, usize, usize, [f64; 3])],
+        pos_radius: f64,
+        neg_radius: f64,
+    ) -> PlaceSet {
+        let n = frames.len();
+        let groups = frames.iter().map(|f| f.0 + 1).max().unwrap_or(0);
+        let mut positives = vec![Vec::new(); n];
+        // a 2-D grid of pos_radius cells per group, so the pairs are found in O(n)
+        let mut cells: std::collections::HashMap<(usize, i64, i64), Vec<usize>> = Default::default();
+        let key = |f: &(usize, usize, usize, [f64; 3])| {
+            (f.0, (f.3[0] / pos_radius).floor() as i64, (f.3[1] / pos_radius).floor() as i64)
+        };
+        for (i, f) in frames.iter().enumerate() {
+            cells.entry(key(f)).or_default().push(i);
+        }
+        for (i, f) in frames.iter().enumerate() {
+            let (g, cx, cy) = key(f);
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for &j in cells.get(&(g, cx + dx, cy + dy)).map(Vec::as_slice).unwrap_or(&[]) {
+                        let o = &frames[j];
+                        let neighbour = o.1 == f.1 && o.2.abs_diff(f.2) <= 1;
+                        if !neighbour && crate::eval::dataset::distance(f.3, o.3) < pos_radius {
+                            positives[i].push(j);
+                        }
+                    }
+                }
+            }
+            positives[i].sort_unstable();
+        }
+        let mut anchors = vec![Vec::new(); groups];
+        for (i, f) in frames.iter().enumerate() {
+            if !positives[i].is_empty() {
+                anchors[f.0].push(i);
+            }
+        }
+        PlaceSet {
+            h,
+            w,
+            images,
+            group: frames.iter().map(|f| f.0).collect(),
+            sequence: frames.iter().map(|f| f.1).collect(),
+            index: frames.iter().map(|f| f.2).collect(),
+            position: frames.iter().map(|f| f.3).collect(),
+            pos_radius,
+            neg_radius,
+            positives,
+            anchors,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.group.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.group.is_empty()
+    }
+
+    /// How frames `i` and `j` relate.
+    pub fn relation(&self, i: usize, j: usize) -> Relation {
+        if self.group[i] != self.group[j] {
+            return Relation::Negative;
+        }
+        let d = crate::eval::dataset::distance(self.position[i], self.position[j]);
+        if d < self.pos_radius {
+            Relation::Positive
+        } else if d > self.neg_radius {
+            Relation::Negative
+        } else {
+            Relation::Ignore
+        }
+    }
+
+    /// The frames of batch `batch` of `epoch`: `places` anchors of one group (groups drawn in
+    /// proportion to their anchors), each followed by one of its positives; distinct frames,
+    /// deterministic in (seed, epoch, batch).
+    pub fn batch(&self, places: usize, seed: u64, epoch: usize, batch: usize) -> Vec<usize> {
+        let mut rng = Rng::new(seed, &[0x6261_7463_68, epoch as u64, batch as u64]);
+        let total: usize = self.anchors.iter().map(Vec::len).sum();
+        assert!(total > 0, "a place set without anchors");
+        let mut r = (rng.next_u64() % total as u64) as usize;
+        let g = self.anchors.iter().position(|a| {
+            if r < a.len() {
+                return true;
+            }
+            r -= a.len();
+            false
+        });
+        let pool = &self.anchors[g.expect("r < total")];
+        let mut out: Vec<usize> = Vec::with_capacity(2 * places);
+        let mut tries = 0;
+        while out.len() < 2 * places && tries < 50 * places {
+            tries += 1;
+            let a = pool[(rng.next_u64() % pool.len() as u64) as usize];
+            let ps: Vec<usize> = self.positives[a].iter().copied().filter(|p| !out.contains(p)).collect();
+            if out.contains(&a) || ps.is_empty() {
+                continue;
+            }
+            out.push(a);
+            out.push(ps[(rng.next_u64() % ps.len() as u64) as usize]);
+        }
+        out
+    }
+
+    /// The network inputs of frames, back to back.
+    pub fn inputs(&self, frames: &[usize]) -> Vec<f32> {
+        let s = self.h * self.w;
+        frames.iter().flat_map(|&f| self.images[f * s..(f + 1) * s].iter().copied()).collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -147,5 +291,30 @@ mod tests {
         assert_ne!(o, qs);
         o.sort();
         assert_eq!(o, qs);
+    }
+
+    #[test]
+    fn place_batches_pair_anchors_with_positives() {
+        // two groups of 30 frames 1 m apart on a line (one sequence each)
+        let frames: Vec<(usize, usize, usize, [f64; 3])> =
+            (0..60).map(|i| (i / 30, i / 30, i % 30, [(i % 30) as f64, 0.0, 0.0])).collect();
+        let s = PlaceSet::new(1, 1, (0..60).map(|i| i as f32).collect(), &frames, 3.0, 8.0);
+        assert_eq!(s.positives[10], vec![8, 12], "within 3 m, not itself or its neighbours");
+        assert_eq!(s.relation(10, 12), Relation::Positive);
+        assert_eq!(s.relation(10, 15), Relation::Ignore);
+        assert_eq!(s.relation(10, 25), Relation::Negative);
+        assert_eq!(s.relation(10, 40), Relation::Negative, "another group");
+        let b = s.batch(4, 1, 0, 0);
+        assert_eq!(b, s.batch(4, 1, 0, 0));
+        assert_ne!(b, s.batch(4, 1, 0, 1));
+        assert_eq!(b.len(), 8);
+        for p in b.chunks(2) {
+            assert_eq!(s.relation(p[0], p[1]), Relation::Positive);
+            assert_eq!(s.group[p[0]], s.group[b[0]], "one group per batch");
+        }
+        let mut u = b.clone();
+        u.sort();
+        u.dedup();
+        assert_eq!(u.len(), 8, "distinct frames");
     }
 }

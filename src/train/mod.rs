@@ -11,8 +11,8 @@ pub mod data;
 pub mod loss;
 
 pub use adam::Adam;
-pub use data::TrainSet;
-pub use loss::triplet_loss;
+pub use data::{PlaceSet, TrainSet};
+pub use loss::{batch_hard_loss, triplet_loss, BatchHard, Relation};
 
 use crate::error::{Error, Result};
 use crate::model::backward::Tape;
@@ -46,9 +46,23 @@ impl Trainer {
     }
 
     /// Forward, triplet loss, backward and one Adam update on a tuple's `1 + kp + kn` images
-    /// (`h x w` each, back to back).
+    /// (`h x w` each, back to back): the reference trainer's step.
     pub fn step(&mut self, images: &[f32], h: usize, w: usize, kp: usize, kn: usize, margin: f32) -> StepStats {
-        let b = 1 + kp + kn;
+        self.step_with(images, 1 + kp + kn, h, w, None, |d| triplet_loss(d, kp, kn, margin))
+    }
+
+    /// Forward on `b` images, `loss` on their descriptors (loss and gradient), backward, the
+    /// gradient clipped to a global L2 norm of `clip` when given, and one Adam update.
+    /// `grad_norm` is the norm before clipping.
+    pub fn step_with(
+        &mut self,
+        images: &[f32],
+        b: usize,
+        h: usize,
+        w: usize,
+        clip: Option<f32>,
+        loss: impl FnOnce(&[f32]) -> (f32, Vec<f32>),
+    ) -> StepStats {
         let mut t0 = std::time::Instant::now();
         let mut mark = |p: &mut Option<Vec<(&'static str, f64)>>, name: &'static str| {
             if let Some(p) = p.as_mut() {
@@ -59,11 +73,15 @@ impl Trainer {
         self.desc.resize(b * DESC_DIM, 0.0);
         self.net.forward_train(images, b, h, w, &mut self.desc, &mut self.ws, &mut self.tape);
         mark(&mut self.profile, "forward");
-        let (loss, d_desc) = triplet_loss(&self.desc, kp, kn, margin);
+        let (loss, d_desc) = loss(&self.desc);
         self.net.backward(&self.tape, &d_desc, &mut self.grads);
         mark(&mut self.profile, "backward");
         let grad_norm =
             self.grads.tensors().iter().flat_map(|t| t.iter()).map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
+        if let Some(c) = clip.filter(|&c| grad_norm > c && grad_norm.is_finite()) {
+            let s = c / grad_norm;
+            self.grads.tensors_mut().into_iter().for_each(|t| t.iter_mut().for_each(|v| *v *= s));
+        }
         self.adam.update(&mut self.net, &self.grads);
         mark(&mut self.profile, "adam");
         StepStats { loss, grad_norm }

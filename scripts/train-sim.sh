@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# The training recipe on simulated cities: simulates its training cities and a validation city,
+# trains OverlapTransformer from random:7 with the batch-hard triplet loss, keeps the checkpoint
+# with the best validation Recall@1, and writes OUT_DIR/weights.safetensors and OUT_DIR/train.json.
+# At most 75 minutes of wall time on a 2-core machine, everything included (the README has the
+# figures). Usage: scripts/train-sim.sh OUT_DIR
+#
+# Settings can be overridden through the environment (defaults in brackets):
+#   TRAIN_SEEDS [101 .. 110]  cities to train on (seeds below 1000; the checks use others)
+#   VAL_SEED [900]            the held-out validation city (session 1 the database, 2 the queries)
+#   FRAMES [600]  STEP [2]    frames per training session and metres between them
+#   BUDGET_MIN [75]           the whole recipe's wall-time budget, minutes
+#   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
+set -euo pipefail
+if [ $# -ne 1 ]; then
+  echo "usage: $0 OUT_DIR" >&2
+  exit 2
+fi
+out="$1"
+here="$(cd "$(dirname "$0")/.." && pwd)"
+start=$(date +%s)
+bin="${OVERLAPD:-$here/target/release/overlapd}"
+if [ ! -x "$bin" ]; then
+  (cd "$here" && cargo build --release)
+fi
+seeds="${TRAIN_SEEDS:-101 102 103 104 105 106 107 108 109 110}"
+val_seed="${VAL_SEED:-900}"
+frames="${FRAMES:-600}"
+step="${STEP:-2}"
+budget_min="${BUDGET_MIN:-75}"
+for s in $seeds; do
+  if [ "$s" -ge 1000 ]; then
+    echo "TRAIN_SEEDS: $s is not below 1000 (the seeds from 1000 on are for held-out checks)" >&2
+    exit 2
+  fi
+done
+mkdir -p "$out/data"
+sim() { # seed session frames
+  local dir="$out/data/city$1-s$2"
+  if [ ! -f "$dir/simulation.json" ] || [ "$(ls "$dir/velodyne" | wc -l)" -ne "$3" ]; then
+    rm -rf "$dir"
+    "$bin" simulate --seed "$1" --session "$2" --frames "$3" --step "$step" --out "$dir" >&2
+  fi
+  echo "$dir"
+}
+echo "== simulating: training cities $seeds (sessions 1 and 2, $frames frames), validation city $val_seed" >&2
+groups=()
+for s in $seeds; do
+  groups+=("$(sim "$s" 1 "$frames"),$(sim "$s" 2 "$frames")")
+done
+val_db="$(sim "$val_seed" 1 800)"
+val_q="$(sim "$val_seed" 2 800)"
+elapsed=$(( $(date +%s) - start ))
+# the training gets what is left of the budget, less 4 minutes for loading and the last steps
+minutes=$(( budget_min - elapsed / 60 - 4 ))
+echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >&2
+"$bin" train --loss batch-hard --train "${groups[@]}" \
+  --val "$val_db" --val-query "$val_q" --val-every 150 \
+  --init random:7 --lr 1e-4 --warmup 100 --clip-grad 10 --batch-places 16 \
+  --pos-radius 7 --neg-radius 20 --margin 0.5 --lr-gamma 1 \
+  --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed 1 \
+  --out "$out/run"
+# the checkpoint with the best validation Recall@1 (the latest of equals)
+best="$(python3 - "$out/run" <<'PY'
+import json, sys, os
+run = sys.argv[1]
+log = json.load(open(os.path.join(run, "train.json")))
+vals = [v for v in log.get("val", []) if os.path.exists(os.path.join(run, "step-%06d.safetensors" % v["step"]))]
+if not vals:
+    sys.exit("no validated checkpoint in " + run)
+b = max(vals, key=lambda v: (v["recall_at_1"], v["step"]))
+print("step-%06d.safetensors" % b["step"])
+print("best validation Recall@1 %.4f at step %d" % (b["recall_at_1"], b["step"]), file=sys.stderr)
+PY
+)"
+cp "$out/run/$best" "$out/weights.safetensors"
+python3 - "$out/run/train.json" "$out/train.json" "$best" "$start" <<'PY'
+import json, sys, time
+log = json.load(open(sys.argv[1]))
+log["recipe"] = {"script": "scripts/train-sim.sh", "weights": sys.argv[3], "wall_s": round(time.time() - int(sys.argv[4]), 1)}
+json.dump(log, open(sys.argv[2], "w"), indent=1)
+PY
+echo "weights: $out/weights.safetensors ($best), log: $out/train.json, wall $(( $(date +%s) - start )) s" >&2
