@@ -57,7 +57,7 @@ pub struct Args {
     /// Clip the gradient to this global L2 norm (0: no clipping).
     #[arg(long, default_value_t = 0.0)]
     pub clip_grad: f32,
-    /// Output directory: epoch-NNN.safetensors, last, train.json, loss.png.
+    /// Output directory: epoch-NNN.safetensors, last, train.json, loss.png (and val.png).
     #[arg(long)]
     pub out: PathBuf,
     /// Initial weights: a checkpoint or random:SEED.
@@ -774,5 +774,20 @@ fn write_log(out: &Path, log: &TrainLog) -> anyhow::Result<()> {
         means.push((i.saturating_sub(e.tuples / 2), e.mean_loss));
     }
     report::plot_loss(&out.join("loss.png"), &steps, &means)?;
+    // Recall@1 against steps: before training, at each --val-every, after each epoch
+    let mut points: Vec<(u64, f64)> = log.val_recall_at_1_initial.map(|r| (0, r)).into_iter().collect();
+    points.extend(log.val.iter().map(|v| (v.step, v.recall_at_1)));
+    let mut step = 0;
+    for e in &log.epochs {
+        step += e.tuples as u64;
+        if let Some(r) = e.val_recall_at_1 {
+            points.push((step, r));
+        }
+    }
+    points.sort_by_key(|p| p.0);
+    points.dedup_by_key(|p| p.0);
+    if points.len() >= 2 {
+        report::plot_validation(&out.join("val.png"), &points)?;
+    }
     Ok(())
 }

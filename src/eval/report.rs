@@ -131,3 +131,21 @@ pub fn plot_loss(path: &Path, steps: &[f64], epoch_means: &[(usize, f64)]) -> Re
     chart.configure_series_labels().border_style(BLACK).draw().map_err(|e| plot_err(path, e))?;
     root.present().map_err(|e| plot_err(path, e))
 }
+
+/// `val.png`: validation Recall@1 against training steps.
+pub fn plot_validation(path: &Path, points: &[(u64, f64)]) -> Result<()> {
+    let root = BitMapBackend::new(path, (800, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+    let xmax = points.iter().map(|p| p.0).max().unwrap_or(1).max(1);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("validation Recall@1 ({} checks)", points.len()), ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0u64..xmax, 0f64..1.02)
+        .map_err(|e| plot_err(path, e))?;
+    chart.configure_mesh().x_desc("step").y_desc("Recall@1").draw().map_err(|e| plot_err(path, e))?;
+    chart.draw_series(LineSeries::new(points.iter().copied(), RED.stroke_width(2))).map_err(|e| plot_err(path, e))?;
+    chart.draw_series(points.iter().map(|&p| Circle::new(p, 3, RED.filled()))).map_err(|e| plot_err(path, e))?;
+    root.present().map_err(|e| plot_err(path, e))
+}

@@ -33,7 +33,7 @@ impl ScanContext {
         let mut bins = vec![EMPTY; RINGS * SECTORS];
         for p in points {
             let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
-            if !(r < MAX_RADIUS) || !p[2].is_finite() {
+            if !r.is_finite() || r >= MAX_RADIUS || !p[2].is_finite() {
                 continue;
             }
             let ring = (((r / MAX_RADIUS) * RINGS as f64).ceil() as usize).clamp(1, RINGS) - 1;
@@ -61,13 +61,13 @@ impl ScanContext {
         let mut best = (f32::INFINITY, 0);
         for shift in 0..SECTORS {
             let (mut sum, mut count) = (0f32, 0usize);
-            for c in 0..SECTORS {
+            for (c, &nc) in na.iter().enumerate() {
                 let o = (c + shift) % SECTORS;
-                if na[c] == 0.0 || nb[o] == 0.0 {
+                if nc == 0.0 || nb[o] == 0.0 {
                     continue;
                 }
                 let dot: f32 = self.column(c).zip(other.column(o)).map(|(a, b)| a * b).sum();
-                sum += dot / (na[c] * nb[o]);
+                sum += dot / (nc * nb[o]);
                 count += 1;
             }
             let d = if count == 0 { 1.0 } else { 1.0 - sum / count as f32 };

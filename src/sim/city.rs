@@ -557,7 +557,7 @@ impl City {
         let g = &self.graph;
         let mut rng = Rng::new(self.seed, &[16, self.session]);
         let centre = [(g.lo[0] + g.hi[0]) / 2.0, (g.lo[1] + g.hi[1]) / 2.0];
-        let need = (frames.saturating_sub(1)) as f64 * step * 1.2 + 50.0;
+        let need = frames.saturating_sub(1) as f64 * step * 1.2 + 50.0;
         // the walk stays on the streets of the city's core (the middle 64% of each side), so
         // that every session revisits places and shares streets with the others; the rest of
         // the city is what the LiDAR sees around it
@@ -566,63 +566,38 @@ impl City {
             (p[0] - centre[0]).abs() <= CORE * (g.hi[0] - g.lo[0])
                 && (p[1] - centre[1]).abs() <= CORE * (g.hi[1] - g.lo[1])
         };
-        let allowed = |s: usize| core(g.streets[s].a) && core(g.streets[s].b);
+        let allowed: Vec<bool> = g.streets.iter().map(|s| core(s.a) && core(s.b)).collect();
         let starts: Vec<usize> =
-            (0..g.nodes.len()).filter(|&n| core(n) && g.adj[n].iter().filter(|&&s| allowed(s)).count() >= 2).collect();
-        let mut node = starts[(rng.next_u64() % starts.len() as u64) as usize];
-        let first: Vec<usize> = g.adj[node].iter().copied().filter(|&s| allowed(s)).collect();
-        let mut street = first[(rng.next_u64() % first.len() as u64) as usize];
-        let mut path: Vec<[f64; 2]> = Vec::new();
-        let mut prev_tail: Option<Vec<[f64; 2]>> = None;
-        let mut length = 0.0;
-        while length < need {
-            let lane = if rng.f64() < 0.7 { LANES[0] } else { LANES[1] };
-            let (pts, next) = g.oriented(street, node);
-            let lane_pts = offset(&densify(&pts, 1.0), -lane);
-            let trimmed = trim(&lane_pts, if prev_tail.is_some() { 10.0 } else { 0.0 }, 10.0);
-            if let Some(tail) = prev_tail.take() {
-                // connect the previous street's end to this one's start
-                let (p0, p3) = (tail[tail.len() - 1], trimmed[0]);
-                let d_in = unit(sub(p0, tail[tail.len() - 2]));
-                let d_out = unit(sub(trimmed[1], trimmed[0]));
-                let uturn = d_in[0] * d_out[0] + d_in[1] * d_out[1] < -0.8;
-                let reach = if uturn { 9.0 } else { 0.55 * dist(p0, p3) };
-                let p1 = [p0[0] + d_in[0] * reach, p0[1] + d_in[1] * reach];
-                let p2 = if uturn {
-                    [p3[0] + d_in[0] * reach, p3[1] + d_in[1] * reach]
-                } else {
-                    [p3[0] - d_out[0] * reach, p3[1] - d_out[1] * reach]
-                };
-                path.extend(cubic(p0, p1, p2, p3, 40));
-            }
-            path.extend_from_slice(&trimmed);
-            length = path.windows(2).map(|w| dist(w[0], w[1])).sum();
-            prev_tail = Some(trimmed);
-            // the next street: any other core street at `next`, now and then a U-turn, and a
-            // U-turn where there is no other
-            let options: Vec<usize> = g.adj[next].iter().copied().filter(|&s| s != street && allowed(s)).collect();
-            if !options.is_empty() && rng.f64() >= UTURN {
-                street = options[(rng.next_u64() % options.len() as u64) as usize];
-            }
-            node = next;
+            (0..g.nodes.len()).filter(|&n| core(n) && g.adj[n].iter().filter(|&&s| allowed[s]).count() >= 2).collect();
+        let node = starts[(rng.next_u64() % starts.len() as u64) as usize];
+        let first: Vec<usize> = g.adj[node].iter().copied().filter(|&s| allowed[s]).collect();
+        let street = first[(rng.next_u64() % first.len() as u64) as usize];
+        let mut walk = Walk { g, allowed, rng, node, street, tail: None, coarse: Vec::new(), path: Vec::new() };
+        while walk.length() < need {
+            walk.extend();
         }
-        let path = densify(&path, 0.25);
         // frames exactly `step` apart in a straight line, along the path
         let mut poses = Vec::with_capacity(frames);
-        let mut cur = path[0];
+        let mut cur = walk.path[0];
         let mut seg = 0;
-        let heading = |seg: usize| {
+        let heading = |path: &[[f64; 2]], seg: usize| {
             let t = unit(sub(path[(seg + 1).min(path.len() - 1)], path[seg]));
             t[1].atan2(t[0]).rem_euclid(2.0 * PI)
         };
-        poses.push(DrivePose { x: cur[0], y: cur[1], heading: heading(0) });
+        poses.push(DrivePose { x: cur[0], y: cur[1], heading: heading(&walk.path, 0) });
         while poses.len() < frames {
-            // the first point past `seg` at distance `step` from `cur`
-            while seg + 1 < path.len() && dist(path[seg + 1], cur) < step {
-                seg += 1;
+            // the first point past `seg` at distance `step` from `cur` (the walk goes on where
+            // curves took more path than planned)
+            loop {
+                while seg + 1 < walk.path.len() && dist(walk.path[seg + 1], cur) < step {
+                    seg += 1;
+                }
+                if seg + 1 < walk.path.len() {
+                    break;
+                }
+                walk.extend();
             }
-            assert!(seg + 1 < path.len(), "the route was planned long enough");
-            let (a, b) = (path[seg], path[seg + 1]);
+            let (a, b) = (walk.path[seg], walk.path[seg + 1]);
             let d = sub(b, a);
             let f = sub(a, cur);
             // |a + t d - cur| = step, the larger root in [0, 1]
@@ -630,9 +605,71 @@ impl City {
                 (d[0] * d[0] + d[1] * d[1], 2.0 * (f[0] * d[0] + f[1] * d[1]), f[0] * f[0] + f[1] * f[1] - step * step);
             let t = ((-qb + (qb * qb - 4.0 * qa * qc).max(0.0).sqrt()) / (2.0 * qa)).clamp(0.0, 1.0);
             cur = [a[0] + t * d[0], a[1] + t * d[1]];
-            poses.push(DrivePose { x: cur[0], y: cur[1], heading: heading(seg) });
+            poses.push(DrivePose { x: cur[0], y: cur[1], heading: heading(&walk.path, seg) });
         }
         poses
+    }
+}
+
+/// A random walk over the allowed streets, driven one street at a time.
+struct Walk<'a> {
+    g: &'a StreetGraph,
+    allowed: Vec<bool>,
+    rng: Rng,
+    /// The node the next street starts from, and that street.
+    node: usize,
+    street: usize,
+    /// The lane line of the last street driven, to connect the next one to.
+    tail: Option<Vec<[f64; 2]>>,
+    /// The path as planned, and resampled every 0.25 m.
+    coarse: Vec<[f64; 2]>,
+    path: Vec<[f64; 2]>,
+}
+
+impl Walk<'_> {
+    fn length(&self) -> f64 {
+        self.coarse.windows(2).map(|w| dist(w[0], w[1])).sum()
+    }
+
+    /// Drives the next street: its lane line (a lane drawn per street), joined to the previous
+    /// one by a cubic curve (a loop for a U-turn), then picks the street after it.
+    fn extend(&mut self) {
+        let g = self.g;
+        let lane = if self.rng.f64() < 0.7 { LANES[0] } else { LANES[1] };
+        let (pts, next) = g.oriented(self.street, self.node);
+        let lane_pts = offset(&densify(&pts, 1.0), -lane);
+        let trimmed = trim(&lane_pts, if self.tail.is_some() { 10.0 } else { 0.0 }, 10.0);
+        let k0 = self.coarse.len();
+        if let Some(tail) = self.tail.take() {
+            let (p0, p3) = (tail[tail.len() - 1], trimmed[0]);
+            let d_in = unit(sub(p0, tail[tail.len() - 2]));
+            let d_out = unit(sub(trimmed[1], trimmed[0]));
+            let uturn = d_in[0] * d_out[0] + d_in[1] * d_out[1] < -0.8;
+            let reach = if uturn { 9.0 } else { 0.55 * dist(p0, p3) };
+            let p1 = [p0[0] + d_in[0] * reach, p0[1] + d_in[1] * reach];
+            let p2 = if uturn {
+                [p3[0] + d_in[0] * reach, p3[1] + d_in[1] * reach]
+            } else {
+                [p3[0] - d_out[0] * reach, p3[1] - d_out[1] * reach]
+            };
+            self.coarse.extend(cubic(p0, p1, p2, p3, 40));
+        }
+        self.coarse.extend_from_slice(&trimmed);
+        self.tail = Some(trimmed);
+        // resample what was added (from the last point before it), as one pass over the whole
+        // path would
+        match k0 {
+            0 => self.path = densify(&self.coarse, 0.25),
+            _ => self.path.extend_from_slice(&densify(&self.coarse[k0 - 1..], 0.25)[1..]),
+        }
+        // the next street: any other allowed street at `next`, now and then a U-turn, and a
+        // U-turn where there is no other
+        let options: Vec<usize> =
+            g.adj[next].iter().copied().filter(|&s| s != self.street && self.allowed[s]).collect();
+        if !options.is_empty() && self.rng.f64() >= UTURN {
+            self.street = options[(self.rng.next_u64() % options.len() as u64) as usize];
+        }
+        self.node = next;
     }
 }
 

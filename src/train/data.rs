@@ -122,7 +122,6 @@ pub struct PlaceSet {
 
 impl PlaceSet {
     /// Indexes frames given per frame as (group, sequence, index in sequence, position).
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         h: usize,
         w: usize,
@@ -205,7 +204,7 @@ impl PlaceSet {
     /// proportion to their anchors), each followed by one of its positives; distinct frames,
     /// deterministic in (seed, epoch, batch).
     pub fn batch(&self, places: usize, seed: u64, epoch: usize, batch: usize) -> Vec<usize> {
-        let mut rng = Rng::new(seed, &[0x6261_7463_68, epoch as u64, batch as u64]);
+        let mut rng = Rng::new(seed, &[0x0062_6174_6368, epoch as u64, batch as u64]);
         let total: usize = self.anchors.iter().map(Vec::len).sum();
         assert!(total > 0, "a place set without anchors");
         let mut r = (rng.next_u64() % total as u64) as usize;
