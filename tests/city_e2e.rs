@@ -7,13 +7,6 @@ use common::*;
 use overlapd::eval::dataset::{planar_distance, PoseFrame, Sequence};
 use std::path::{Path, PathBuf};
 
-/// A 32-beam sensor with 450 columns, so CI stays quick.
-fn sensor(dir: &Path) -> PathBuf {
-    let p = dir.join("narrow32.toml");
-    std::fs::write(&p, "name = \"narrow32\"\nbeams = 32\nwidth = 450\nfov_up = 15.0\nfov_down = -16.0\n").unwrap();
-    p
-}
-
 fn simulate(sensor: &Path, seed: &str, session: &str, frames: &str, out: &Path) {
     run(overlapd()
         .args(["simulate", "--seed", seed, "--session", session, "--frames", frames, "--step", "2", "--sensor"])
@@ -22,18 +15,25 @@ fn simulate(sensor: &Path, seed: &str, session: &str, frames: &str, out: &Path) 
         .arg(out));
 }
 
+/// Sessions 1 and 2 of city `seed` (`frames` at 2 m, the narrow sensor) in a temporary directory:
+/// the directory, the sensor profile, and both sequences.
+fn two_sessions(seed: &str, frames: &str) -> (tempfile::TempDir, PathBuf, PathBuf, PathBuf) {
+    common::golden_dir();
+    let tmp = tempfile::tempdir().unwrap();
+    let sensor = narrow32_sensor(tmp.path());
+    let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
+    simulate(&sensor, seed, "1", frames, &s1);
+    simulate(&sensor, seed, "2", frames, &s2);
+    (tmp, sensor, s1, s2)
+}
+
 fn json(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
 #[test]
 fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
-    common::golden_dir();
-    let tmp = tempfile::tempdir().unwrap();
-    let sensor = sensor(tmp.path());
-    let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
-    simulate(&sensor, "3", "1", "400", &s1);
-    simulate(&sensor, "3", "2", "400", &s2);
+    let (tmp, sensor, s1, s2) = two_sessions("3", "400");
     // deterministic: the same seed and session write the same bytes
     let again = tmp.path().join("again");
     simulate(&sensor, "3", "1", "3", &again);
@@ -111,12 +111,7 @@ fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
 
 #[test]
 fn batch_hard_training_on_a_city_group_resumes_exactly() {
-    common::golden_dir();
-    let tmp = tempfile::tempdir().unwrap();
-    let sensor = sensor(tmp.path());
-    let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
-    simulate(&sensor, "4", "1", "150", &s1);
-    simulate(&sensor, "4", "2", "150", &s2);
+    let (tmp, sensor, s1, s2) = two_sessions("4", "150");
     let group = format!("{},{}", s1.display(), s2.display());
     let train = |epochs: &str, out: &Path| {
         let mut c = overlapd();

@@ -4,18 +4,11 @@
 
 mod common;
 use common::*;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 fn log(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("train.json")).unwrap()).unwrap()
-}
-
-/// A 32-beam sensor with 450 columns: the haomo32 network, half the tokens, so CI stays quick.
-fn sensor(dir: &Path) -> PathBuf {
-    let p = dir.join("narrow32.toml");
-    std::fs::write(&p, "name = \"narrow32\"\nbeams = 32\nwidth = 450\nfov_up = 15.0\nfov_down = -16.0\n").unwrap();
-    p
 }
 
 fn train(args: &[&str], sensor: &Path, train: &Path, val: &Path, out: &Path) -> Command {
@@ -29,7 +22,7 @@ fn train(args: &[&str], sensor: &Path, train: &Path, val: &Path, out: &Path) -> 
 fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     common::golden_dir();
     let tmp = tempfile::tempdir().unwrap();
-    let sensor = sensor(tmp.path());
+    let sensor = narrow32_sensor(tmp.path());
     let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
     for (dir, session) in [(&s1, "1"), (&s2, "2")] {
         run(overlapd()

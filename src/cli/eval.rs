@@ -251,9 +251,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             let qi = overlap::query_image(&overlap::load_points(&f.path)?, &params);
                             let mut out = Vec::new();
                             for (j, r) in seq.frames.iter().enumerate() {
-                                let d = ((r.pose[0][3] - f.pose[0][3]).powi(2) + (r.pose[1][3] - f.pose[1][3]).powi(2))
-                                    .sqrt();
-                                if d <= a.gt_radius
+                                if planar_distance(r.position(), f.position()) <= a.gt_radius
                                     && overlap::overlap(&qi, &f.pose, &overlap::load_points(&r.path)?, &r.pose, &params)
                                         > a.overlap_threshold
                                 {
@@ -332,13 +330,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if a.baseline.is_some() {
             let t = Instant::now();
             let sc = scan_contexts(&seq, "scan context")?;
-            let cands: BTreeMap<usize, Candidates> = (0..n)
-                .into_par_iter()
-                .filter_map(|i| {
-                    let db = i.checked_sub(a.exclude_recent).filter(|&d| d > 0)?;
-                    Some((i, scan_context::search(&sc[i], &sc, db, k)))
-                })
-                .collect();
+            let cands =
+                overlapd::eval::loop_queries(n, a.exclude_recent, |i, db| scan_context::search(&sc[i], &sc, db, k));
             timings.insert("baseline_s", t.elapsed().as_secs_f64());
             scored.push(Scored {
                 label: "Scan Context".into(),

@@ -15,14 +15,24 @@ use std::collections::BTreeMap;
 /// Loop-closure candidates as the paper's protocol searches them: each frame against the frames
 /// more than `exclude_recent` before it, top `k` (frames with no database yet are left out).
 pub fn loop_candidates(index: &Index, exclude_recent: usize, k: usize) -> BTreeMap<usize, Candidates> {
-    (0..index.len())
+    loop_queries(index.len(), exclude_recent, |i, db| {
+        let q = index.row(i).to_vec();
+        index.search_seq(&q, k, &Filter::prefix(db)).into_iter().map(|h| (h.row, h.dist2)).collect()
+    })
+}
+
+/// The loop-closure protocol over `n` frames for any descriptor: `search(i, db)` ranks frame
+/// `i` against frames `0..db`, `db = i - exclude_recent`, for every frame that has a database.
+pub fn loop_queries(
+    n: usize,
+    exclude_recent: usize,
+    search: impl Fn(usize, usize) -> Candidates + Sync,
+) -> BTreeMap<usize, Candidates> {
+    (0..n)
         .into_par_iter()
         .filter_map(|i| {
-            let db = i.checked_sub(exclude_recent)?;
-            (db > 0).then(|| {
-                let q = index.row(i).to_vec();
-                (i, index.search_seq(&q, k, &Filter::prefix(db)).into_iter().map(|h| (h.row, h.dist2)).collect())
-            })
+            let db = i.checked_sub(exclude_recent).filter(|&db| db > 0)?;
+            Some((i, search(i, db)))
         })
         .collect()
 }

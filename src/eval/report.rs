@@ -33,6 +33,26 @@ fn plot_err(path: &Path, e: impl std::fmt::Display) -> Error {
 
 const SERIES: [RGBColor; 3] = [BLUE, RED, GREEN];
 
+/// The legend's sample of a series drawn in `color`.
+fn legend_line(color: RGBColor) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
+    move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+}
+
+/// Draws the legend of a chart of labelled series and writes the file.
+fn finish<'a, CT: CoordTranslate>(
+    path: &Path,
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
+    root: &DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>,
+) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    root.present().map_err(|e| plot_err(path, e))
+}
+
 /// `pr_curve.png`: precision against recall, one curve per (label, metrics).
 pub fn plot_pr(path: &Path, series: &[(&str, &LoopClosure)], title: &str) -> Result<()> {
     let root = BitMapBackend::new(path, (800, 600)).into_drawing_area();
@@ -63,15 +83,9 @@ pub fn plot_pr(path: &Path, series: &[(&str, &LoopClosure)], title: &str) -> Res
             .draw_series(LineSeries::new(pts, color.stroke_width(2)))
             .map_err(|e| plot_err(path, e))?
             .label(*label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(legend_line(color));
     }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(|e| plot_err(path, e))?;
-    root.present().map_err(|e| plot_err(path, e))
+    finish(path, &mut chart, &root)
 }
 
 /// `recall_at_n.png`: Recall@N against N, one line per (label, metrics).
@@ -95,16 +109,10 @@ pub fn plot_recall(path: &Path, series: &[(&str, &LoopClosure)], title: &str) ->
             .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
             .map_err(|e| plot_err(path, e))?
             .label(*label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(legend_line(color));
         chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled()))).map_err(|e| plot_err(path, e))?;
     }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(|e| plot_err(path, e))?;
-    root.present().map_err(|e| plot_err(path, e))
+    finish(path, &mut chart, &root)
 }
 
 /// `loss.png`: the loss of every training step, with each epoch's mean.

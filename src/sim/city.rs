@@ -265,18 +265,19 @@ impl StreetGraph {
 
     /// Distance from `p` to the nearest street centreline.
     pub fn street_distance(&self, p: [f64; 2]) -> f64 {
-        self.streets
-            .iter()
-            .flat_map(|s| s.pts.windows(2).map(move |w| seg_dist(p, w[0], w[1])))
-            .fold(f64::INFINITY, f64::min)
+        self.distance_except(p, None)
     }
 
     /// Distance from `p` to the nearest centreline of a street other than `street`.
     pub fn other_street_distance(&self, p: [f64; 2], street: usize) -> f64 {
+        self.distance_except(p, Some(street))
+    }
+
+    fn distance_except(&self, p: [f64; 2], except: Option<usize>) -> f64 {
         self.streets
             .iter()
             .enumerate()
-            .filter(|&(k, _)| k != street)
+            .filter(|&(k, _)| Some(k) != except)
             .flat_map(|(_, s)| s.pts.windows(2).map(move |w| seg_dist(p, w[0], w[1])))
             .fold(f64::INFINITY, f64::min)
     }

@@ -105,10 +105,8 @@ pub struct PlaceSet {
     pub w: usize,
     /// `n x h x w` network inputs.
     pub images: Vec<f32>,
-    /// Per frame: its group, its sequence (global index) and its position in that sequence.
+    /// Per frame: its group.
     pub group: Vec<usize>,
-    pub sequence: Vec<usize>,
-    pub index: Vec<usize>,
     /// Per frame: the LiDAR position, metres.
     pub position: Vec<[f64; 3]>,
     pub pos_radius: f64,
@@ -167,8 +165,6 @@ impl PlaceSet {
             w,
             images,
             group: frames.iter().map(|f| f.0).collect(),
-            sequence: frames.iter().map(|f| f.1).collect(),
-            index: frames.iter().map(|f| f.2).collect(),
             position: frames.iter().map(|f| f.3).collect(),
             pos_radius,
             neg_radius,

@@ -130,6 +130,19 @@ pub fn batch_hard_loss(
 mod tests {
     use super::*;
 
+    /// Asserts that `g` is the gradient of `loss` at `d` on `entries`, by central differences.
+    fn assert_matches_finite_differences(d: &[f32], g: &[f32], entries: &[usize], loss: impl Fn(&[f32]) -> f32) {
+        for &i in entries {
+            let h = 1e-3f32;
+            let mut dp = d.to_vec();
+            dp[i] += h;
+            let mut dm = d.to_vec();
+            dm[i] -= h;
+            let fd = (loss(&dp) - loss(&dm)) / (2.0 * h);
+            assert!((fd - g[i]).abs() < 2e-2 * (1.0 + g[i].abs()), "entry {i}: fd {fd} analytic {}", g[i]);
+        }
+    }
+
     #[test]
     fn gradient_matches_finite_differences() {
         let kp = 2;
@@ -142,15 +155,8 @@ mod tests {
         }
         let (l0, g) = triplet_loss(&d, kp, kn, 0.5);
         assert!(l0 > 0.0);
-        for &i in &[0usize, 5, DESC_DIM + 3, 2 * DESC_DIM + 9, 4 * DESC_DIM + 100, 5 * DESC_DIM + 255] {
-            let h = 1e-3f32;
-            let mut dp = d.clone();
-            dp[i] += h;
-            let mut dm = d.clone();
-            dm[i] -= h;
-            let fd = (triplet_loss(&dp, kp, kn, 0.5).0 - triplet_loss(&dm, kp, kn, 0.5).0) / (2.0 * h);
-            assert!((fd - g[i]).abs() < 2e-2 * (1.0 + g[i].abs()), "entry {i}: fd {fd} analytic {}", g[i]);
-        }
+        let entries = [0usize, 5, DESC_DIM + 3, 2 * DESC_DIM + 9, 4 * DESC_DIM + 100, 5 * DESC_DIM + 255];
+        assert_matches_finite_differences(&d, &g, &entries, |d| triplet_loss(d, kp, kn, 0.5).0);
     }
 
     #[test]
@@ -182,15 +188,8 @@ mod tests {
         let (s, g) = batch_hard_loss(&d, n, rel, 2.0);
         assert_eq!(s.anchors, 5, "image 5 has no positive");
         assert!(s.active > 0 && s.loss > 0.0);
-        for &i in &[0usize, 7, DESC_DIM + 1, 3 * DESC_DIM + 50, 4 * DESC_DIM + 255, 5 * DESC_DIM + 3] {
-            let h = 1e-3f32;
-            let mut dp = d.clone();
-            dp[i] += h;
-            let mut dm = d.clone();
-            dm[i] -= h;
-            let fd = (batch_hard_loss(&dp, n, rel, 2.0).0.loss - batch_hard_loss(&dm, n, rel, 2.0).0.loss) / (2.0 * h);
-            assert!((fd - g[i]).abs() < 2e-2 * (1.0 + g[i].abs()), "entry {i}: fd {fd} analytic {}", g[i]);
-        }
+        let entries = [0usize, 7, DESC_DIM + 1, 3 * DESC_DIM + 50, 4 * DESC_DIM + 255, 5 * DESC_DIM + 3];
+        assert_matches_finite_differences(&d, &g, &entries, |d| batch_hard_loss(d, n, rel, 2.0).0.loss);
         // far apart negatives and equal positives: no loss, no gradient
         let mut e = vec![0f32; 3 * DESC_DIM];
         e[0] = 1.0;

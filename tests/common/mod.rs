@@ -27,6 +27,14 @@ pub fn fails(cmd: &mut Command) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// Writes a 32-beam sensor profile with 450 columns into `dir`: the haomo32 network at half the
+/// tokens, so the end-to-end tests that simulate and train stay quick.
+pub fn narrow32_sensor(dir: &std::path::Path) -> PathBuf {
+    let p = dir.join("narrow32.toml");
+    std::fs::write(&p, "name = \"narrow32\"\nbeams = 32\nwidth = 450\nfov_up = 15.0\nfov_down = -16.0\n").unwrap();
+    p
+}
+
 /// `../shared/golden`, relative to the crate; panics (never skips) when it is missing.
 pub fn golden_dir() -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("shared").join("golden");
