@@ -1,8 +1,11 @@
 //! The engine: maps, places and localization; the one place where the rules live. The gRPC and
 //! REST adapters only validate shapes, call these methods and convert the replies.
 //!
-//! Writes go to the durable [`Store`] first (acknowledged after flush), then to the in-memory
-//! [`Index`] of their map, which is rebuilt from the store at open. Scans are described on a
+//! Writes go to the durable [`Store`] first (acknowledged once durable), then to the in-memory
+//! [`Index`] of their map, which is rebuilt from the store at open. With a shared store
+//! (PostgreSQL) other nodes write too: the engine then applies every change, its own included,
+//! from the store's change feed ([`Engine::catch_up`]), woken by notifications and a poll, so
+//! each node's index follows the database in commit order. Scans are described on a
 //! bounded inference pool outside the async runtime; when its queue is full, callers get
 //! [`Error::ResourceExhausted`] instead of memory growing.
 
@@ -10,20 +13,19 @@ use crate::error::{Error, Result};
 use crate::index::{Filter, Index};
 use crate::model::{Descriptor, Model, Workspace, DESC_DIM, MAX_BATCH};
 use crate::scan::{self, DecodeLimits, RangeImage, ScanFormat};
-use crate::store::{MapRecord, NewPlace, PlaceMeta, PlaceRecord, Store};
+use crate::store::{Changes, Cursor, Event, MapRecord, NewPlace, PlaceMeta, PlaceRecord, Store, StoreSpec};
 use std::collections::HashMap;
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex, RwLock};
-use std::time::Instant;
+use std::sync::{Arc, RwLock};
+use std::time::{Duration, Instant};
 
 /// The most candidates a localize returns.
 pub const MAX_K: usize = 1000;
 
 /// How the engine is set up.
 pub struct EngineConfig {
-    pub data_dir: PathBuf,
+    pub store: StoreSpec,
     /// Without a model, scan endpoints answer FAILED_PRECONDITION; descriptor paths still work.
     pub model: Option<Model>,
     /// Scans waiting for inference before callers are turned away.
@@ -68,7 +70,15 @@ struct MapState {
 }
 
 impl MapState {
+    fn new(rec: MapRecord) -> MapState {
+        MapState { rec, index: Index::new(), rows: Vec::new(), row_of: HashMap::new() }
+    }
+
+    /// Adds a place unless the map holds it already.
     fn push(&mut self, p: &PlaceRecord) {
+        if self.row_of.contains_key(&p.id) {
+            return;
+        }
         let row = self.index.push(&p.descriptor);
         self.rows.push((p.id, p.meta.clone()));
         self.row_of.insert(p.id, row);
@@ -91,20 +101,33 @@ pub struct EngineStats {
     pub inference_scans: AtomicU64,
     pub inference_micros: AtomicU64,
     pub rejected_busy: AtomicU64,
+    /// Catch-ups from a shared store's change feed, and places they brought in.
+    pub feed_catch_ups: AtomicU64,
+    pub feed_places: AtomicU64,
+    pub feed_errors: AtomicU64,
 }
+
+/// How many new places one catch-up reads at a time.
+const FEED_PAGE: usize = 5000;
+/// How often a node polls a shared store when no notification comes.
+const FEED_POLL: Duration = Duration::from_millis(250);
 
 type Job = (Vec<RangeImage>, tokio::sync::oneshot::Sender<Result<Vec<Descriptor>>>);
 
 /// The engine shared by both APIs.
 pub struct Engine {
-    store: Store,
+    store: Arc<dyn Store>,
+    /// Where this node is in the change feed of a shared store; held while applying.
+    feed: tokio::sync::Mutex<Cursor>,
+    /// Whether the last catch-up reached the store.
+    feed_ok: AtomicBool,
     maps: RwLock<HashMap<String, MapState>>,
     model: Option<Arc<Model>>,
     queue: Option<SyncSender<Job>>,
     limits: DecodeLimits,
     pub stats: Arc<EngineStats>,
-    /// Serializes writes so store order and index order agree.
-    write: Mutex<()>,
+    /// Serializes writes to an owned store so store order and index order agree.
+    write: tokio::sync::Mutex<()>,
 }
 
 /// Milliseconds since the Unix epoch.
@@ -168,21 +191,23 @@ pub fn validate_pose(input: &str, p: &[f64]) -> Result<[f64; 16]> {
 }
 
 impl Engine {
-    /// Opens the store, rebuilds every map's index, and starts the inference worker.
-    pub fn open(cfg: EngineConfig) -> Result<Engine> {
+    /// Opens the store, rebuilds every map's index, starts the inference worker and, for a
+    /// shared store, the task that follows its change feed.
+    pub async fn open(cfg: EngineConfig) -> Result<Arc<Engine>> {
         let t = Instant::now();
-        let store = Store::open(&cfg.data_dir)?;
-        let mut maps = HashMap::new();
-        let mut places = 0usize;
-        for rec in store.maps()? {
-            let mut st = MapState { rec: rec.clone(), index: Index::new(), rows: Vec::new(), row_of: HashMap::new() };
-            for p in store.all_places(&rec)? {
-                st.push(&p);
-                places += 1;
+        let store = cfg.store.open().await?;
+        let snap = store.load().await?;
+        let mut maps: HashMap<String, MapState> =
+            snap.maps.into_iter().map(|rec| (rec.name.clone(), MapState::new(rec))).collect();
+        let names: HashMap<u32, String> = maps.values().map(|m| (m.rec.id, m.rec.name.clone())).collect();
+        let places = snap.places.len();
+        for p in &snap.places {
+            if let Some(st) = names.get(&p.map_id).and_then(|n| maps.get_mut(n)) {
+                st.push(p);
             }
-            maps.insert(rec.name.clone(), st);
         }
-        tracing::info!(maps = maps.len(), places, ms = t.elapsed().as_millis() as u64, "store opened, index rebuilt");
+        drop(snap.places);
+        tracing::info!(store = %store.describe(), maps = maps.len(), places, ms = t.elapsed().as_millis() as u64, "store opened, index rebuilt");
         let stats = Arc::new(EngineStats::default());
         let model = cfg.model.map(Arc::new);
         let queue = model.as_ref().map(|m| {
@@ -194,7 +219,94 @@ impl Engine {
                 .expect("spawn inference worker");
             tx
         });
-        Ok(Engine { store, maps: RwLock::new(maps), model, queue, limits: cfg.limits, stats, write: Mutex::new(()) })
+        let engine = Arc::new(Engine {
+            feed: tokio::sync::Mutex::new(snap.cursor),
+            feed_ok: AtomicBool::new(true),
+            store,
+            maps: RwLock::new(maps),
+            model,
+            queue,
+            limits: cfg.limits,
+            stats,
+            write: tokio::sync::Mutex::new(()),
+        });
+        if engine.store.shared() {
+            tokio::spawn(follow(Arc::downgrade(&engine)));
+        }
+        Ok(engine)
+    }
+
+    /// The store, as logs and `/readyz` name it.
+    pub fn store_name(&self) -> String {
+        self.store.describe()
+    }
+
+    /// Whether the store answers (within a second); the error says why not.
+    pub async fn ready(&self) -> Result<()> {
+        match tokio::time::timeout(Duration::from_secs(1), self.store.ping()).await {
+            Ok(r) => r,
+            Err(_) => Err(Error::Unavailable(format!("{}: no answer within 1 s", self.store.describe()))),
+        }
+    }
+
+    /// Applies what a shared store's change feed holds after this node's cursor. Runs after
+    /// each of this node's writes (so a node reads its own writes) and whenever the store
+    /// announces a change; one catch-up at a time, so changes apply in commit order.
+    pub async fn catch_up(&self) -> Result<()> {
+        let mut cursor = self.feed.lock().await;
+        loop {
+            let ch = match self.store.changes(*cursor, FEED_PAGE).await {
+                Ok(ch) => ch,
+                Err(e) => {
+                    self.feed_ok.store(false, Ordering::Relaxed);
+                    self.stats.feed_errors.fetch_add(1, Ordering::Relaxed);
+                    return Err(e);
+                }
+            };
+            self.feed_ok.store(true, Ordering::Relaxed);
+            let more = ch.more;
+            *cursor = ch.cursor;
+            self.apply(ch);
+            if !more {
+                return Ok(());
+            }
+        }
+    }
+
+    fn apply(&self, ch: Changes) {
+        if ch.events.is_empty() && ch.places.is_empty() {
+            return;
+        }
+        self.stats.feed_catch_ups.fetch_add(1, Ordering::Relaxed);
+        self.stats.feed_places.fetch_add(ch.places.len() as u64, Ordering::Relaxed);
+        let mut maps = self.maps.write().unwrap();
+        for ev in ch.events {
+            match ev {
+                Event::MapCreated(rec) => {
+                    maps.entry(rec.name.clone()).or_insert_with(|| MapState::new(rec));
+                }
+                Event::MapDeleted { map_id } => maps.retain(|_, m| m.rec.id != map_id),
+                Event::PlaceDeleted { map_id, place_id } => {
+                    if let Some(st) = maps.values_mut().find(|m| m.rec.id == map_id) {
+                        st.remove(place_id);
+                    }
+                }
+            }
+        }
+        let names: HashMap<u32, String> = maps.values().map(|m| (m.rec.id, m.rec.name.clone())).collect();
+        for p in &ch.places {
+            if let Some(st) = names.get(&p.map_id).and_then(|n| maps.get_mut(n)) {
+                st.push(p);
+            }
+        }
+    }
+
+    /// After a committed write to a shared store: bring the index up to it. The write is
+    /// acknowledged either way; if the feed fails now, the follower task applies it later.
+    async fn after_shared_write(&self) {
+        if let Err(e) = self.catch_up().await {
+            tracing::warn!(error = %e, "a committed write is not in this node's index yet; the follower will apply it");
+        }
     }
 
     /// The model's fingerprint, when weights are loaded.
@@ -217,7 +329,7 @@ impl Engine {
     }
 
     /// Creates a map with a fingerprint (empty: the server's model's).
-    pub fn create_map(&self, name: &str, fingerprint: &str) -> Result<(MapRecord, u64)> {
+    pub async fn create_map(&self, name: &str, fingerprint: &str) -> Result<(MapRecord, u64)> {
         validate_map_name(name)?;
         let (fp, id) = if fingerprint.is_empty() {
             self.model_fingerprint().ok_or_else(|| {
@@ -230,12 +342,14 @@ impl Engine {
             let id = fingerprint_id(fingerprint);
             (fingerprint.to_string(), id)
         };
-        let _w = self.write.lock().unwrap();
-        let rec = self.store.create_map(name, now_ms(), &fp, &id)?;
-        self.maps.write().unwrap().insert(
-            name.into(),
-            MapState { rec: rec.clone(), index: Index::new(), rows: Vec::new(), row_of: HashMap::new() },
-        );
+        if self.store.shared() {
+            let rec = self.store.create_map(name, now_ms(), &fp, &id).await?;
+            self.after_shared_write().await;
+            return Ok((rec, 0));
+        }
+        let _w = self.write.lock().await;
+        let rec = self.store.create_map(name, now_ms(), &fp, &id).await?;
+        self.maps.write().unwrap().insert(name.into(), MapState::new(rec.clone()));
         Ok((rec, 0))
     }
 
@@ -255,11 +369,16 @@ impl Engine {
     }
 
     /// Deletes a map and its places.
-    pub fn delete_map(&self, name: &str) -> Result<u64> {
-        let _w = self.write.lock().unwrap();
+    pub async fn delete_map(&self, name: &str) -> Result<u64> {
+        let _w = self.write.lock().await;
         let rec = self.map_record(name)?;
-        let n = self.store.delete_map(&rec)?;
-        self.maps.write().unwrap().remove(name);
+        let n = self.store.delete_map(&rec).await?;
+        if self.store.shared() {
+            drop(_w);
+            self.after_shared_write().await;
+        } else {
+            self.maps.write().unwrap().remove(name);
+        }
         Ok(n)
     }
 
@@ -276,7 +395,7 @@ impl Engine {
 
     /// Adds places with descriptors computed elsewhere; all or nothing. Places whose (session,
     /// sequence) the map already holds are skipped (None in the result).
-    pub fn add_descriptors(
+    pub async fn add_descriptors(
         &self,
         map: &str,
         fingerprint: &str,
@@ -288,16 +407,22 @@ impl Engine {
             validate_descriptor(&format!("entry {i}"), d)?;
             validate_pose(&format!("entry {i}"), &meta.pose)?;
         }
-        self.insert(&rec, entries.into_iter().map(|(meta, descriptor)| NewPlace { meta, descriptor }).collect())
+        self.insert(&rec, entries.into_iter().map(|(meta, descriptor)| NewPlace { meta, descriptor }).collect()).await
     }
 
-    fn insert(&self, rec: &MapRecord, places: Vec<NewPlace>) -> Result<Vec<Option<u64>>> {
-        let _w = self.write.lock().unwrap();
+    async fn insert(&self, rec: &MapRecord, places: Vec<NewPlace>) -> Result<Vec<Option<u64>>> {
+        if self.store.shared() {
+            // the database refuses a deleted map (foreign key) and repeats (unique key)
+            let ins = self.store.insert_places(rec, now_ms(), places).await?;
+            self.after_shared_write().await;
+            return Ok(ins.ids);
+        }
+        let _w = self.write.lock().await;
         // the map may have been deleted meanwhile
         if !self.maps.read().unwrap().contains_key(&rec.name) {
             return Err(Error::NotFound { what: format!("map {}", rec.name) });
         }
-        let ins = self.store.insert_places(rec, now_ms(), places, true)?;
+        let ins = self.store.insert_places(rec, now_ms(), places).await?;
         let mut maps = self.maps.write().unwrap();
         if let Some(st) = maps.get_mut(&rec.name) {
             for p in &ins.records {
@@ -336,7 +461,7 @@ impl Engine {
     }
 
     /// Stores described scans.
-    pub fn add_described(
+    pub async fn add_described(
         &self,
         map: &str,
         metas: Vec<PlaceMeta>,
@@ -352,6 +477,7 @@ impl Engine {
             &rec,
             metas.into_iter().zip(descriptors).map(|(meta, d)| NewPlace { meta, descriptor: d.to_vec() }).collect(),
         )
+        .await
     }
 
     /// Checks a map exists and would accept this server's scans (before any inference).
@@ -363,9 +489,9 @@ impl Engine {
     }
 
     /// Whether the map already holds this (session, sequence): uploads skip those before inference.
-    pub fn already_stored(&self, map: &str, session: &str, sequence: u64) -> Result<bool> {
+    pub async fn already_stored(&self, map: &str, session: &str, sequence: u64) -> Result<bool> {
         let rec = self.map_record(map)?;
-        self.store.has_session_sequence(&rec, session, sequence)
+        self.store.has_session_sequence(&rec, session, sequence).await
     }
 
     /// Validates localize options.
@@ -445,20 +571,20 @@ impl Engine {
     }
 
     /// A place by id.
-    pub fn get_place(&self, id: u64) -> Result<(String, PlaceRecord)> {
-        let p = self.store.place(id)?.ok_or_else(|| Error::NotFound { what: format!("place {id}") })?;
+    pub async fn get_place(&self, id: u64) -> Result<(String, PlaceRecord)> {
+        let p = self.store.place(id).await?.ok_or_else(|| Error::NotFound { what: format!("place {id}") })?;
         let maps = self.maps.read().unwrap();
         let name = maps.values().find(|m| m.rec.id == p.map_id).map(|m| m.rec.name.clone()).unwrap_or_default();
         Ok((name, p))
     }
 
     /// A page of places after `cursor`; returns the page and the next cursor (0: no more).
-    pub fn list_places(&self, map: &str, cursor: u64, limit: usize) -> Result<(Vec<PlaceRecord>, u64)> {
+    pub async fn list_places(&self, map: &str, cursor: u64, limit: usize) -> Result<(Vec<PlaceRecord>, u64)> {
         if limit == 0 || limit > 1000 {
             return Err(Error::invalid("limit", format!("must be 1..=1000, got {limit}")));
         }
         let rec = self.map_record(map)?;
-        let page = self.store.list_places(&rec, cursor, limit + 1)?;
+        let page = self.store.list_places(&rec, cursor, limit + 1).await?;
         let more = page.len() > limit;
         let page: Vec<_> = page.into_iter().take(limit).collect();
         let next = if more { page.last().map_or(0, |p| p.id) } else { 0 };
@@ -466,10 +592,15 @@ impl Engine {
     }
 
     /// Deletes a place.
-    pub fn delete_place(&self, id: u64) -> Result<()> {
-        let _w = self.write.lock().unwrap();
-        let p = self.store.place(id)?.ok_or_else(|| Error::NotFound { what: format!("place {id}") })?;
-        self.store.delete_place(&p)?;
+    pub async fn delete_place(&self, id: u64) -> Result<()> {
+        let _w = self.write.lock().await;
+        let p = self.store.place(id).await?.ok_or_else(|| Error::NotFound { what: format!("place {id}") })?;
+        self.store.delete_place(&p).await?;
+        if self.store.shared() {
+            drop(_w);
+            self.after_shared_write().await;
+            return Ok(());
+        }
         let mut maps = self.maps.write().unwrap();
         if let Some(st) = maps.values_mut().find(|m| m.rec.id == p.map_id) {
             st.remove(id);
@@ -482,9 +613,40 @@ impl Engine {
         self.list_maps().into_iter().map(|(m, n)| (m.name, n)).collect()
     }
 
+    /// Whether the last catch-up of a shared store's feed reached it (always true for sled).
+    pub fn feed_ok(&self) -> bool {
+        self.feed_ok.load(Ordering::Relaxed)
+    }
+
     /// Flushes the store (shutdown).
-    pub fn flush(&self) -> Result<()> {
-        self.store.flush()
+    pub async fn flush(&self) -> Result<()> {
+        self.store.flush().await
+    }
+}
+
+/// Follows a shared store: catches up whenever it announces a change, and every
+/// [`FEED_POLL`] regardless (a missed notification loses nothing). Ends with the engine.
+async fn follow(engine: std::sync::Weak<Engine>) {
+    let mut failing = false;
+    loop {
+        let Some(e) = engine.upgrade() else { return };
+        let store = e.store.clone();
+        drop(e);
+        store.wait_for_change(FEED_POLL).await;
+        let Some(e) = engine.upgrade() else { return };
+        match e.catch_up().await {
+            Ok(()) if failing => {
+                tracing::info!(store = %e.store.describe(), "store reachable again; caught up");
+                failing = false;
+            }
+            Ok(()) => {}
+            Err(err) => {
+                if !failing {
+                    tracing::warn!(error = %err, "cannot follow the store; retrying");
+                }
+                failing = true;
+            }
+        }
     }
 }
 

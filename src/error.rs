@@ -37,7 +37,10 @@ pub enum Error {
     /// A bounded queue is full; try again later.
     #[error("{0}")]
     ResourceExhausted(String),
-    /// The embedded store failed or holds data this build cannot read.
+    /// The store cannot be reached now (PostgreSQL down or restarting); the call can be retried.
+    #[error("store unavailable, retry: {0}")]
+    Unavailable(String),
+    /// The store failed or holds data this build cannot read.
     #[error("store: {0}")]
     Store(String),
     /// A bug or an unexpected condition; the message is for the logs.

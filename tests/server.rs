@@ -1,13 +1,32 @@
-//! The real `overlapd serve` binary on ephemeral loopback ports with a temporary data dir,
-//! driven by curl-like HTTP, the tonic client, the ingest/localize CLIs and grpcurl.
+//! The real `overlapd serve` binary on ephemeral loopback ports, on a temporary sled directory
+//! and on a throw-away PostgreSQL cluster (every test runs on both), driven by curl-like HTTP, the tonic client, the ingest/localize CLIs and grpcurl.
 
 mod common;
-use common::server::Server;
+use common::server::{Backend, Server};
 use common::*;
 use overlapd::api::pb;
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
+
+/// Each service test runs once on sled and once on a real PostgreSQL cluster.
+macro_rules! on_both_stores {
+    ($($name:ident),* $(,)?) => {
+        mod sled_store {
+            $(#[test] fn $name() { super::$name(&super::Backend::sled()) })*
+        }
+        mod postgres_store {
+            $(#[test] fn $name() { super::$name(&super::Backend::postgres()) })*
+        }
+    };
+}
+
+on_both_stores!(
+    descriptors_rest_errors_restart,
+    ingest_kitti_and_localize_over_grpc_and_grpcurl,
+    kill9_during_streamed_upload_keeps_every_acknowledged_place,
+    oversize_bodies_and_a_full_queue_are_refused_and_the_server_keeps_serving,
+);
 use std::process::Command;
 
 /// Plain HTTP/1.1, as curl speaks it.
@@ -87,11 +106,8 @@ fn cli(args: &[&str]) -> std::process::Output {
     overlapd().args(args).output().unwrap()
 }
 
-#[test]
-fn descriptors_rest_errors_restart() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    let s = Server::start(&data, &[]);
+fn descriptors_rest_errors_restart(store: &Backend) {
+    let s = Server::on(store, &[]);
     let fp = "weights=test variant=kitti64 sensor=kitti64 max_range=80 png8=on";
     let (st, m) = s.json("POST", "/v1/maps", &serde_json::json!({"name": "town", "fingerprint": fp}));
     assert_eq!(st, 201, "{m}");
@@ -183,7 +199,7 @@ fn descriptors_rest_errors_restart() {
     s.stop();
 
     // restart: the same answers
-    let s = Server::start(&data, &[]);
+    let s = Server::on(store, &[]);
     let (_, again) = s.json("POST", "/v1/maps/town/localize", &serde_json::json!({"descriptor": unit(8), "k": 3}));
     assert_eq!(again, r);
     let (st, _) = s.http("DELETE", "/v1/places/8", "text/plain", b"");
@@ -193,11 +209,9 @@ fn descriptors_rest_errors_restart() {
     s.stop();
 }
 
-#[test]
-fn ingest_kitti_and_localize_over_grpc_and_grpcurl() {
-    let tmp = tempfile::tempdir().unwrap();
-    let s = Server::start(&tmp.path().join("data"), &["--weights", "random:7"]);
-    let seq = partial_kitti(tmp.path());
+fn ingest_kitti_and_localize_over_grpc_and_grpcurl(b: &Backend) {
+    let s = Server::on(b, &["--weights", "random:7"]);
+    let seq = partial_kitti(&b.scratch());
     let server = s.grpc_url();
     let out = cli(&["ingest", "--server", &server, "--map", "kitti", "--session", "drive0", seq.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -303,11 +317,8 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl() {
     s.stop();
 }
 
-#[test]
-fn kill9_during_streamed_upload_keeps_every_acknowledged_place() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    let s = Server::start(&data, &["--weights", "random:7"]);
+fn kill9_during_streamed_upload_keeps_every_acknowledged_place(b: &Backend) {
+    let s = Server::on(b, &["--weights", "random:7"]);
     let server = s.grpc_url();
     let rt = tokio::runtime::Runtime::new().unwrap();
     let scan = std::fs::read(scan_path("000000")).unwrap();
@@ -354,7 +365,7 @@ fn kill9_during_streamed_upload_keeps_every_acknowledged_place() {
     s.kill9();
     let _ = rt.block_on(handle);
     // restart: every acknowledged place is there, and every stored record is whole
-    let s = Server::start(&data, &["--weights", "random:7"]);
+    let s = Server::on(b, &["--weights", "random:7"]);
     let (st, m) = s.json("GET", "/v1/maps/m", &serde_json::json!(null));
     assert_eq!(st, 200);
     let n = m["places"].as_u64().unwrap();
@@ -395,13 +406,9 @@ fn ensure_grpcurl() -> PathBuf {
     bin
 }
 
-#[test]
-fn oversize_bodies_and_a_full_queue_are_refused_and_the_server_keeps_serving() {
-    let tmp = tempfile::tempdir().unwrap();
-    let s = Server::start(
-        &tmp.path().join("data"),
-        &["--weights", "random:7", "--max-message-mib", "3", "--body-limit-mib", "3", "--queue", "1"],
-    );
+fn oversize_bodies_and_a_full_queue_are_refused_and_the_server_keeps_serving(b: &Backend) {
+    let s =
+        Server::on(b, &["--weights", "random:7", "--max-message-mib", "3", "--body-limit-mib", "3", "--queue", "1"]);
     let (st, m) = s.json("POST", "/v1/maps", &serde_json::json!({"name": "m"}));
     assert_eq!(st, 201, "{m}");
     let big = vec![0u8; 4 << 20];

@@ -16,7 +16,7 @@ pub struct Service {
     pub engine: Arc<Engine>,
 }
 
-/// Runs blocking engine work (store writes wait for flush) off the async runtime.
+/// Runs blocking engine work (scan decoding) off the async runtime.
 async fn blocking<T: Send + 'static>(f: impl FnOnce() -> crate::Result<T> + Send + 'static) -> Result<T, Status> {
     tokio::task::spawn_blocking(f).await.map_err(|e| Status::internal(e.to_string()))?.map_err(|e| grpc_status(&e))
 }
@@ -71,8 +71,7 @@ fn candidates_pb(c: Vec<Candidate>) -> pb::LocalizeResponse {
 impl Maps for Service {
     async fn create_map(&self, r: Request<pb::CreateMapRequest>) -> Result<Response<pb::Map>, Status> {
         let r = r.into_inner();
-        let e = self.engine.clone();
-        let (m, n) = blocking(move || e.create_map(&r.name, &r.fingerprint)).await?;
+        let (m, n) = self.engine.create_map(&r.name, &r.fingerprint).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(map_pb(&m, n)))
     }
 
@@ -89,8 +88,7 @@ impl Maps for Service {
 
     async fn delete_map(&self, r: Request<pb::DeleteMapRequest>) -> Result<Response<pb::DeleteMapResponse>, Status> {
         let name = r.into_inner().name;
-        let e = self.engine.clone();
-        let n = blocking(move || e.delete_map(&name)).await?;
+        let n = self.engine.delete_map(&name).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(pb::DeleteMapResponse { places_deleted: n }))
     }
 }
@@ -152,7 +150,7 @@ impl Places for Service {
                 }
                 let meta = meta_from(m.meta, &format!("scan {k}"))?;
                 k += 1;
-                if self.engine.already_stored(&map, &meta.session, meta.sequence).map_err(|e| grpc_status(&e))? {
+                if self.engine.already_stored(&map, &meta.session, meta.sequence).await.map_err(|e| grpc_status(&e))? {
                     skipped += 1;
                 } else {
                     pending.push((meta, m.scan));
@@ -176,8 +174,7 @@ impl Places for Service {
                 };
                 let descs = e.describe(images).await.map_err(|e| grpc_status(&e))?;
                 let metas: Vec<PlaceMeta> = batch.into_iter().map(|(m, _)| m).collect();
-                let mapc = map.clone();
-                let got = blocking(move || e.add_described(&mapc, metas, descs)).await?;
+                let got = e.add_described(&map, metas, descs).await.map_err(|e| grpc_status(&e))?;
                 for id in got {
                     match id {
                         Some(id) => ids.push(id),
@@ -203,8 +200,7 @@ impl Places for Service {
             .enumerate()
             .map(|(i, e)| Ok((meta_from(e.meta, &format!("entry {i}"))?, e.descriptor)))
             .collect::<Result<Vec<_>, Status>>()?;
-        let e = self.engine.clone();
-        let got = blocking(move || e.add_descriptors(&r.map, &r.fingerprint, entries)).await?;
+        let got = self.engine.add_descriptors(&r.map, &r.fingerprint, entries).await.map_err(|e| grpc_status(&e))?;
         let skipped = got.iter().filter(|i| i.is_none()).count() as u64;
         Ok(Response::new(pb::AddDescriptorsResponse { place_ids: got.into_iter().flatten().collect(), skipped }))
     }
@@ -238,14 +234,14 @@ impl Places for Service {
 
     async fn get_place(&self, r: Request<pb::GetPlaceRequest>) -> Result<Response<pb::Place>, Status> {
         let r = r.into_inner();
-        let (map, p) = self.engine.get_place(r.id).map_err(|e| grpc_status(&e))?;
+        let (map, p) = self.engine.get_place(r.id).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(place_pb(map, p, r.include_descriptor)))
     }
 
     async fn list_places(&self, r: Request<pb::ListPlacesRequest>) -> Result<Response<pb::ListPlacesResponse>, Status> {
         let r = r.into_inner();
         let limit = if r.limit == 0 { 100 } else { r.limit as usize };
-        let (page, next) = self.engine.list_places(&r.map, r.cursor, limit).map_err(|e| grpc_status(&e))?;
+        let (page, next) = self.engine.list_places(&r.map, r.cursor, limit).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(pb::ListPlacesResponse {
             places: page.into_iter().map(|p| place_pb(r.map.clone(), p, false)).collect(),
             next_cursor: next,
@@ -257,8 +253,7 @@ impl Places for Service {
         r: Request<pb::DeletePlaceRequest>,
     ) -> Result<Response<pb::DeletePlaceResponse>, Status> {
         let id = r.into_inner().id;
-        let e = self.engine.clone();
-        blocking(move || e.delete_place(id)).await?;
+        self.engine.delete_place(id).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(pb::DeletePlaceResponse {}))
     }
 }

@@ -26,6 +26,7 @@ pub fn grpc_status(e: &Error) -> tonic::Status {
         Error::FailedPrecondition(_) => Code::FailedPrecondition,
         Error::FingerprintMismatch { .. } => Code::FailedPrecondition,
         Error::ResourceExhausted(_) => Code::ResourceExhausted,
+        Error::Unavailable(_) => Code::Unavailable,
         Error::Store(_) => Code::Internal,
         Error::Internal(_) => Code::Internal,
     };
@@ -34,6 +35,19 @@ pub fn grpc_status(e: &Error) -> tonic::Status {
         return tonic::Status::new(code, "internal error (see the server log)");
     }
     tonic::Status::new(code, e.to_string())
+}
+
+/// The REST `code` of an engine error: gRPC's code name, in snake case, from the variant.
+pub fn error_code(e: &Error) -> &'static str {
+    match e {
+        Error::InvalidInput { .. } | Error::Weights { .. } => "invalid_argument",
+        Error::NotFound { .. } => "not_found",
+        Error::AlreadyExists { .. } => "already_exists",
+        Error::FailedPrecondition(_) | Error::FingerprintMismatch { .. } => "failed_precondition",
+        Error::ResourceExhausted(_) => "resource_exhausted",
+        Error::Unavailable(_) => "unavailable",
+        Error::Io { .. } | Error::Store(_) | Error::Internal(_) => "internal",
+    }
 }
 
 /// The HTTP status for an engine error.
@@ -48,6 +62,7 @@ pub fn http_status(e: &Error) -> axum::http::StatusCode {
         Error::FailedPrecondition(_) => S::CONFLICT,
         Error::FingerprintMismatch { .. } => S::CONFLICT,
         Error::ResourceExhausted(_) => S::SERVICE_UNAVAILABLE,
+        Error::Unavailable(_) => S::SERVICE_UNAVAILABLE,
         Error::Store(_) => S::INTERNAL_SERVER_ERROR,
         Error::Internal(_) => S::INTERNAL_SERVER_ERROR,
     }

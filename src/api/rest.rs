@@ -1,7 +1,7 @@
 //! REST/JSON under `/v1/...` for curl users, plus `/healthz`, `/readyz`, `/metrics` and
 //! `/openapi.json`. `app(state)` builds the router so tests can call it without a socket.
 
-use super::http_status;
+use super::{error_code, http_status};
 use crate::engine::{Candidate, Engine, LocalizeOptions};
 use crate::error::Error;
 use crate::store::{MapRecord, PlaceMeta, PlaceRecord};
@@ -35,23 +35,29 @@ pub struct AppState {
     pub body_limit: usize,
 }
 
-/// The one error response: `{"error": {"code", "message"}}` with the mapped status.
-pub struct ApiError(StatusCode, String);
+/// The one error response: `{"error": {"code", "message"}}` with the mapped status; engine
+/// errors carry the code of their variant ([`error_code`]), axum's rejections one from their status.
+pub struct ApiError(StatusCode, String, Option<&'static str>);
 
 impl From<Error> for ApiError {
     fn from(e: Error) -> Self {
         let status = http_status(&e);
+        let code = Some(error_code(&e));
         if status == StatusCode::INTERNAL_SERVER_ERROR {
             tracing::error!(error = %e, "internal error");
-            return ApiError(status, "internal error (see the server log)".into());
+            return ApiError(status, "internal error (see the server log)".into(), code);
         }
-        ApiError(status, e.to_string())
+        ApiError(status, e.to_string(), code)
     }
+}
+
+fn rejection(status: StatusCode, message: String) -> ApiError {
+    ApiError(status, message, None)
 }
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let code = match self.0 {
+        let code = self.2.unwrap_or(match self.0 {
             StatusCode::BAD_REQUEST => "invalid_argument",
             StatusCode::NOT_FOUND => "not_found",
             StatusCode::CONFLICT => "failed_precondition",
@@ -59,8 +65,13 @@ impl IntoResponse for ApiError {
             StatusCode::PAYLOAD_TOO_LARGE => "payload_too_large",
             StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
             _ => "internal",
-        };
-        (self.0, Json(json!({"error": {"code": code, "message": self.1}}))).into_response()
+        });
+        let mut r = (self.0, Json(json!({"error": {"code": code, "message": self.1}}))).into_response();
+        if code == "unavailable" || code == "resource_exhausted" {
+            // both are retryable: say when
+            r.headers_mut().insert(header::RETRY_AFTER, header::HeaderValue::from_static("1"));
+        }
+        r
     }
 }
 
@@ -74,15 +85,15 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequest<S> for ApiJson<
             Ok(Json(v)) => Ok(ApiJson(v)),
             Err(r) => Err(match r {
                 JsonRejection::JsonDataError(e) => {
-                    ApiError(StatusCode::BAD_REQUEST, format!("request body: {}", e.body_text()))
+                    rejection(StatusCode::BAD_REQUEST, format!("request body: {}", e.body_text()))
                 }
                 JsonRejection::JsonSyntaxError(e) => {
-                    ApiError(StatusCode::BAD_REQUEST, format!("malformed JSON: {}", e.body_text()))
+                    rejection(StatusCode::BAD_REQUEST, format!("malformed JSON: {}", e.body_text()))
                 }
                 JsonRejection::MissingJsonContentType(_) => {
-                    ApiError(StatusCode::UNSUPPORTED_MEDIA_TYPE, "expected Content-Type: application/json".into())
+                    rejection(StatusCode::UNSUPPORTED_MEDIA_TYPE, "expected Content-Type: application/json".into())
                 }
-                other => ApiError(other.status(), other.body_text()),
+                other => rejection(other.status(), other.body_text()),
             }),
         }
     }
@@ -130,8 +141,7 @@ struct CreateMap {
 }
 
 async fn create_map(State(s): State<AppState>, ApiJson(r): ApiJson<CreateMap>) -> ApiResult<(StatusCode, Json<Value>)> {
-    let e = s.engine.clone();
-    let (m, n) = blocking(move || e.create_map(&r.name, &r.fingerprint)).await?;
+    let (m, n) = s.engine.create_map(&r.name, &r.fingerprint).await?;
     Ok((StatusCode::CREATED, Json(map_json(&m, n))))
 }
 
@@ -145,8 +155,7 @@ async fn get_map(State(s): State<AppState>, Path(map): Path<String>) -> ApiResul
 }
 
 async fn delete_map(State(s): State<AppState>, Path(map): Path<String>) -> ApiResult<Json<Value>> {
-    let e = s.engine.clone();
-    let n = blocking(move || e.delete_map(&map)).await?;
+    let n = s.engine.delete_map(&map).await?;
     Ok(Json(json!({"places_deleted": n})))
 }
 
@@ -161,7 +170,7 @@ async fn list_places(
     Path(map): Path<String>,
     Query(p): Query<Page>,
 ) -> ApiResult<Json<Value>> {
-    let (page, next) = s.engine.list_places(&map, p.cursor.unwrap_or(0), p.limit.unwrap_or(100))?;
+    let (page, next) = s.engine.list_places(&map, p.cursor.unwrap_or(0), p.limit.unwrap_or(100)).await?;
     Ok(Json(
         json!({"places": page.iter().map(|p| place_json(&map, p, false)).collect::<Vec<_>>(), "next_cursor": next}),
     ))
@@ -173,13 +182,12 @@ struct Include {
 }
 
 async fn get_place(State(s): State<AppState>, Path(id): Path<u64>, Query(q): Query<Include>) -> ApiResult<Json<Value>> {
-    let (map, p) = s.engine.get_place(id)?;
+    let (map, p) = s.engine.get_place(id).await?;
     Ok(Json(place_json(&map, &p, q.include.as_deref() == Some("descriptor"))))
 }
 
 async fn delete_place(State(s): State<AppState>, Path(id): Path<u64>) -> ApiResult<StatusCode> {
-    let e = s.engine.clone();
-    blocking(move || e.delete_place(id)).await?;
+    s.engine.delete_place(id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -236,9 +244,7 @@ async fn add_descriptors(
         .enumerate()
         .map(|(i, e)| Ok((e.meta.into_meta(&format!("entry {i}"))?, e.descriptor)))
         .collect::<crate::Result<Vec<_>>>()?;
-    let e = s.engine.clone();
-    let fp = r.fingerprint;
-    let got = blocking(move || e.add_descriptors(&map, &fp, entries)).await?;
+    let got = s.engine.add_descriptors(&map, &r.fingerprint, entries).await?;
     let skipped = got.iter().filter(|i| i.is_none()).count();
     Ok((
         StatusCode::CREATED,
@@ -270,7 +276,7 @@ fn parse_pose(s: &str) -> crate::Result<Vec<f64>> {
 fn require_octet(h: &HeaderMap) -> ApiResult<()> {
     let ct = h.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
     if !ct.starts_with("application/octet-stream") {
-        return Err(ApiError(
+        return Err(rejection(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "expected Content-Type: application/octet-stream (a KITTI .bin scan)".into(),
         ));
@@ -304,8 +310,7 @@ async fn add_scan(
     let bytes = body.to_vec();
     let images = blocking(move || e.prepare_scans(&[("scan".to_string(), bytes.as_slice())])).await?;
     let d = s.engine.describe(images).await?;
-    let e = s.engine.clone();
-    let got = blocking(move || e.add_described(&map, vec![meta], d)).await?;
+    let got = s.engine.add_described(&map, vec![meta], d).await?;
     Ok((
         StatusCode::CREATED,
         Json(
@@ -352,7 +357,7 @@ async fn localize(
     let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
     if ct.starts_with("application/octet-stream") {
         let body = axum::body::to_bytes(req.into_body(), s.body_limit).await.map_err(|_| {
-            ApiError(StatusCode::PAYLOAD_TOO_LARGE, format!("body larger than the limit of {} bytes", s.body_limit))
+            rejection(StatusCode::PAYLOAD_TOO_LARGE, format!("body larger than the limit of {} bytes", s.body_limit))
         })?;
         let prior = match (q.x, q.y, q.radius_m) {
             (Some(x), Some(y), Some(r)) => Some((x, y, r)),
@@ -378,8 +383,17 @@ async fn healthz() -> &'static str {
     "ok\n"
 }
 
+/// Ready when the store answers: 503 with the reason while a database is unreachable.
 async fn readyz(State(s): State<AppState>) -> Response {
-    Json(json!({"ready": true, "model": s.engine.has_model(), "maps": s.engine.list_maps().len()})).into_response()
+    let (model, maps, store) = (s.engine.has_model(), s.engine.list_maps().len(), s.engine.store_name());
+    match s.engine.ready().await {
+        Ok(()) => Json(json!({"ready": true, "model": model, "maps": maps, "store": store})).into_response(),
+        Err(e) => (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(json!({"ready": false, "model": model, "maps": maps, "store": store, "reason": e.to_string()})),
+        )
+            .into_response(),
+    }
 }
 
 async fn metrics(State(s): State<AppState>) -> Response {
@@ -471,7 +485,7 @@ async fn record(State(s): State<AppState>, req: Request, next: Next) -> Response
 }
 
 async fn not_found() -> ApiError {
-    ApiError(StatusCode::NOT_FOUND, "no such route (see /openapi.json)".into())
+    rejection(StatusCode::NOT_FOUND, "no such route (see /openapi.json)".into())
 }
 
 /// The REST router.

@@ -8,6 +8,7 @@ use overlapd::api::{grpc, pb, rest};
 use overlapd::engine::{Engine, EngineConfig};
 use overlapd::model::{Model, WeightsSpec};
 use overlapd::scan::{DecodeLimits, Preprocess, SensorProfile};
+use overlapd::store::StoreSpec;
 use serde::Deserialize;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -15,7 +16,11 @@ use tonic::codec::CompressionEncoding;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Store directory [default: ./overlapd-data].
+    /// A shared PostgreSQL place store, postgres://USER[:PASSWORD]@HOST:PORT/DB; without it,
+    /// sled at --data-dir. Many nodes can serve one database.
+    #[arg(long, env = "OVERLAPD_STORE")]
+    pub store: Option<String>,
+    /// Store directory of the embedded sled store [default: ./overlapd-data].
     #[arg(long, env = "OVERLAPD_DATA_DIR")]
     pub data_dir: Option<PathBuf>,
     /// gRPC address [default: 127.0.0.1:50051].
@@ -59,6 +64,7 @@ pub struct Args {
 #[derive(Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 struct FileConfig {
+    store: Option<String>,
     data_dir: Option<PathBuf>,
     grpc_listen: Option<String>,
     http_listen: Option<String>,
@@ -108,14 +114,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let max_message = a.max_message_mib.or(f.max_message_mib).unwrap_or(64) << 20;
     let body_limit = a.body_limit_mib.or(f.body_limit_mib).unwrap_or(64) << 20;
     let queue = a.queue.or(f.queue).unwrap_or(32);
-    let engine = Arc::new(Engine::open(EngineConfig {
-        data_dir: data_dir.clone(),
-        model,
-        queue_capacity: queue,
-        limits: DecodeLimits::default(),
-    })?);
+    let store = StoreSpec::parse(a.store.as_deref().or(f.store.as_deref()), data_dir)?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    rt.block_on(serve(engine, grpc_addr, http_addr, max_message, body_limit))
+    rt.block_on(async move {
+        let engine =
+            Engine::open(EngineConfig { store, model, queue_capacity: queue, limits: DecodeLimits::default() }).await?;
+        serve(engine, grpc_addr, http_addr, max_message, body_limit).await
+    })
 }
 
 async fn shutdown_signal(mut rx: tokio::sync::watch::Receiver<bool>) {
@@ -199,7 +204,7 @@ async fn serve(
     let (a, b) = tokio::join!(grpc, http);
     a.context("gRPC server")?;
     b.context("HTTP server")?;
-    engine.flush()?;
+    engine.flush().await?;
     tracing::info!("store flushed, bye");
     Ok(())
 }

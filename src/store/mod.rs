@@ -1,52 +1,23 @@
-//! The durable store: sled (the stable 0.34 line) in `--data-dir`. Every write is one sled
-//! transaction and is acknowledged only after `flush` (durable on disk); a batch is all or
-//! nothing. A schema version lives in the `meta` tree; the numbered migrations in
-//! `migrations/` run at open, and a store written by a newer overlapd is refused.
+//! The durable place store behind one trait, with two implementations:
+//!
+//! - [`sled::SledStore`] (the default): embedded, in `--data-dir`, owned by one process.
+//! - [`postgres::PgStore`] (`--store postgres://...`): one PostgreSQL database shared by any
+//!   number of overlapd nodes; each node follows the database's change feed.
+//!
+//! The engine keeps an in-memory index per map and talks to the store only through [`Store`]:
+//! a full [`Store::load`] at start, writes that are acknowledged only once durable, and, for a
+//! shared store, [`Store::changes`] to catch up with what other nodes wrote.
 
+pub mod postgres;
 pub mod record;
+pub mod sled;
 
 pub use record::{MapRecord, PlaceMeta, PlaceRecord};
 
 use crate::error::{Error, Result};
-use sled::transaction::{ConflictableTransactionError, TransactionError};
-use sled::Transactional;
-use std::path::Path;
-
-/// Schema version this build writes and reads.
-pub const SCHEMA_VERSION: u32 = 1;
-
-/// The numbered migrations, in order; `migrations/NNNN_*.md` describes each.
-const MIGRATIONS: &[(u32, &str)] = &[(1, include_str!("../../migrations/0001_initial.md"))];
-
-/// The sled database and its trees.
-#[derive(Clone)]
-pub struct Store {
-    db: sled::Db,
-    meta: sled::Tree,
-    maps: sled::Tree,
-    places: sled::Tree,
-    map_places: sled::Tree,
-    sessions: sled::Tree,
-}
-
-fn st<E: std::fmt::Display>(e: E) -> Error {
-    Error::Store(e.to_string())
-}
-
-fn session_key(map_id: u32, session: &str, sequence: u64) -> Vec<u8> {
-    let mut k = map_id.to_be_bytes().to_vec();
-    k.extend_from_slice(session.as_bytes());
-    k.push(0);
-    k.extend_from_slice(&sequence.to_be_bytes());
-    k
-}
-
-fn map_place_key(map_id: u32, id: u64) -> [u8; 12] {
-    let mut k = [0u8; 12];
-    k[..4].copy_from_slice(&map_id.to_be_bytes());
-    k[4..].copy_from_slice(&id.to_be_bytes());
-    k
-}
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
 
 /// A place to insert (the id is assigned by the store).
 pub struct NewPlace {
@@ -54,270 +25,129 @@ pub struct NewPlace {
     pub descriptor: Vec<f32>,
 }
 
-/// What a batch insert did: new ids in request order (None where the place was already stored).
+/// What a batch insert did: new ids in request order (None where the map already held the
+/// place's (session, sequence), or an earlier entry of the same batch did).
 pub struct Inserted {
     pub ids: Vec<Option<u64>>,
     pub records: Vec<PlaceRecord>,
 }
 
-impl Store {
-    /// Opens (or creates) the store in `dir` and brings its schema up to date.
-    pub fn open(dir: &Path) -> Result<Store> {
-        let db = sled::Config::new()
-            .path(dir)
-            .open()
-            .map_err(|e| Error::Store(format!("opening {}: {e}", dir.display())))?;
-        let t = |n: &str| db.open_tree(n).map_err(st);
-        let s = Store {
-            meta: t("meta")?,
-            maps: t("maps")?,
-            places: t("places")?,
-            map_places: t("map_places")?,
-            sessions: t("sessions")?,
-            db,
-        };
-        s.migrate(dir)?;
-        Ok(s)
-    }
+/// How far a node has followed a shared store: the last event and the last place id applied.
+/// Place ids are assigned in commit order, so "every place with a larger id" is exactly what
+/// the node has not seen yet.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Cursor {
+    pub event: i64,
+    pub place: u64,
+}
 
-    fn migrate(&self, dir: &Path) -> Result<()> {
-        let current = match self.meta.get("schema_version").map_err(st)? {
-            Some(v) => {
-                u32::from_be_bytes(v.as_ref().try_into().map_err(|_| Error::Store("bad schema_version".into()))?)
-            }
-            None => 0,
-        };
-        if current > SCHEMA_VERSION {
-            return Err(Error::Store(format!(
-                "{} was written by a newer overlapd (schema {current}; this build reads up to {SCHEMA_VERSION}); upgrade overlapd or use another --data-dir",
-                dir.display()
-            )));
-        }
-        for &(n, what) in MIGRATIONS.iter().filter(|(n, _)| *n > current) {
-            match n {
-                1 => {
-                    self.meta.insert("next_place_id", &1u64.to_be_bytes()).map_err(st)?;
-                    self.meta.insert("next_map_id", &1u32.to_be_bytes()).map_err(st)?;
-                }
-                _ => unreachable!("migration {n} has no code"),
-            }
-            self.meta.insert("schema_version", &n.to_be_bytes()).map_err(st)?;
-            tracing::info!(migration = n, "{}", what.lines().next().unwrap_or(""));
-        }
-        self.flush()
-    }
+/// Everything a store holds, read in one consistent snapshot.
+pub struct Snapshot {
+    pub maps: Vec<MapRecord>,
+    /// Every place of every map, in id order.
+    pub places: Vec<PlaceRecord>,
+    pub cursor: Cursor,
+}
 
-    /// Makes every acknowledged write durable.
-    pub fn flush(&self) -> Result<()> {
-        self.db.flush().map_err(st).map(|_| ())
-    }
+/// A change other than a new place (new places come as records, in id order).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    MapCreated(MapRecord),
+    /// A map and every place in it went.
+    MapDeleted {
+        map_id: u32,
+    },
+    PlaceDeleted {
+        map_id: u32,
+        place_id: u64,
+    },
+}
 
-    /// Creates a map; fails if the name is taken.
-    pub fn create_map(
+/// What changed after a cursor, read in one snapshot: apply `events` first, then `places`.
+pub struct Changes {
+    pub events: Vec<Event>,
+    pub places: Vec<PlaceRecord>,
+    pub cursor: Cursor,
+    /// More places are waiting (the page was full).
+    pub more: bool,
+}
+
+/// The durable store the engine uses.
+#[async_trait::async_trait]
+pub trait Store: Send + Sync + 'static {
+    /// What and where, for logs and `/readyz` (never a password).
+    fn describe(&self) -> String;
+    /// Whether other processes write to this store too: the engine then follows
+    /// [`Store::changes`] instead of applying its own writes directly.
+    fn shared(&self) -> bool;
+    /// Every map and place, and the cursor to follow changes from.
+    async fn load(&self) -> Result<Snapshot>;
+    /// What changed after `since`: every event, and up to `limit` new places.
+    async fn changes(&self, since: Cursor, limit: usize) -> Result<Changes>;
+    /// Returns when the store may have changed, or after `max` at the latest.
+    async fn wait_for_change(&self, max: Duration) {
+        tokio::time::sleep(max).await
+    }
+    /// Creates a map; [`Error::AlreadyExists`] if the name is taken.
+    async fn create_map(
         &self,
         name: &str,
         created_ms: i64,
         fingerprint: &str,
         fingerprint_id: &str,
-    ) -> Result<MapRecord> {
-        let r = (&self.meta, &self.maps).transaction(|(meta, maps)| {
-            if maps.get(name)?.is_some() {
-                return Err(ConflictableTransactionError::Abort(Error::AlreadyExists { what: format!("map {name}") }));
-            }
-            let id = u32::from_be_bytes(
-                meta.get("next_map_id")?.map(|v| v.as_ref().try_into().unwrap()).unwrap_or([0, 0, 0, 1]),
-            );
-            meta.insert("next_map_id", &(id + 1).to_be_bytes())?;
-            let rec = MapRecord {
-                id,
-                name: name.into(),
-                created_ms,
-                fingerprint: fingerprint.into(),
-                fingerprint_id: fingerprint_id.into(),
-            };
-            maps.insert(name, rec.encode())?;
-            Ok(rec)
-        });
-        let rec = tx(r)?;
-        self.flush()?;
-        Ok(rec)
-    }
-
-    /// Every map.
-    pub fn maps(&self) -> Result<Vec<MapRecord>> {
-        self.maps.iter().map(|kv| MapRecord::decode(&kv.map_err(st)?.1)).collect()
-    }
-
-    /// Deletes a map and its places in one transaction; returns how many places went.
-    pub fn delete_map(&self, map: &MapRecord) -> Result<u64> {
-        let prefix = map.id.to_be_bytes();
-        let ids: Vec<u64> = self
-            .map_places
-            .scan_prefix(prefix)
-            .keys()
-            .map(|k| k.map(|k| u64::from_be_bytes(k[4..12].try_into().unwrap())).map_err(st))
-            .collect::<Result<_>>()?;
-        let session_keys: Vec<sled::IVec> =
-            self.sessions.scan_prefix(prefix).keys().collect::<std::result::Result<_, _>>().map_err(st)?;
-        let r =
-            (&self.maps, &self.places, &self.map_places, &self.sessions).transaction(|(maps, places, mp, sessions)| {
-                maps.remove(map.name.as_bytes())?;
-                for id in &ids {
-                    places.remove(&id.to_be_bytes())?;
-                    mp.remove(&map_place_key(map.id, *id))?;
-                }
-                for k in &session_keys {
-                    sessions.remove(k)?;
-                }
-                Ok(())
-            });
-        tx::<(), Error>(r)?;
-        self.flush()?;
-        Ok(ids.len() as u64)
-    }
-
-    /// Inserts places into a map, all or nothing. A place whose (session, sequence) the map
-    /// already holds is skipped when `skip_existing`.
-    pub fn insert_places(
-        &self,
-        map: &MapRecord,
-        created_ms: i64,
-        places: Vec<NewPlace>,
-        skip_existing: bool,
-    ) -> Result<Inserted> {
-        let r = (&self.meta, &self.places, &self.map_places, &self.sessions).transaction(|(meta, pt, mp, sessions)| {
-            let mut next = u64::from_be_bytes(
-                meta.get("next_place_id")?.map(|v| v.as_ref().try_into().unwrap()).unwrap_or([0, 0, 0, 0, 0, 0, 0, 1]),
-            );
-            let mut ids = Vec::with_capacity(places.len());
-            let mut records = Vec::new();
-            for p in &places {
-                let sk = session_key(map.id, &p.meta.session, p.meta.sequence);
-                if skip_existing && sessions.get(&sk)?.is_some() {
-                    ids.push(None);
-                    continue;
-                }
-                let rec = PlaceRecord {
-                    id: next,
-                    map_id: map.id,
-                    created_ms,
-                    meta: p.meta.clone(),
-                    descriptor: p.descriptor.clone(),
-                };
-                pt.insert(&next.to_be_bytes(), rec.encode())?;
-                mp.insert(&map_place_key(map.id, next), &[])?;
-                sessions.insert(sk, &next.to_be_bytes())?;
-                ids.push(Some(next));
-                records.push(rec);
-                next += 1;
-            }
-            meta.insert("next_place_id", &next.to_be_bytes())?;
-            Ok(Inserted { ids, records })
-        });
-        let ins = tx::<Inserted, Error>(r)?;
-        self.flush()?;
-        Ok(ins)
-    }
-
+    ) -> Result<MapRecord>;
+    /// Deletes a map and its places at once; returns how many places went.
+    async fn delete_map(&self, map: &MapRecord) -> Result<u64>;
+    /// Inserts places into a map, all or nothing; a (session, sequence) the map holds is skipped.
+    async fn insert_places(&self, map: &MapRecord, created_ms: i64, places: Vec<NewPlace>) -> Result<Inserted>;
     /// Whether a map already holds a place of this (session, sequence).
-    pub fn has_session_sequence(&self, map: &MapRecord, session: &str, sequence: u64) -> Result<bool> {
-        self.sessions.contains_key(session_key(map.id, session, sequence)).map_err(st)
-    }
-
+    async fn has_session_sequence(&self, map: &MapRecord, session: &str, sequence: u64) -> Result<bool>;
     /// A place by id.
-    pub fn place(&self, id: u64) -> Result<Option<PlaceRecord>> {
-        self.places.get(id.to_be_bytes()).map_err(st)?.map(|v| PlaceRecord::decode(&v)).transpose()
-    }
-
+    async fn place(&self, id: u64) -> Result<Option<PlaceRecord>>;
     /// A page of a map's places with ids after `cursor`, in id order.
-    pub fn list_places(&self, map: &MapRecord, cursor: u64, limit: usize) -> Result<Vec<PlaceRecord>> {
-        let start = map_place_key(map.id, cursor.saturating_add(1));
-        let end = map_place_key(map.id, u64::MAX);
-        let mut out = Vec::new();
-        for k in self.map_places.range(start..=end).keys().take(limit) {
-            let k = k.map_err(st)?;
-            let id = u64::from_be_bytes(k[4..12].try_into().unwrap());
-            if let Some(p) = self.place(id)? {
-                out.push(p);
+    async fn list_places(&self, map: &MapRecord, cursor: u64, limit: usize) -> Result<Vec<PlaceRecord>>;
+    /// Deletes one place; [`Error::NotFound`] if it is gone already.
+    async fn delete_place(&self, p: &PlaceRecord) -> Result<()>;
+    /// Whether the store answers now.
+    async fn ping(&self) -> Result<()>;
+    /// Makes every acknowledged write durable (shutdown).
+    async fn flush(&self) -> Result<()>;
+}
+
+/// Where the places live, as `--store` / `--data-dir` give it.
+#[derive(Clone, Debug)]
+pub enum StoreSpec {
+    Sled(PathBuf),
+    /// A `postgres://USER[:PASSWORD]@HOST:PORT/DB` URL (or a libpq key=value string).
+    Postgres(String),
+}
+
+impl StoreSpec {
+    /// `postgres://...` / `postgresql://...` selects PostgreSQL; anything else is refused by name.
+    pub fn parse(store: Option<&str>, data_dir: PathBuf) -> Result<StoreSpec> {
+        match store.map(str::trim).filter(|s| !s.is_empty()) {
+            None => Ok(StoreSpec::Sled(data_dir)),
+            Some(s) if s.starts_with("postgres://") || s.starts_with("postgresql://") => {
+                Ok(StoreSpec::Postgres(s.to_string()))
             }
-        }
-        Ok(out)
-    }
-
-    /// Every place of a map, in id order (for rebuilding the index at open).
-    pub fn all_places(&self, map: &MapRecord) -> Result<Vec<PlaceRecord>> {
-        self.list_places(map, 0, usize::MAX)
-    }
-
-    /// Deletes one place.
-    pub fn delete_place(&self, p: &PlaceRecord) -> Result<()> {
-        let r = (&self.places, &self.map_places, &self.sessions).transaction(|(pt, mp, sessions)| {
-            pt.remove(&p.id.to_be_bytes())?;
-            mp.remove(&map_place_key(p.map_id, p.id))?;
-            sessions.remove(session_key(p.map_id, &p.meta.session, p.meta.sequence))?;
-            Ok(())
-        });
-        tx::<(), Error>(r)?;
-        self.flush()
-    }
-}
-
-fn tx<T, E: Into<Error>>(r: std::result::Result<T, TransactionError<E>>) -> Result<T> {
-    match r {
-        Ok(v) => Ok(v),
-        Err(TransactionError::Abort(e)) => Err(e.into()),
-        Err(TransactionError::Storage(e)) => Err(st(e)),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn place(session: &str, seq: u64) -> NewPlace {
-        let mut pose = [0f64; 16];
-        for i in 0..4 {
-            pose[i * 5] = 1.0;
-        }
-        NewPlace {
-            meta: PlaceMeta { session: session.into(), vehicle: "v".into(), sequence: seq, timestamp_ms: 0, pose },
-            descriptor: vec![0.5; 256],
+            Some(s) => Err(Error::invalid(
+                format!("--store {}", postgres::redact(s)),
+                "expected a postgres://USER@HOST:PORT/DB URL (without --store, sled at --data-dir is used)",
+            )),
         }
     }
 
-    #[test]
-    fn insert_list_delete_and_reopen() {
-        let dir = tempfile::tempdir().unwrap();
-        let s = Store::open(dir.path()).unwrap();
-        let m = s.create_map("town", 1, "fp", "id").unwrap();
-        assert!(matches!(s.create_map("town", 1, "fp", "id"), Err(Error::AlreadyExists { .. })));
-        let ins = s.insert_places(&m, 5, (0..10).map(|i| place("a", i)).collect(), true).unwrap();
-        assert_eq!(ins.ids.iter().flatten().count(), 10);
-        let again = s.insert_places(&m, 5, vec![place("a", 3), place("b", 3)], true).unwrap();
-        assert_eq!(again.ids[0], None);
-        assert!(again.ids[1].is_some());
-        let page = s.list_places(&m, 0, 4).unwrap();
-        assert_eq!(page.iter().map(|p| p.id).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
-        let next = s.list_places(&m, 4, 100).unwrap();
-        assert_eq!(next.len(), 7);
-        s.delete_place(&page[0]).unwrap();
-        drop(s);
-        let s = Store::open(dir.path()).unwrap();
-        let m = s.maps().unwrap().pop().unwrap();
-        assert_eq!(s.all_places(&m).unwrap().len(), 10);
-        assert_eq!(s.delete_map(&m).unwrap(), 10);
-        assert!(s.maps().unwrap().is_empty());
-    }
-
-    #[test]
-    fn newer_schema_is_refused() {
-        let dir = tempfile::tempdir().unwrap();
-        {
-            let s = Store::open(dir.path()).unwrap();
-            s.meta.insert("schema_version", &99u32.to_be_bytes()).unwrap();
-            s.flush().unwrap();
-        }
-        let e = Store::open(dir.path()).err().unwrap().to_string();
-        assert!(e.contains("newer overlapd") && e.contains("schema 99"), "{e}");
+    /// Opens the store, bringing its schema up to date.
+    pub async fn open(&self) -> Result<Arc<dyn Store>> {
+        Ok(match self {
+            StoreSpec::Sled(dir) => {
+                let dir = dir.clone();
+                let s = tokio::task::spawn_blocking(move || sled::SledStore::open(&dir))
+                    .await
+                    .map_err(|e| Error::Internal(e.to_string()))??;
+                Arc::new(s)
+            }
+            StoreSpec::Postgres(url) => Arc::new(postgres::PgStore::connect(url).await?),
+        })
     }
 }

@@ -3,9 +3,53 @@
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
 use std::time::Instant;
+
+#[path = "pg.rs"]
+pub mod pg;
+
+/// Where a test's servers keep their places: a sled directory, or one PostgreSQL cluster that
+/// every server started on this backend shares.
+pub enum Backend {
+    Sled(tempfile::TempDir),
+    Postgres(Arc<pg::Postgres>),
+}
+
+impl Backend {
+    pub fn sled() -> Backend {
+        Backend::Sled(tempfile::tempdir().unwrap())
+    }
+
+    pub fn postgres() -> Backend {
+        Backend::Postgres(Arc::new(pg::Postgres::start()))
+    }
+
+    /// The `serve` flags that select this store.
+    pub fn args(&self) -> Vec<String> {
+        match self {
+            Backend::Sled(d) => vec!["--data-dir".into(), d.path().join("data").display().to_string()],
+            Backend::Postgres(p) => vec!["--store".into(), p.url()],
+        }
+    }
+
+    /// A scratch directory for the test's other files.
+    pub fn scratch(&self) -> PathBuf {
+        match self {
+            Backend::Sled(d) => d.path().to_path_buf(),
+            Backend::Postgres(p) => p.dir().to_path_buf(),
+        }
+    }
+
+    pub fn pg(&self) -> Option<&pg::Postgres> {
+        match self {
+            Backend::Postgres(p) => Some(p),
+            Backend::Sled(_) => None,
+        }
+    }
+}
 
 pub struct Server {
     pub child: Child,
@@ -22,11 +66,23 @@ impl Server {
     /// Spawns `overlapd serve` on port 0 with `data` as its data dir and waits for the line
     /// that names the bound addresses.
     pub fn start(data: &Path, extra: &[&str]) -> Server {
+        let mut args = vec!["--data-dir".to_string(), data.display().to_string()];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        Server::spawn(&args)
+    }
+
+    /// Spawns `overlapd serve` on `backend`'s store.
+    pub fn on(backend: &Backend, extra: &[&str]) -> Server {
+        let mut args = backend.args();
+        args.extend(extra.iter().map(|s| s.to_string()));
+        Server::spawn(&args)
+    }
+
+    fn spawn(args: &[String]) -> Server {
         let t = Instant::now();
         let mut child = Command::new(env!("CARGO_BIN_EXE_overlapd"))
-            .args(["serve", "--grpc-listen", "127.0.0.1:0", "--http-listen", "127.0.0.1:0", "--data-dir"])
-            .arg(data)
-            .args(extra)
+            .args(["serve", "--grpc-listen", "127.0.0.1:0", "--http-listen", "127.0.0.1:0"])
+            .args(args)
             .env("OVERLAPD_LOG", "warn")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
