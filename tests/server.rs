@@ -5,8 +5,6 @@ mod common;
 use common::server::{Backend, Server};
 use common::*;
 use overlapd::api::pb;
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 
 /// Each service test runs once on sled and once on a real PostgreSQL cluster.
@@ -28,64 +26,6 @@ on_both_stores!(
     oversize_bodies_and_a_full_queue_are_refused_and_the_server_keeps_serving,
 );
 use std::process::Command;
-
-/// Plain HTTP/1.1, as curl speaks it.
-impl Server {
-    /// A minimal HTTP/1.1 request: (status, body).
-    fn http(&self, method: &str, path: &str, ctype: &str, body: &[u8]) -> (u16, String) {
-        let mut s = TcpStream::connect(&self.http).unwrap();
-        write!(s, "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\n\r\n", body.len()).unwrap();
-        // a server refusing an oversize body may answer and close before reading all of it
-        let sent = s.write_all(body);
-        let mut resp = Vec::new();
-        let read = s.read_to_end(&mut resp);
-        assert!(!resp.is_empty(), "no response to {method} {path} (write {sent:?}, read {read:?})");
-        let split = resp.windows(4).position(|w| w == b"\r\n\r\n").expect("an HTTP response head");
-        let head = String::from_utf8_lossy(&resp[..split]).to_ascii_lowercase();
-        let status: u16 = head.split_whitespace().nth(1).unwrap().parse().unwrap();
-        let mut raw = &resp[split + 4..];
-        let body = if head.contains("transfer-encoding: chunked") {
-            let mut out = Vec::new();
-            loop {
-                let eol = raw.windows(2).position(|w| w == b"\r\n").unwrap();
-                let size = usize::from_str_radix(std::str::from_utf8(&raw[..eol]).unwrap().trim(), 16).unwrap();
-                if size == 0 {
-                    break;
-                }
-                out.extend_from_slice(&raw[eol + 2..eol + 2 + size]);
-                raw = &raw[eol + 4 + size..];
-            }
-            out
-        } else {
-            raw.to_vec()
-        };
-        let body = String::from_utf8(body).unwrap();
-        (status, body)
-    }
-
-    fn json(&self, method: &str, path: &str, body: &serde_json::Value) -> (u16, serde_json::Value) {
-        let (st, b) = self.http(method, path, "application/json", body.to_string().as_bytes());
-        (st, serde_json::from_str(&b).unwrap_or(serde_json::Value::String(b)))
-    }
-}
-
-fn identity() -> Vec<f64> {
-    (0..16).map(|i| if i % 5 == 0 { 1.0 } else { 0.0 }).collect()
-}
-
-fn unit(seed: u64) -> Vec<f32> {
-    let mut s = seed | 1;
-    let v: Vec<f32> = (0..256)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        })
-        .collect();
-    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    v.into_iter().map(|x| x / n).collect()
-}
 
 /// kitti00 frames 0, 5 and 15 only, in the KITTI layout.
 fn partial_kitti(dir: &Path) -> PathBuf {

@@ -74,3 +74,23 @@ pub const FRAMES: [&str; 4] = ["000000", "000001", "000005", "000015"];
 pub fn scan_path(frame: &str) -> PathBuf {
     golden_dir().join("kitti00").join("velodyne").join(format!("{frame}.bin"))
 }
+
+/// The identity pose, row-major.
+pub fn identity() -> Vec<f64> {
+    (0..16).map(|i| if i % 5 == 0 { 1.0 } else { 0.0 }).collect()
+}
+
+/// A unit descriptor drawn from `seed` (xorshift), the same on every machine.
+pub fn unit(seed: u64) -> Vec<f32> {
+    let mut s = seed | 1;
+    let v: Vec<f32> = (0..256)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        })
+        .collect();
+    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    v.into_iter().map(|x| x / n).collect()
+}

@@ -2,7 +2,8 @@
 //! the service benchmark (which includes this file by path).
 #![allow(dead_code)]
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -132,5 +133,45 @@ impl Drop for Server {
             let _ = self.child.kill();
             let _ = self.child.wait();
         }
+    }
+}
+
+/// Plain HTTP/1.1, as curl speaks it.
+impl Server {
+    /// A minimal HTTP/1.1 request: (status, body).
+    pub fn http(&self, method: &str, path: &str, ctype: &str, body: &[u8]) -> (u16, String) {
+        let mut s = TcpStream::connect(&self.http).unwrap();
+        write!(s, "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\n\r\n", body.len()).unwrap();
+        // a server refusing an oversize body may answer and close before reading all of it
+        let sent = s.write_all(body);
+        let mut resp = Vec::new();
+        let read = s.read_to_end(&mut resp);
+        assert!(!resp.is_empty(), "no response to {method} {path} (write {sent:?}, read {read:?})");
+        let split = resp.windows(4).position(|w| w == b"\r\n\r\n").expect("an HTTP response head");
+        let head = String::from_utf8_lossy(&resp[..split]).to_ascii_lowercase();
+        let status: u16 = head.split_whitespace().nth(1).unwrap().parse().unwrap();
+        let mut raw = &resp[split + 4..];
+        let body = if head.contains("transfer-encoding: chunked") {
+            let mut out = Vec::new();
+            loop {
+                let eol = raw.windows(2).position(|w| w == b"\r\n").unwrap();
+                let size = usize::from_str_radix(std::str::from_utf8(&raw[..eol]).unwrap().trim(), 16).unwrap();
+                if size == 0 {
+                    break;
+                }
+                out.extend_from_slice(&raw[eol + 2..eol + 2 + size]);
+                raw = &raw[eol + 4 + size..];
+            }
+            out
+        } else {
+            raw.to_vec()
+        };
+        let body = String::from_utf8(body).unwrap();
+        (status, body)
+    }
+
+    pub fn json(&self, method: &str, path: &str, body: &serde_json::Value) -> (u16, serde_json::Value) {
+        let (st, b) = self.http(method, path, "application/json", body.to_string().as_bytes());
+        (st, serde_json::from_str(&b).unwrap_or(serde_json::Value::String(b)))
     }
 }
