@@ -1,8 +1,13 @@
-//! The map service over gRPC, end to end against the real `overlapd serve` binary on loopback:
-//! ingest rate of descriptors and of scans, localize latency at N places (default 100 000, or
-//! `OVERLAPD_BENCH_PLACES`), and how long a restart takes to reopen the store and rebuild the index.
+//! The map service over gRPC, end to end against the real `overlapd serve` binary on loopback,
+//! on the sled store and on PostgreSQL in the same run: ingest rate of descriptors (batches of
+//! 1000) and of scans (one UploadScans stream), localize latency at N places (default 100 000, or
+//! `OVERLAPD_BENCH_PLACES`), how long a restart takes to reopen the store and rebuild the index,
+//! and, for PostgreSQL, the catch-up lag of a second node (from node A's acknowledgement to node B
+//! returning the place).
 //!
-//! `cargo bench --bench service` prints one JSON object.
+//! `cargo bench --bench service` prints one JSON object with a `sled` and a `postgres` part. The
+//! PostgreSQL part runs on a throw-away cluster (tests/common/pg.rs), or on an empty database given
+//! with `cargo bench --bench service -- --store postgres://USER@HOST:PORT/DB`.
 
 #[path = "../tests/common/server.rs"]
 mod server;
@@ -11,7 +16,6 @@ use overlapd::api::pb;
 use server::Server;
 use std::path::Path;
 use std::time::Instant;
-
 fn unit(i: u64) -> Vec<f32> {
     let mut z = i.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xDEAD_BEEF;
     let v: Vec<f32> = (0..256)
@@ -36,15 +40,44 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn main() {
-    let places: u64 = std::env::var("OVERLAPD_BENCH_PLACES").ok().and_then(|s| s.parse().ok()).unwrap_or(100_000);
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    let mut out = serde_json::json!({"places": places});
+fn descriptor_query(q: Vec<f32>) -> pb::LocalizeRequest {
+    pb::LocalizeRequest {
+        map: "bench".into(),
+        k: 10,
+        query: Some(pb::localize_request::Query::Descriptor(pb::DescriptorQuery {
+            values: q,
+            fingerprint: String::new(),
+        })),
+        ..Default::default()
+    }
+}
 
+fn entries(range: std::ops::Range<u64>) -> Vec<pb::DescriptorEntry> {
+    range
+        .map(|i| pb::DescriptorEntry {
+            meta: Some(pb::PlaceMeta { session: "s".into(), sequence: i, pose: pose(), ..Default::default() }),
+            descriptor: unit(i),
+        })
+        .collect()
+}
+
+/// The figures of one store: `store` are the serve flags that select it (`scans` a second,
+/// empty one for the scan stream).
+fn suite(
+    rt: &tokio::runtime::Runtime,
+    places: u64,
+    store: &[String],
+    scans_store: &[String],
+    shared: bool,
+) -> serde_json::Value {
+    let mut out = serde_json::json!({});
+    let flags = |extra: &[&str]| -> Vec<String> {
+        let mut v = store.to_vec();
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
     // descriptors: batches of 1000 over AddDescriptors
-    let s = Server::start(&data, &[]);
+    let s = Server::with_args(&flags(&[]));
     let (desc_per_s, latencies) = rt.block_on(async {
         let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
         maps.create_map(pb::CreateMapRequest { name: "bench".into(), fingerprint: "bench".into() }).await.unwrap();
@@ -52,12 +85,7 @@ fn main() {
             pb::places_client::PlacesClient::connect(s.grpc_url()).await.unwrap().max_encoding_message_size(64 << 20);
         let t = Instant::now();
         for start in (0..places).step_by(1000) {
-            let entries = (start..(start + 1000).min(places))
-                .map(|i| pb::DescriptorEntry {
-                    meta: Some(pb::PlaceMeta { session: "s".into(), sequence: i, pose: pose(), ..Default::default() }),
-                    descriptor: unit(i),
-                })
-                .collect();
+            let entries = entries(start..(start + 1000).min(places));
             c.add_descriptors(pb::AddDescriptorsRequest { map: "bench".into(), fingerprint: "bench".into(), entries })
                 .await
                 .unwrap();
@@ -68,49 +96,77 @@ fn main() {
             let mut q = unit(i * 997 % places);
             q[0] += 0.01;
             let t = Instant::now();
-            let r = c
-                .localize(pb::LocalizeRequest {
-                    map: "bench".into(),
-                    k: 10,
-                    query: Some(pb::localize_request::Query::Descriptor(pb::DescriptorQuery {
-                        values: q,
-                        fingerprint: String::new(),
-                    })),
-                    ..Default::default()
-                })
-                .await
-                .unwrap()
-                .into_inner();
+            let r = c.localize(descriptor_query(q)).await.unwrap().into_inner();
             lat.push(t.elapsed().as_secs_f64() * 1e3);
             assert_eq!(r.candidates.len(), 10);
         }
         (rate, lat)
     });
-    s.stop();
     out["ingest_descriptors_per_s"] = desc_per_s.into();
     out["localize_ms_median"] = median(latencies.clone()).into();
     let mut sorted = latencies;
     sorted.sort_by(|a, b| a.total_cmp(b));
     out["localize_ms_p99"] = sorted[sorted.len() * 99 / 100].into();
 
-    // restart: open the store and rebuild the index
-    let s = Server::start(&data, &[]);
-    out["reopen_s"] = s.started_s.into();
-    s.stop();
+    if shared {
+        // a second node: its start is the index rebuild; then the lag of each batch A acknowledges
+        let b = Server::with_args(&flags(&[]));
+        out["reopen_s"] = b.started_s.into();
+        let lags = rt.block_on(async {
+            let mut a = pb::places_client::PlacesClient::connect(s.grpc_url()).await.unwrap();
+            let mut c = pb::places_client::PlacesClient::connect(b.grpc_url()).await.unwrap();
+            let mut lags = Vec::new();
+            for round in 0..30u64 {
+                let start = places + round * 100;
+                let r = a
+                    .add_descriptors(pb::AddDescriptorsRequest {
+                        map: "bench".into(),
+                        fingerprint: "bench".into(),
+                        entries: entries(start..start + 100),
+                    })
+                    .await
+                    .unwrap()
+                    .into_inner();
+                let want = *r.place_ids.last().unwrap();
+                let t = Instant::now();
+                loop {
+                    let got = c.localize(descriptor_query(unit(start + 99))).await.unwrap().into_inner();
+                    if got.candidates[0].place_id == want {
+                        break;
+                    }
+                    assert!(t.elapsed().as_secs() < 5, "node B never caught up");
+                }
+                lags.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            lags
+        });
+        out["catch_up_lag_ms_median"] = median(lags.clone()).into();
+        out["catch_up_lag_ms_max"] = lags.iter().cloned().fold(0.0, f64::max).into();
+        b.stop();
+        s.stop();
+    } else {
+        s.stop();
+        // restart: open the store and rebuild the index
+        let s = Server::with_args(&flags(&[]));
+        out["reopen_s"] = s.started_s.into();
+        s.stop();
+    }
 
     // scans end to end: one client stream of KITTI scans, described and stored
     let scan =
         std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden/kitti00/velodyne/000000.bin"))
             .expect("golden kitti00 scan (../shared/golden)");
-    let s = Server::start(&tmp.path().join("scans"), &["--weights", "random:7"]);
+    let mut f = scans_store.to_vec();
+    f.extend(["--weights".to_string(), "random:7".to_string()]);
+    let s = Server::with_args(&f);
     let scans = 64u64;
     let scan_per_s = rt.block_on(async {
         let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
-        maps.create_map(pb::CreateMapRequest { name: "m".into(), fingerprint: String::new() }).await.unwrap();
+        maps.create_map(pb::CreateMapRequest { name: "scans".into(), fingerprint: String::new() }).await.unwrap();
         let mut c = pb::places_client::PlacesClient::connect(s.grpc_url()).await.unwrap();
         let msgs: Vec<pb::ScanUpload> = (0..scans)
             .map(|i| pb::ScanUpload {
-                map: "m".into(),
+                map: "scans".into(),
                 meta: Some(pb::PlaceMeta { session: "s".into(), sequence: i, pose: pose(), ..Default::default() }),
                 scan: scan.clone(),
             })
@@ -121,5 +177,22 @@ fn main() {
         scans as f64 / t.elapsed().as_secs_f64()
     });
     out["ingest_scans_per_s"] = scan_per_s.into();
-    println!("{out}");
+    s.stop();
+    out
+}
+
+fn main() {
+    let places: u64 = std::env::var("OVERLAPD_BENCH_PLACES").ok().and_then(|s| s.parse().ok()).unwrap_or(100_000);
+    let args: Vec<String> = std::env::args().collect();
+    let url = args.iter().position(|a| a == "--store").and_then(|i| args.get(i + 1)).cloned();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = |n: &str| vec!["--data-dir".to_string(), tmp.path().join(n).display().to_string()];
+    let sled = suite(&rt, places, &dir("data"), &dir("scans"), false);
+    let cluster = if url.is_none() { Some(server::pg::Postgres::start()) } else { None };
+    let url = url.unwrap_or_else(|| cluster.as_ref().unwrap().url());
+    let store = vec!["--store".to_string(), url];
+    // the scan stream goes to another map of the same database
+    let postgres = suite(&rt, places, &store, &store, true);
+    println!("{}", serde_json::json!({"places": places, "sled": sled, "postgres": postgres}));
 }

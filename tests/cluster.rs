@@ -319,7 +319,14 @@ fn database_restart_mid_ingest_fails_retryably_and_the_nodes_catch_up() {
 fn a_database_from_a_newer_overlapd_is_refused_and_a_bad_store_url_named() {
     let b = Backend::postgres();
     let pg = b.pg().unwrap();
-    Server::on(&b, &[]).stop();
+    // the store named in the config file, as `store = "postgres://..."`
+    let config = b.scratch().join("overlapd.toml");
+    std::fs::write(&config, format!("store = \"{}\"\n", pg.url())).unwrap();
+    let s = Server::with_args(&["--config".to_string(), config.display().to_string()]);
+    let (st, r) = s.json("GET", "/readyz", &null());
+    assert_eq!(st, 200, "{r}");
+    assert!(r["store"].as_str().unwrap().starts_with("postgres overlapd@127.0.0.1"), "{r}");
+    s.stop();
     pg.sql("INSERT INTO overlapd_schema (version, description, applied_ms) VALUES (99, 'from the future', 0)");
     let out = overlapd()
         .args(["serve", "--grpc-listen", "127.0.0.1:0", "--http-listen", "127.0.0.1:0", "--store", &pg.url()])

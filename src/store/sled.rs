@@ -151,7 +151,11 @@ impl SledStore {
             self.sessions.scan_prefix(prefix).keys().collect::<std::result::Result<_, _>>().map_err(st)?;
         let r =
             (&self.maps, &self.places, &self.map_places, &self.sessions).transaction(|(maps, places, mp, sessions)| {
-                maps.remove(map.name.as_bytes())?;
+                if maps.remove(map.name.as_bytes())?.is_none() {
+                    return Err(ConflictableTransactionError::Abort(Error::NotFound {
+                        what: format!("map {}", map.name),
+                    }));
+                }
                 for id in &ids {
                     places.remove(&id.to_be_bytes())?;
                     mp.remove(&map_place_key(map.id, *id))?;
@@ -169,35 +173,46 @@ impl SledStore {
     /// Inserts places into a map, all or nothing. A place whose (session, sequence) the map
     /// already holds (or an earlier entry of the batch) is skipped.
     pub fn insert_places(&self, map: &MapRecord, created_ms: i64, places: Vec<NewPlace>) -> Result<Inserted> {
-        let r = (&self.meta, &self.places, &self.map_places, &self.sessions).transaction(|(meta, pt, mp, sessions)| {
-            let mut next = u64::from_be_bytes(
-                meta.get("next_place_id")?.map(|v| v.as_ref().try_into().unwrap()).unwrap_or([0, 0, 0, 0, 0, 0, 0, 1]),
-            );
-            let mut ids = Vec::with_capacity(places.len());
-            let mut records = Vec::new();
-            for p in &places {
-                let sk = session_key(map.id, &p.meta.session, p.meta.sequence);
-                if sessions.get(&sk)?.is_some() {
-                    ids.push(None);
-                    continue;
+        let r = (&self.meta, &self.maps, &self.places, &self.map_places, &self.sessions).transaction(
+            |(meta, maps, pt, mp, sessions)| {
+                // the map may have been deleted (or deleted and created again) meanwhile
+                let current = maps.get(map.name.as_bytes())?.map(|v| MapRecord::decode(&v));
+                if !matches!(current, Some(Ok(ref m)) if m.id == map.id) {
+                    return Err(ConflictableTransactionError::Abort(Error::NotFound {
+                        what: format!("map {}", map.name),
+                    }));
                 }
-                let rec = PlaceRecord {
-                    id: next,
-                    map_id: map.id,
-                    created_ms,
-                    meta: p.meta.clone(),
-                    descriptor: p.descriptor.clone(),
-                };
-                pt.insert(&next.to_be_bytes(), rec.encode())?;
-                mp.insert(&map_place_key(map.id, next), &[])?;
-                sessions.insert(sk, &next.to_be_bytes())?;
-                ids.push(Some(next));
-                records.push(rec);
-                next += 1;
-            }
-            meta.insert("next_place_id", &next.to_be_bytes())?;
-            Ok(Inserted { ids, records })
-        });
+                let mut next = u64::from_be_bytes(
+                    meta.get("next_place_id")?
+                        .map(|v| v.as_ref().try_into().unwrap())
+                        .unwrap_or([0, 0, 0, 0, 0, 0, 0, 1]),
+                );
+                let mut ids = Vec::with_capacity(places.len());
+                let mut records = Vec::new();
+                for p in &places {
+                    let sk = session_key(map.id, &p.meta.session, p.meta.sequence);
+                    if sessions.get(&sk)?.is_some() {
+                        ids.push(None);
+                        continue;
+                    }
+                    let rec = PlaceRecord {
+                        id: next,
+                        map_id: map.id,
+                        created_ms,
+                        meta: p.meta.clone(),
+                        descriptor: p.descriptor.clone(),
+                    };
+                    pt.insert(&next.to_be_bytes(), rec.encode())?;
+                    mp.insert(&map_place_key(map.id, next), &[])?;
+                    sessions.insert(sk, &next.to_be_bytes())?;
+                    ids.push(Some(next));
+                    records.push(rec);
+                    next += 1;
+                }
+                meta.insert("next_place_id", &next.to_be_bytes())?;
+                Ok(Inserted { ids, records })
+            },
+        );
         let ins = tx::<Inserted, Error>(r)?;
         self.flush()?;
         Ok(ins)

@@ -69,17 +69,18 @@ impl Server {
     pub fn start(data: &Path, extra: &[&str]) -> Server {
         let mut args = vec!["--data-dir".to_string(), data.display().to_string()];
         args.extend(extra.iter().map(|s| s.to_string()));
-        Server::spawn(&args)
+        Server::with_args(&args)
     }
 
     /// Spawns `overlapd serve` on `backend`'s store.
     pub fn on(backend: &Backend, extra: &[&str]) -> Server {
         let mut args = backend.args();
         args.extend(extra.iter().map(|s| s.to_string()));
-        Server::spawn(&args)
+        Server::with_args(&args)
     }
 
-    fn spawn(args: &[String]) -> Server {
+    /// Spawns `overlapd serve` with these flags (the store's among them).
+    pub fn with_args(args: &[String]) -> Server {
         let t = Instant::now();
         let mut child = Command::new(env!("CARGO_BIN_EXE_overlapd"))
             .args(["serve", "--grpc-listen", "127.0.0.1:0", "--http-listen", "127.0.0.1:0"])
