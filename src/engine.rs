@@ -28,9 +28,19 @@ pub struct EngineConfig {
     pub store: StoreSpec,
     /// Without a model, scan endpoints answer FAILED_PRECONDITION; descriptor paths still work.
     pub model: Option<Model>,
-    /// Scans waiting for inference before callers are turned away.
+    /// Scans admitted at once (being decoded, waiting for or in inference); a scan request
+    /// beyond this is refused (RESOURCE_EXHAUSTED) before any work on it, and an upload stream
+    /// waits for room.
     pub queue_capacity: usize,
     pub limits: DecodeLimits,
+    /// Bytes of raw scans held at once by all requests and streams together.
+    pub inflight_bytes: usize,
+    /// An upload stream with no message for this long is closed.
+    pub stream_idle: Duration,
+    /// Upload streams open at once; one more is refused (RESOURCE_EXHAUSTED) before it is read.
+    pub max_streams: usize,
+    /// Threads of the search pool (0: one per core), apart from inference's.
+    pub search_threads: usize,
 }
 
 /// A candidate place of a localization.
@@ -107,6 +117,9 @@ pub struct EngineStats {
     pub feed_errors: AtomicU64,
 }
 
+/// The inference worker frees its workspace after this long without a job.
+const WORKSPACE_IDLE: Duration = Duration::from_secs(1);
+
 /// How many new places one catch-up reads at a time.
 const FEED_PAGE: usize = 5000;
 /// How often a node polls a shared store when no notification comes.
@@ -128,6 +141,21 @@ pub struct Engine {
     pub stats: Arc<EngineStats>,
     /// Serializes writes to an owned store so store order and index order agree.
     write: tokio::sync::Mutex<()>,
+    /// Admission: scans in flight, and KiB of raw scan bytes held.
+    scan_slots: Arc<tokio::sync::Semaphore>,
+    byte_slots: Arc<tokio::sync::Semaphore>,
+    inflight_kib: u32,
+    stream_idle: Duration,
+    stream_slots: Arc<tokio::sync::Semaphore>,
+    /// Exact search runs here, off the async runtime and apart from inference's rayon pool.
+    search_pool: rayon::ThreadPool,
+}
+
+/// A scan admitted before any work on it: a slot until it is described, and its raw bytes'
+/// share of the byte budget until it is projected.
+pub struct Admitted {
+    _scan: tokio::sync::OwnedSemaphorePermit,
+    bytes: Option<tokio::sync::OwnedSemaphorePermit>,
 }
 
 /// Milliseconds since the Unix epoch.
@@ -211,6 +239,7 @@ impl Engine {
         let stats = Arc::new(EngineStats::default());
         let model = cfg.model.map(Arc::new);
         let queue = model.as_ref().map(|m| {
+            // admission keeps at most queue_capacity images in flight: the channel never fills
             let (tx, rx) = sync_channel::<Job>(cfg.queue_capacity.max(1));
             let (m, s) = (m.clone(), stats.clone());
             std::thread::Builder::new()
@@ -219,6 +248,12 @@ impl Engine {
                 .expect("spawn inference worker");
             tx
         });
+        let inflight_kib = u32::try_from(cfg.inflight_bytes.div_ceil(1024).max(1)).unwrap_or(u32::MAX);
+        let search_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(cfg.search_threads)
+            .thread_name(|i| format!("overlapd-search-{i}"))
+            .build()
+            .map_err(|e| Error::Internal(format!("search pool: {e}")))?;
         let engine = Arc::new(Engine {
             feed: tokio::sync::Mutex::new(snap.cursor),
             feed_ok: AtomicBool::new(true),
@@ -229,6 +264,12 @@ impl Engine {
             limits: cfg.limits,
             stats,
             write: tokio::sync::Mutex::new(()),
+            scan_slots: Arc::new(tokio::sync::Semaphore::new(cfg.queue_capacity.max(1))),
+            byte_slots: Arc::new(tokio::sync::Semaphore::new(inflight_kib as usize)),
+            inflight_kib,
+            stream_idle: cfg.stream_idle,
+            stream_slots: Arc::new(tokio::sync::Semaphore::new(cfg.max_streams.max(1))),
+            search_pool,
         });
         if engine.store.shared() {
             tokio::spawn(follow(Arc::downgrade(&engine)));
@@ -432,20 +473,14 @@ impl Engine {
         Ok(ins.ids)
     }
 
-    /// Decodes and preprocesses KITTI .bin scans (the caller runs this off the async runtime).
-    pub fn prepare_scans(&self, scans: &[(String, &[u8])]) -> Result<Vec<RangeImage>> {
-        let model = self.require_model()?;
-        scans.iter().map(|(name, bytes)| prepare_scan(model, &self.limits, name, bytes)).collect()
-    }
-
     fn require_model(&self) -> Result<&Arc<Model>> {
         self.model.as_ref().ok_or_else(|| {
             Error::FailedPrecondition("this server has no model: scans cannot be described; restart it with --weights FILE|random:SEED, or send descriptors".into())
         })
     }
 
-    /// Describes images on the inference pool; fails fast with RESOURCE_EXHAUSTED when it is full.
-    pub async fn describe(&self, images: Vec<RangeImage>) -> Result<Vec<Descriptor>> {
+    /// Describes images on the inference worker (callers were admitted first).
+    async fn describe(&self, images: Vec<RangeImage>) -> Result<Vec<Descriptor>> {
         self.require_model()?;
         let queue = self.queue.as_ref().expect("a model has a queue");
         let (tx, rx) = tokio::sync::oneshot::channel();
@@ -461,7 +496,7 @@ impl Engine {
     }
 
     /// Stores described scans.
-    pub async fn add_described(
+    async fn add_described(
         &self,
         map: &str,
         metas: Vec<PlaceMeta>,
@@ -511,14 +546,22 @@ impl Engine {
         Ok(k)
     }
 
-    /// The k nearest places of a map to a descriptor, with the filters applied.
-    pub fn localize_descriptor(
-        &self,
+    /// The k nearest places of a map to a descriptor, with the filters applied; the search runs
+    /// on the search pool, off the async runtime.
+    pub async fn localize_descriptor(
+        self: &Arc<Self>,
         map: &str,
-        d: &[f32],
-        fingerprint: &str,
-        opts: &LocalizeOptions,
+        d: Vec<f32>,
+        fingerprint: String,
+        opts: LocalizeOptions,
     ) -> Result<Vec<Candidate>> {
+        let (e, map) = (self.clone(), map.to_string());
+        tokio::task::spawn_blocking(move || e.search_pool.install(|| e.search(&map, &d, &fingerprint, &opts)))
+            .await
+            .map_err(|e| Error::Internal(format!("search task: {e}")))?
+    }
+
+    fn search(&self, map: &str, d: &[f32], fingerprint: &str, opts: &LocalizeOptions) -> Result<Vec<Candidate>> {
         let k = Self::validate_options(opts)?;
         validate_descriptor("query", d)?;
         let maps = self.maps.read().unwrap();
@@ -555,19 +598,93 @@ impl Engine {
             .collect())
     }
 
-    /// Localizes a KITTI .bin scan.
-    pub async fn localize_scan(&self, map: &str, bytes: Vec<u8>, opts: &LocalizeOptions) -> Result<Vec<Candidate>> {
+    /// Localizes a KITTI .bin scan: admitted (or refused) before it is decoded.
+    pub async fn localize_scan(
+        self: &Arc<Self>,
+        map: &str,
+        bytes: Vec<u8>,
+        opts: &LocalizeOptions,
+    ) -> Result<Vec<Candidate>> {
         Self::validate_options(opts)?;
         self.check_scan_map(map)?;
-        let img = {
-            let model = self.require_model()?.clone();
-            let limits = self.limits.clone();
-            tokio::task::spawn_blocking(move || prepare_scan(&model, &limits, "scan", &bytes))
-                .await
-                .map_err(|e| Error::Internal(e.to_string()))??
-        };
+        let mut admitted = self.try_admit(bytes.len())?;
+        let img = self.prepare("scan".into(), bytes).await?;
+        admitted.bytes = None;
         let d = self.describe(vec![img]).await?;
-        self.localize_descriptor(map, &d[0], "", opts)
+        drop(admitted);
+        self.localize_descriptor(map, d[0].to_vec(), String::new(), opts.clone()).await
+    }
+
+    fn kib(len: usize) -> u32 {
+        u32::try_from(len.div_ceil(1024).max(1)).unwrap_or(u32::MAX)
+    }
+
+    fn busy(&self) -> Error {
+        self.stats.rejected_busy.fetch_add(1, Ordering::Relaxed);
+        Error::ResourceExhausted("the server is busy with other scans (inference queue full); retry later".into())
+    }
+
+    /// Admits a scan of `len` bytes now, or refuses it (RESOURCE_EXHAUSTED) before any work.
+    pub fn try_admit(&self, len: usize) -> Result<Admitted> {
+        let kib = Self::kib(len).min(self.inflight_kib);
+        let scan = self.scan_slots.clone().try_acquire_owned().map_err(|_| self.busy())?;
+        let bytes = self.byte_slots.clone().try_acquire_many_owned(kib).map_err(|_| self.busy())?;
+        Ok(Admitted { _scan: scan, bytes: Some(bytes) })
+    }
+
+    /// Admits a scan, waiting for room up to the stream idle time (uploads: back-pressure).
+    pub async fn admit(&self, len: usize) -> Result<Admitted> {
+        let kib = Self::kib(len).min(self.inflight_kib);
+        let wait = async {
+            let scan = self.scan_slots.clone().acquire_owned().await;
+            let bytes = self.byte_slots.clone().acquire_many_owned(kib).await;
+            (scan, bytes)
+        };
+        match tokio::time::timeout(self.stream_idle, wait).await {
+            Ok((Ok(scan), Ok(bytes))) => Ok(Admitted { _scan: scan, bytes: Some(bytes) }),
+            Ok(_) => Err(Error::Internal("admission closed".into())),
+            Err(_) => Err(self.busy()),
+        }
+    }
+
+    /// Decodes and projects a KITTI .bin scan on the blocking pool; the raw bytes are dropped there.
+    async fn prepare(&self, name: String, bytes: Vec<u8>) -> Result<RangeImage> {
+        let model = self.require_model()?.clone();
+        let limits = self.limits.clone();
+        tokio::task::spawn_blocking(move || prepare_scan(&model, &limits, &name, &bytes))
+            .await
+            .map_err(|e| Error::Internal(format!("scan decoding task: {e}")))?
+    }
+
+    /// Opens an upload stream, or refuses it when --max-streams are open: a stream holds up to
+    /// a few times the largest message while it is read, so their number bounds memory.
+    pub fn open_stream(&self) -> Result<StreamSlot> {
+        self.stream_slots.clone().try_acquire_owned().map(StreamSlot).map_err(|_| {
+            self.stats.rejected_busy.fetch_add(1, Ordering::Relaxed);
+            Error::ResourceExhausted(
+                "the server has as many upload streams open as it takes (--max-streams); retry later".into(),
+            )
+        })
+    }
+
+    /// How long an upload stream may stay silent.
+    pub fn stream_idle(&self) -> Duration {
+        self.stream_idle
+    }
+
+    /// Starts adding scans to a map (one map per ingest); `wait` makes a full server wait for
+    /// room (streams) instead of refusing (single requests).
+    pub fn begin_scans(self: &Arc<Self>, map: &str, wait: bool) -> Result<ScanIngest> {
+        self.check_scan_map(map)?;
+        Ok(ScanIngest {
+            _stream: None,
+            engine: self.clone(),
+            map: map.to_string(),
+            wait,
+            pending: Vec::new(),
+            ids: Vec::new(),
+            skipped: 0,
+        })
     }
 
     /// A place by id.
@@ -624,6 +741,86 @@ impl Engine {
     }
 }
 
+/// An open upload stream's place among --max-streams.
+pub struct StreamSlot(tokio::sync::OwnedSemaphorePermit);
+
+/// Scans on their way into one map: each is checked, admitted and projected as it arrives (so a
+/// stream holds one raw scan at a time), then described and stored in batches of [`MAX_BATCH`].
+pub struct ScanIngest {
+    _stream: Option<tokio::sync::OwnedSemaphorePermit>,
+    engine: Arc<Engine>,
+    map: String,
+    wait: bool,
+    pending: Vec<(PlaceMeta, RangeImage, Admitted)>,
+    ids: Vec<u64>,
+    skipped: u64,
+}
+
+impl ScanIngest {
+    /// Ties the ingest to an upload stream's slot (released when the ingest ends).
+    pub fn in_stream(mut self, slot: StreamSlot) -> ScanIngest {
+        self._stream = Some(slot.0);
+        self
+    }
+
+    /// The map this ingest writes to.
+    pub fn map(&self) -> &str {
+        &self.map
+    }
+
+    /// One scan (`name` names it in errors). A (session, sequence) the map holds is skipped
+    /// before any work.
+    pub async fn push(&mut self, name: String, meta: PlaceMeta, bytes: Vec<u8>) -> Result<()> {
+        validate_pose(&name, &meta.pose)?;
+        if self.engine.already_stored(&self.map, &meta.session, meta.sequence).await? {
+            self.skipped += 1;
+            return Ok(());
+        }
+        let mut admitted = match self.engine.try_admit(bytes.len()) {
+            Ok(a) => a,
+            Err(e) if !self.wait => return Err(e),
+            Err(_) => {
+                // our own batch may hold the room we wait for: store it first
+                self.flush().await?;
+                self.engine.admit(bytes.len()).await?
+            }
+        };
+        let img = self.engine.prepare(name, bytes).await?;
+        admitted.bytes = None;
+        self.pending.push((meta, img, admitted));
+        if self.pending.len() >= MAX_BATCH {
+            self.flush().await?;
+        }
+        Ok(())
+    }
+
+    /// Describes and stores what is pending (acknowledged once durable).
+    pub async fn flush(&mut self) -> Result<()> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let batch = std::mem::take(&mut self.pending);
+        let (metas, rest): (Vec<PlaceMeta>, Vec<(RangeImage, Admitted)>) =
+            batch.into_iter().map(|(m, i, a)| (m, (i, a))).unzip();
+        let (images, admitted): (Vec<RangeImage>, Vec<Admitted>) = rest.into_iter().unzip();
+        let descs = self.engine.describe(images).await?;
+        drop(admitted);
+        for id in self.engine.add_described(&self.map, metas, descs).await? {
+            match id {
+                Some(id) => self.ids.push(id),
+                None => self.skipped += 1,
+            }
+        }
+        Ok(())
+    }
+
+    /// Stores the rest; the new place ids in order and how many scans were skipped.
+    pub async fn finish(mut self) -> Result<(Vec<u64>, u64)> {
+        self.flush().await?;
+        Ok((std::mem::take(&mut self.ids), self.skipped))
+    }
+}
+
 /// Follows a shared store: catches up whenever it announces a change, and every
 /// [`FEED_POLL`] regardless (a missed notification loses nothing). Ends with the engine.
 async fn follow(engine: std::sync::Weak<Engine>) {
@@ -664,9 +861,25 @@ pub fn fingerprint_id(canonical: &str) -> String {
 }
 
 /// Takes jobs, gathers concurrent ones into batches of up to [`MAX_BATCH`] images, describes them.
+///
+/// The workspace of a batch of 16 kitti64 images is several hundred MB; it is kept while jobs
+/// keep coming and released after [`WORKSPACE_IDLE`] without one, so the process returns to its
+/// idle size after an overload.
 fn inference_worker(model: Arc<Model>, rx: Receiver<Job>, stats: Arc<EngineStats>) {
+    use std::sync::mpsc::RecvTimeoutError;
     let mut ws = Workspace::default();
-    while let Ok(first) = rx.recv() {
+    loop {
+        let first = match rx.recv_timeout(WORKSPACE_IDLE) {
+            Ok(j) => j,
+            Err(RecvTimeoutError::Timeout) => {
+                ws = Workspace::default();
+                match rx.recv() {
+                    Ok(j) => j,
+                    Err(_) => return,
+                }
+            }
+            Err(RecvTimeoutError::Disconnected) => return,
+        };
         let mut jobs = vec![first];
         let mut n = jobs[0].0.len();
         while n < MAX_BATCH {

@@ -387,6 +387,20 @@ fn oversize_bodies_and_a_full_queue_are_refused_and_the_server_keeps_serving(b: 
         // and it keeps serving
         places.localize(q(scan.clone())).await.unwrap();
     });
+    // over REST the same burst gets 429 resource_exhausted with Retry-After
+    let replies: Vec<(u16, String)> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..10)
+            .map(|_| sc.spawn(|| s.http("POST", "/v1/maps/m/localize", "application/octet-stream", &scan)))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert!(replies.iter().any(|(st, _)| *st == 200), "{replies:?}");
+    let busy: Vec<_> = replies.iter().filter(|(st, _)| *st != 200).collect();
+    assert!(!busy.is_empty());
+    for (st, b) in busy {
+        assert_eq!(*st, 429, "{b}");
+        assert!(b.contains("resource_exhausted"), "{b}");
+    }
     let (st, _) = s.http("GET", "/healthz", "text/plain", b"");
     assert_eq!(st, 200);
     s.stop();

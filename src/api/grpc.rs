@@ -16,11 +16,6 @@ pub struct Service {
     pub engine: Arc<Engine>,
 }
 
-/// Runs blocking engine work (scan decoding) off the async runtime.
-async fn blocking<T: Send + 'static>(f: impl FnOnce() -> crate::Result<T> + Send + 'static) -> Result<T, Status> {
-    tokio::task::spawn_blocking(f).await.map_err(|e| Status::internal(e.to_string()))?.map_err(|e| grpc_status(&e))
-}
-
 fn map_pb(m: &MapRecord, places: u64) -> pb::Map {
     pb::Map {
         name: m.name.clone(),
@@ -111,7 +106,7 @@ async fn localize_one(engine: &Arc<Engine>, r: pb::LocalizeRequest) -> Result<pb
     let c = match r.query {
         Some(pb::localize_request::Query::Scan(bytes)) => engine.localize_scan(&r.map, bytes, &opts).await,
         Some(pb::localize_request::Query::Descriptor(d)) => {
-            engine.localize_descriptor(&r.map, &d.values, &d.fingerprint, &opts)
+            engine.localize_descriptor(&r.map, d.values, d.fingerprint, opts.clone()).await
         }
         None => return Err(Status::invalid_argument("localize needs a scan or a descriptor")),
     }
@@ -127,65 +122,55 @@ impl Places for Service {
         &self,
         r: Request<Streaming<pb::ScanUpload>>,
     ) -> Result<Response<pb::UploadScansResponse>, Status> {
+        let status = |e: Error| grpc_status(&e);
+        // refused before a byte of it is read when --max-streams are open
+        let mut slot = Some(self.engine.open_stream().map_err(status)?);
         let mut stream = r.into_inner();
-        let mut map = String::new();
-        let (mut ids, mut skipped) = (Vec::new(), 0u64);
-        // scans are described and stored in small batches as they arrive: a crash loses at
-        // most the batch in flight, and every acknowledged place is durable
-        let mut pending: Vec<(PlaceMeta, Vec<u8>)> = Vec::new();
+        let idle = self.engine.stream_idle();
+        // each scan is checked, admitted and projected as it arrives: the stream holds one raw
+        // scan at a time; described scans are stored in batches, so a crash loses at most the
+        // batch in flight and every acknowledged place is durable
+        let mut ingest: Option<crate::engine::ScanIngest> = None;
         let mut k = 0usize;
         loop {
-            let msg = stream.next().await;
-            let done = msg.is_none();
-            if let Some(m) = msg {
-                let m = m?;
-                if !m.map.is_empty() {
-                    map = m.map;
+            let msg = match tokio::time::timeout(idle, stream.next()).await {
+                Ok(Some(m)) => m?,
+                Ok(None) => break,
+                Err(_) => {
+                    return Err(Status::deadline_exceeded(format!(
+                        "UploadScans: no message for {} s after scan {k}; idle streams are closed (the scans stored so far stay stored, a new upload skips them)",
+                        idle.as_secs()
+                    )))
                 }
-                if map.is_empty() {
-                    return Err(Status::invalid_argument("the first ScanUpload must name the map"));
-                }
-                if k == 0 {
-                    self.engine.check_scan_map(&map).map_err(|e| grpc_status(&e))?;
-                }
-                let meta = meta_from(m.meta, &format!("scan {k}"))?;
-                k += 1;
-                if self.engine.already_stored(&map, &meta.session, meta.sequence).await.map_err(|e| grpc_status(&e))? {
-                    skipped += 1;
-                } else {
-                    pending.push((meta, m.scan));
-                }
-            }
-            if pending.len() >= crate::model::MAX_BATCH || (done && !pending.is_empty()) {
-                let batch = std::mem::take(&mut pending);
-                let e = self.engine.clone();
-                let first = k.saturating_sub(batch.len());
-                let images = {
-                    let e = e.clone();
-                    let scans: Vec<(String, Vec<u8>)> = batch
-                        .iter()
-                        .enumerate()
-                        .map(|(i, (_, b))| (format!("scan {}", first + i), b.clone()))
-                        .collect();
-                    blocking(move || {
-                        e.prepare_scans(&scans.iter().map(|(n, b)| (n.clone(), b.as_slice())).collect::<Vec<_>>())
-                    })
-                    .await?
-                };
-                let descs = e.describe(images).await.map_err(|e| grpc_status(&e))?;
-                let metas: Vec<PlaceMeta> = batch.into_iter().map(|(m, _)| m).collect();
-                let got = e.add_described(&map, metas, descs).await.map_err(|e| grpc_status(&e))?;
-                for id in got {
-                    match id {
-                        Some(id) => ids.push(id),
-                        None => skipped += 1,
+            };
+            let name = format!("scan {k}");
+            let ing = match &mut ingest {
+                Some(ing) => {
+                    if !msg.map.is_empty() && msg.map != ing.map() {
+                        return Err(Status::invalid_argument(format!(
+                            "{name} names map {} but this stream uploads to map {}: one stream, one map",
+                            super::shown(&msg.map),
+                            ing.map()
+                        )));
                     }
+                    ing
                 }
-            }
-            if done {
-                break;
-            }
+                None => {
+                    if msg.map.is_empty() {
+                        return Err(Status::invalid_argument("the first ScanUpload must name the map"));
+                    }
+                    let ing = self.engine.begin_scans(&msg.map, true).map_err(status)?;
+                    ingest.insert(ing.in_stream(slot.take().expect("one slot per stream")))
+                }
+            };
+            let meta = meta_from(msg.meta, &name)?;
+            ing.push(name, meta, msg.scan).await.map_err(status)?;
+            k += 1;
         }
+        let (ids, skipped) = match ingest {
+            Some(ing) => ing.finish().await.map_err(status)?,
+            None => (Vec::new(), 0),
+        };
         Ok(Response::new(pb::UploadScansResponse { place_ids: ids, skipped }))
     }
 

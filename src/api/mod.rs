@@ -14,6 +14,15 @@ pub mod pb {
 
 use crate::error::Error;
 
+/// A client-supplied name as messages show it: at most 64 characters, then an ellipsis.
+pub fn shown(name: &str) -> String {
+    if name.chars().count() <= 64 {
+        format!("{name:?}")
+    } else {
+        format!("{:?}... ({} bytes)", name.chars().take(64).collect::<String>(), name.len())
+    }
+}
+
 /// The gRPC status for an engine error.
 pub fn grpc_status(e: &Error) -> tonic::Status {
     use tonic::Code;
@@ -61,7 +70,7 @@ pub fn http_status(e: &Error) -> axum::http::StatusCode {
         Error::AlreadyExists { .. } => S::CONFLICT,
         Error::FailedPrecondition(_) => S::CONFLICT,
         Error::FingerprintMismatch { .. } => S::CONFLICT,
-        Error::ResourceExhausted(_) => S::SERVICE_UNAVAILABLE,
+        Error::ResourceExhausted(_) => S::TOO_MANY_REQUESTS,
         Error::Unavailable(_) => S::SERVICE_UNAVAILABLE,
         Error::Store(_) => S::INTERNAL_SERVER_ERROR,
         Error::Internal(_) => S::INTERNAL_SERVER_ERROR,

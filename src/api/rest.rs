@@ -61,7 +61,8 @@ impl IntoResponse for ApiError {
             StatusCode::BAD_REQUEST => "invalid_argument",
             StatusCode::NOT_FOUND => "not_found",
             StatusCode::CONFLICT => "failed_precondition",
-            StatusCode::SERVICE_UNAVAILABLE => "resource_exhausted",
+            StatusCode::TOO_MANY_REQUESTS => "resource_exhausted",
+            StatusCode::SERVICE_UNAVAILABLE => "unavailable",
             StatusCode::PAYLOAD_TOO_LARGE => "payload_too_large",
             StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
             _ => "internal",
@@ -100,10 +101,6 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequest<S> for ApiJson<
 }
 
 type ApiResult<T> = Result<T, ApiError>;
-
-async fn blocking<T: Send + 'static>(f: impl FnOnce() -> crate::Result<T> + Send + 'static) -> ApiResult<T> {
-    Ok(tokio::task::spawn_blocking(f).await.map_err(|e| Error::Internal(e.to_string()))??)
-}
 
 fn map_json(m: &MapRecord, places: u64) -> Value {
     json!({"name": m.name, "created_ms": m.created_ms, "fingerprint": m.fingerprint, "fingerprint_id": m.fingerprint_id, "places": places})
@@ -305,18 +302,10 @@ async fn add_scan(
         pose,
     }
     .into_meta("scan")?;
-    s.engine.check_scan_map(&map)?;
-    let e = s.engine.clone();
-    let bytes = body.to_vec();
-    let images = blocking(move || e.prepare_scans(&[("scan".to_string(), bytes.as_slice())])).await?;
-    let d = s.engine.describe(images).await?;
-    let got = s.engine.add_described(&map, vec![meta], d).await?;
-    Ok((
-        StatusCode::CREATED,
-        Json(
-            json!({"place_ids": got.iter().flatten().collect::<Vec<_>>(), "skipped": got.iter().filter(|i| i.is_none()).count()}),
-        ),
-    ))
+    let mut ingest = s.engine.begin_scans(&map, false)?;
+    ingest.push("scan".into(), meta, body.to_vec()).await?;
+    let (ids, skipped) = ingest.finish().await?;
+    Ok((StatusCode::CREATED, Json(json!({"place_ids": ids, "skipped": skipped}))))
 }
 
 #[derive(Deserialize)]
@@ -375,7 +364,7 @@ async fn localize(
         exclude_session: r.exclude_session,
         loop_exclusion: r.loop_exclusion.map(|l| (l.session, l.sequence, l.within)),
     };
-    let c = s.engine.localize_descriptor(&map, &r.descriptor, &r.fingerprint, &opts)?;
+    let c = s.engine.localize_descriptor(&map, r.descriptor, r.fingerprint, opts).await?;
     Ok(Json(candidates_json(&c)))
 }
 

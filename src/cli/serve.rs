@@ -50,9 +50,20 @@ pub struct Args {
     /// Largest REST body, MiB [default: 64].
     #[arg(long, env = "OVERLAPD_BODY_LIMIT_MIB")]
     pub body_limit_mib: Option<usize>,
-    /// Inference jobs waiting before callers get RESOURCE_EXHAUSTED / 503 [default: 32].
+    /// Scans in flight (decoding, waiting for or in inference) before scan requests get
+    /// RESOURCE_EXHAUSTED / 429 and upload streams wait [default: 32].
     #[arg(long, env = "OVERLAPD_QUEUE")]
     pub queue: Option<usize>,
+    /// MiB of raw scan bytes all requests and streams together may hold while they are decoded
+    /// and projected (at least one message of --max-message-mib) [default: 128].
+    #[arg(long, env = "OVERLAPD_INFLIGHT_MIB")]
+    pub inflight_mib: Option<usize>,
+    /// Seconds an upload stream may stay silent before it is closed [default: 30].
+    #[arg(long, env = "OVERLAPD_STREAM_IDLE_S")]
+    pub stream_idle_s: Option<u64>,
+    /// Upload streams open at once; one more gets RESOURCE_EXHAUSTED [default: 4].
+    #[arg(long, env = "OVERLAPD_MAX_STREAMS")]
+    pub max_streams: Option<usize>,
     /// Worker threads for inference and search (0: one per core) [default: 0].
     #[arg(long, env = "OVERLAPD_THREADS")]
     pub threads: Option<usize>,
@@ -75,6 +86,9 @@ struct FileConfig {
     max_message_mib: Option<usize>,
     body_limit_mib: Option<usize>,
     queue: Option<usize>,
+    inflight_mib: Option<usize>,
+    stream_idle_s: Option<u64>,
+    max_streams: Option<usize>,
     threads: Option<usize>,
 }
 
@@ -86,7 +100,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         None => FileConfig::default(),
     };
-    init_threads(a.threads.or(f.threads).unwrap_or(0));
+    let threads = a.threads.or(f.threads).unwrap_or(0);
+    init_threads(threads);
     let sensor = SensorProfile::parse(&a.sensor.clone().or(f.sensor).unwrap_or_else(|| "kitti64".into()))?;
     let png8 = if a.no_png8 {
         false
@@ -114,11 +129,23 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let max_message = a.max_message_mib.or(f.max_message_mib).unwrap_or(64) << 20;
     let body_limit = a.body_limit_mib.or(f.body_limit_mib).unwrap_or(64) << 20;
     let queue = a.queue.or(f.queue).unwrap_or(32);
+    // the budget holds at least one message of the largest size accepted
+    let inflight_bytes = (a.inflight_mib.or(f.inflight_mib).unwrap_or(128) << 20).max(max_message).max(body_limit);
+    let stream_idle = std::time::Duration::from_secs(a.stream_idle_s.or(f.stream_idle_s).unwrap_or(30).max(1));
     let store = StoreSpec::parse(a.store.as_deref().or(f.store.as_deref()), data_dir)?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async move {
-        let engine =
-            Engine::open(EngineConfig { store, model, queue_capacity: queue, limits: DecodeLimits::default() }).await?;
+        let engine = Engine::open(EngineConfig {
+            store,
+            model,
+            queue_capacity: queue,
+            limits: DecodeLimits::default(),
+            inflight_bytes,
+            stream_idle,
+            max_streams: a.max_streams.or(f.max_streams).unwrap_or(4),
+            search_threads: threads,
+        })
+        .await?;
         serve(engine, grpc_addr, http_addr, max_message, body_limit).await
     })
 }

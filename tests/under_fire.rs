@@ -1,0 +1,174 @@
+//! The service under load and abuse, against the real binary: what one upload stream and all
+//! streams together may hold, gzip that inflates, stalled streams, streams that switch maps.
+//! Peak memory is the server's own `VmHWM` from /proc.
+
+mod common;
+use common::server::{Backend, Server};
+use common::*;
+use overlapd::api::pb;
+use std::time::{Duration, Instant};
+use tonic::codec::CompressionEncoding;
+
+/// The server's peak and current resident memory, MiB.
+fn memory_mib(s: &Server) -> (f64, f64) {
+    let status = std::fs::read_to_string(format!("/proc/{}/status", s.child.id())).unwrap();
+    let kib = |key: &str| -> f64 {
+        status.lines().find(|l| l.starts_with(key)).unwrap().split_whitespace().nth(1).unwrap().parse::<f64>().unwrap()
+            / 1024.0
+    };
+    (kib("VmHWM:"), kib("VmRSS:"))
+}
+
+/// A KITTI .bin of `n` points, the same point over and over (gzip shrinks it ~1000 times).
+fn repeated_point_scan(n: usize) -> Vec<u8> {
+    let p: Vec<u8> = [10.0f32, 5.0, 0.5, 0.3].iter().flat_map(|v| v.to_le_bytes()).collect();
+    p.repeat(n)
+}
+
+fn upload(map: &str, seq: u64, scan: &[u8]) -> pb::ScanUpload {
+    pb::ScanUpload {
+        map: map.into(),
+        meta: Some(pb::PlaceMeta { session: "s".into(), sequence: seq, pose: identity(), ..Default::default() }),
+        scan: scan.to_vec(),
+    }
+}
+
+async fn places_client(s: &Server, gzip: bool) -> pb::places_client::PlacesClient<tonic::transport::Channel> {
+    let c = pb::places_client::PlacesClient::connect(s.grpc_url())
+        .await
+        .unwrap()
+        .max_encoding_message_size(256 << 20)
+        .max_decoding_message_size(256 << 20);
+    if gzip {
+        c.send_compressed(CompressionEncoding::Gzip)
+    } else {
+        c
+    }
+}
+
+async fn create_map(s: &Server, name: &str) {
+    let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
+    maps.create_map(pb::CreateMapRequest { name: name.into(), fingerprint: String::new() }).await.unwrap();
+}
+
+/// Streams of 30 scans of 50 MB (plain and gzip) are held one scan at a time: peak memory stays
+/// far below what buffering them would take (1.86 GB for one stream, 4.3 GB for three, before).
+#[test]
+fn upload_streams_hold_one_scan_at_a_time_plain_or_gzip() {
+    let b = Backend::sled();
+    let s = Server::on(&b, &["--weights", "random:7", "--max-message-mib", "64"]);
+    let (_, idle) = memory_mib(&s);
+    let (n, mib) = (3u64, 50usize);
+    let big = repeated_point_scan(mib << 20 >> 4); // 3.3 M points
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        create_map(&s, "m").await;
+        // three concurrent streams, one of them gzip
+        let streams: Vec<_> = (0..n)
+            .map(|k| {
+                let big = big.clone();
+                let s_url = s.grpc_url();
+                tokio::spawn(async move {
+                    let c = pb::places_client::PlacesClient::connect(s_url)
+                        .await
+                        .unwrap()
+                        .max_encoding_message_size(256 << 20);
+                    let mut c = if k == 2 { c.send_compressed(CompressionEncoding::Gzip) } else { c };
+                    let msgs: Vec<_> = (0..30).map(|i| upload("m", k * 100 + i, &big)).collect();
+                    c.upload_scans(tokio_stream::iter(msgs)).await
+                })
+            })
+            .collect();
+        for h in streams {
+            let r = h.await.unwrap().expect("upload");
+            assert_eq!(r.into_inner().place_ids.len(), 30);
+        }
+    });
+    let (peak, _) = memory_mib(&s);
+    eprintln!("idle {idle:.0} MiB, peak over {n} streams of 30 x {mib} MiB scans: {peak:.0} MiB");
+    // the inference workspace of a batch of 16 (about 300 MiB) plus, per open stream, a few
+    // times its largest message (tonic's buffer, the message, the decoded cloud)
+    let bound = idle + 350.0 + n as f64 * 5.0 * mib as f64;
+    assert!(peak < bound, "peak {peak:.0} MiB, bound {bound:.0} MiB (idle {idle:.0} MiB)");
+    // with nothing to do, the inference worker lets its workspace go
+    std::thread::sleep(Duration::from_millis(2500));
+    let (_, now) = memory_mib(&s);
+    eprintln!("resident 2.5 s after the last upload: {now:.0} MiB");
+    assert!(now < idle + 150.0, "resident {now:.0} MiB after the overload, idle was {idle:.0} MiB");
+    s.stop();
+}
+
+/// A stalled stream is closed after --stream-idle-s; a stream that switches maps is refused
+/// (nothing of it lands in the second map); a gzip message inflating past --max-message-mib is
+/// refused as it inflates.
+#[test]
+fn stalled_streams_close_and_a_stream_keeps_to_one_map() {
+    let b = Backend::sled();
+    let s = Server::on(&b, &["--weights", "random:7", "--stream-idle-s", "2", "--max-message-mib", "8"]);
+    let scan = std::fs::read(scan_path("000000")).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        create_map(&s, "a").await;
+        create_map(&s, "b").await;
+        let mut c = places_client(&s, false).await;
+        // stalled after one message
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
+        tx.send(upload("a", 1, &scan)).await.unwrap();
+        let t = Instant::now();
+        let e = c.upload_scans(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap_err();
+        let waited = t.elapsed();
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "{e:?}");
+        assert!(e.message().contains("no message for 2 s"), "{}", e.message());
+        assert!(waited >= Duration::from_secs(2) && waited < Duration::from_secs(10), "{waited:?}");
+        drop(tx);
+        // one stream, one map
+        let msgs = vec![upload("a", 10, &scan), upload("b", 11, &scan)];
+        let e = c.upload_scans(tokio_stream::iter(msgs)).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+        assert!(e.message().contains("one stream, one map"), "{}", e.message());
+        let long = "x".repeat(20_000);
+        let msgs = vec![upload("a", 12, &scan), upload(&long, 13, &scan)];
+        let e = c.upload_scans(tokio_stream::iter(msgs)).await.unwrap_err();
+        assert!(e.message().len() < 400, "a 20 KB map name is not echoed whole: {} bytes", e.message().len());
+        let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
+        let b = maps.get_map(pb::GetMapRequest { name: "b".into() }).await.unwrap().into_inner();
+        assert_eq!(b.places, 0, "nothing of a refused stream lands in the other map");
+        // gzip that inflates past the message limit
+        let mut gz = places_client(&s, true).await;
+        let bomb = repeated_point_scan(9 << 20 >> 4);
+        let e = gz.upload_scans(tokio_stream::iter(vec![upload("a", 20, &bomb)])).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+        assert!(e.message().contains("size limit"), "{}", e.message());
+    });
+    // and it keeps serving
+    let (st, _) = s.http("GET", "/healthz", "text/plain", b"");
+    assert_eq!(st, 200);
+    s.stop();
+}
+
+/// One upload stream more than --max-streams is refused before it is read.
+#[test]
+fn upload_streams_beyond_the_limit_are_refused() {
+    let b = Backend::sled();
+    let s = Server::on(&b, &["--weights", "random:7", "--max-streams", "1"]);
+    let scan = std::fs::read(scan_path("000000")).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        create_map(&s, "a").await;
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
+        tx.send(upload("a", 1, &scan)).await.unwrap();
+        let mut c1 = places_client(&s, false).await;
+        let open = tokio::spawn(async move { c1.upload_scans(tokio_stream::wrappers::ReceiverStream::new(rx)).await });
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let mut c2 = places_client(&s, false).await;
+        let e = c2.upload_scans(tokio_stream::iter(vec![upload("a", 2, &scan)])).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+        assert!(e.message().contains("--max-streams"), "{}", e.message());
+        drop(tx);
+        assert_eq!(open.await.unwrap().unwrap().into_inner().place_ids.len(), 1);
+        // the slot is free again
+        let r = c2.upload_scans(tokio_stream::iter(vec![upload("a", 2, &scan)])).await.unwrap();
+        assert_eq!(r.into_inner().place_ids.len(), 1);
+    });
+    s.stop();
+}
