@@ -157,7 +157,7 @@ fn suite(
         std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden/kitti00/velodyne/000000.bin"))
             .expect("golden kitti00 scan (../shared/golden)");
     let mut f = scans_store.to_vec();
-    f.extend(["--weights".to_string(), "random:7".to_string()]);
+    f.extend(["--weights", "random:7", "--queue", "4"].map(String::from));
     let s = Server::with_args(&f);
     let scans = 64u64;
     let scan_per_s = rt.block_on(async {
@@ -177,8 +177,99 @@ fn suite(
         scans as f64 / t.elapsed().as_secs_f64()
     });
     out["ingest_scans_per_s"] = scan_per_s.into();
+    if !shared {
+        out["overload"] = overload(rt, &s);
+    }
     s.stop();
     out
+}
+
+/// Scans localized by 1 client, then by 50 clients that retry on RESOURCE_EXHAUSTED as fast as
+/// they can, while descriptor localizes to the big map measure their latency; and the server's
+/// resident memory before, at the peak of, and 3 s after the overload.
+fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
+    let scan =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden/kitti00/velodyne/000000.bin"))
+            .unwrap();
+    let rss = |key: &str| -> f64 {
+        let st = std::fs::read_to_string(format!("/proc/{}/status", s.child.id())).unwrap();
+        st.lines().find(|l| l.starts_with(key)).unwrap().split_whitespace().nth(1).unwrap().parse::<f64>().unwrap()
+            / 1024.0
+    };
+    let rss_before = rss("VmRSS:");
+    let url = s.grpc_url();
+    let scan_query = |scan: Vec<u8>| pb::LocalizeRequest {
+        map: "scans".into(),
+        k: 10,
+        query: Some(pb::localize_request::Query::Scan(scan)),
+        ..Default::default()
+    };
+    let descriptor_latencies = |c: pb::places_client::PlacesClient<tonic::transport::Channel>| async move {
+        let mut c = c;
+        let mut lat = Vec::new();
+        for i in 0..200u64 {
+            let t = Instant::now();
+            c.localize(descriptor_query(unit(i * 31 % 100_000))).await.unwrap();
+            lat.push(t.elapsed().as_secs_f64() * 1e3);
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+        lat.sort_by(|a, b| a.total_cmp(b));
+        (lat[lat.len() / 2], lat[lat.len() * 99 / 100])
+    };
+    rt.block_on(async {
+        let c = pb::places_client::PlacesClient::connect(url.clone()).await.unwrap();
+        let quiet = descriptor_latencies(c.clone()).await;
+        // one client, back to back
+        let t = Instant::now();
+        let mut one = c.clone();
+        for _ in 0..20 {
+            one.localize(scan_query(scan.clone())).await.unwrap();
+        }
+        let one_per_s = 20.0 / t.elapsed().as_secs_f64();
+        // 50 clients retrying at once
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (done, refused) = (
+            std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0)),
+            std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0)),
+        );
+        let clients: Vec<_> = (0..50)
+            .map(|_| {
+                let (mut c, scan, stop, done, refused) =
+                    (c.clone(), scan.clone(), stop.clone(), done.clone(), refused.clone());
+                tokio::spawn(async move {
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        match c.localize(scan_query(scan.clone())).await {
+                            Ok(_) => done.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+                            Err(e) if e.code() == tonic::Code::ResourceExhausted => {
+                                refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+                            }
+                            Err(e) => panic!("{e:?}"),
+                        };
+                    }
+                })
+            })
+            .collect();
+        tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+        let (d0, t0) = (done.load(std::sync::atomic::Ordering::Relaxed), Instant::now());
+        let loaded = descriptor_latencies(c.clone()).await;
+        let overloaded_per_s =
+            (done.load(std::sync::atomic::Ordering::Relaxed) - d0) as f64 / t0.elapsed().as_secs_f64();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for h in clients {
+            h.await.unwrap();
+        }
+        let peak = rss("VmHWM:");
+        tokio::time::sleep(std::time::Duration::from_secs(3)).await;
+        serde_json::json!({
+            "queue": 4,
+            "scans_per_s_one_client": one_per_s,
+            "scans_per_s_50_retrying_clients": overloaded_per_s,
+            "refused": refused.load(std::sync::atomic::Ordering::Relaxed),
+            "descriptor_localize_ms_quiet": {"median": quiet.0, "p99": quiet.1},
+            "descriptor_localize_ms_under_scan_overload": {"median": loaded.0, "p99": loaded.1},
+            "rss_mib": {"before": rss_before, "peak": peak, "3_s_after": rss("VmRSS:")},
+        })
+    })
 }
 
 fn main() {
@@ -188,7 +279,8 @@ fn main() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let dir = |n: &str| vec!["--data-dir".to_string(), tmp.path().join(n).display().to_string()];
-    let sled = suite(&rt, places, &dir("data"), &dir("scans"), false);
+    // the scan server opens the descriptor map's store too: the overload figures query both
+    let sled = suite(&rt, places, &dir("data"), &dir("data"), false);
     let cluster = if url.is_none() { Some(server::pg::Postgres::start()) } else { None };
     let url = url.unwrap_or_else(|| cluster.as_ref().unwrap().url());
     let store = vec!["--store".to_string(), url];

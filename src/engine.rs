@@ -117,6 +117,26 @@ pub struct EngineStats {
     pub feed_errors: AtomicU64,
 }
 
+/// Gives memory freed by the allocator back to the system (glibc keeps freed heap pages
+/// otherwise, so the process stays at its overload size).
+fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free pages of the allocator's own heaps to the kernel.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+/// Lowers the calling thread's scheduling priority (Linux: nice is per thread): inference is
+/// batch work, and a descriptor search should not wait behind it for a core.
+pub fn lower_thread_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: setpriority on the calling thread (who = 0) changes only its nice value.
+    unsafe {
+        libc::setpriority(libc::PRIO_PROCESS, 0, 10);
+    }
+}
+
 /// The inference worker frees its workspace after this long without a job.
 const WORKSPACE_IDLE: Duration = Duration::from_secs(1);
 
@@ -244,7 +264,10 @@ impl Engine {
             let (m, s) = (m.clone(), stats.clone());
             std::thread::Builder::new()
                 .name("overlapd-inference".into())
-                .spawn(move || inference_worker(m, rx, s))
+                .spawn(move || {
+                    lower_thread_priority();
+                    inference_worker(m, rx, s)
+                })
                 .expect("spawn inference worker");
             tx
         });
@@ -847,9 +870,27 @@ async fn follow(engine: std::sync::Weak<Engine>) {
     }
 }
 
-/// A KITTI .bin scan decoded and turned into the model's input.
+/// The fewest pixels a scan must fill within max range to be described and stored: an empty
+/// image (no point in range) gives one descriptor that every garbage query would match.
+pub const MIN_RANGE_PIXELS: usize = 100;
+
+/// A scan's bytes (KITTI .bin, PCD or a .npy range image, by content) decoded and turned into the
+/// model's input; refused when it fills fewer than [`MIN_RANGE_PIXELS`] pixels.
 fn prepare_scan(model: &Model, limits: &scan::DecodeLimits, name: &str, bytes: &[u8]) -> Result<RangeImage> {
-    model.preprocess.image(name, scan::decode(name, bytes, ScanFormat::Bin, limits)?)
+    let format = ScanFormat::of_body(name, bytes)?;
+    let img = model.preprocess.image(name, scan::decode(name, bytes, format, limits)?)?;
+    let filled = img.data.iter().filter(|v| **v > 0.0).count();
+    if filled < MIN_RANGE_PIXELS {
+        return Err(Error::invalid(
+            name,
+            format!(
+                "only {filled} of {} pixels hold a point within {} m (at least {MIN_RANGE_PIXELS} needed): no usable scan",
+                img.data.len(),
+                model.preprocess.max_range
+            ),
+        ));
+    }
+    Ok(img)
 }
 
 /// The id of a fingerprint given as text: a canonical fingerprint hashes like [`crate::model::Fingerprint::id`].
@@ -873,6 +914,7 @@ fn inference_worker(model: Arc<Model>, rx: Receiver<Job>, stats: Arc<EngineStats
             Ok(j) => j,
             Err(RecvTimeoutError::Timeout) => {
                 ws = Workspace::default();
+                release_freed_memory();
                 match rx.recv() {
                     Ok(j) => j,
                     Err(_) => return,

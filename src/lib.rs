@@ -9,6 +9,7 @@ pub mod api;
 pub mod engine;
 pub mod error;
 pub mod eval;
+pub mod fuzzing;
 pub mod index;
 pub mod model;
 pub mod scan;

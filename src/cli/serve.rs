@@ -2,7 +2,6 @@
 //! Settings come from flags, then `OVERLAPD_*` environment variables, then `--config FILE`
 //! (TOML with the same names, dashes as underscores), then defaults.
 
-use super::common::init_threads;
 use anyhow::Context;
 use overlapd::api::{grpc, pb, rest};
 use overlapd::engine::{Engine, EngineConfig};
@@ -101,7 +100,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         None => FileConfig::default(),
     };
     let threads = a.threads.or(f.threads).unwrap_or(0);
-    init_threads(threads);
+    // the global pool runs inference (and the projection of big clouds) at a lower priority
+    // than the search pool, so descriptor searches stay fast while scans saturate the cores
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("overlapd-infer-{i}"))
+        .start_handler(|_| overlapd::engine::lower_thread_priority())
+        .build_global();
     let sensor = SensorProfile::parse(&a.sensor.clone().or(f.sensor).unwrap_or_else(|| "kitti64".into()))?;
     let png8 = if a.no_png8 {
         false

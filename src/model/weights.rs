@@ -88,11 +88,27 @@ impl Weights {
 
     /// Reads a `torch.save` zip checkpoint or a `.safetensors` file, by content.
     pub fn from_file(path: &Path) -> Result<Weights> {
-        let name = path.display().to_string();
-        let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        Self::from_source(&path.display().to_string(), Box::new(f)).map_err(|e| {
+            if let Error::Io { source, .. } = e {
+                Error::io(path, source)
+            } else {
+                e
+            }
+        })
+    }
+
+    /// Reads weights from bytes in memory (the same formats as [`Weights::from_file`]).
+    pub fn from_bytes(name: &str, bytes: Vec<u8>) -> Result<Weights> {
+        Self::from_source(name, Box::new(std::io::Cursor::new(bytes)))
+    }
+
+    fn from_source(name: &str, mut f: Box<dyn Source>) -> Result<Weights> {
+        let name = name.to_string();
+        let io = |e: std::io::Error| Error::io(&name, e);
         let mut head = [0u8; 8];
-        let n = read_up_to(&mut f, &mut head).map_err(|e| Error::io(path, e))?;
-        f.seek(SeekFrom::Start(0)).map_err(|e| Error::io(path, e))?;
+        let n = read_up_to(&mut f, &mut head).map_err(io)?;
+        f.seek(SeekFrom::Start(0)).map_err(io)?;
         let mut reader: Box<dyn TensorReader> = if n >= 4 && &head[..4] == b"PK\x03\x04" {
             Box::new(PthReader::open(&name, f)?)
         } else if n == 8 && u64::from_le_bytes(head) < 100_000_000 {
@@ -111,18 +127,12 @@ impl Weights {
         })?;
         let mut tensors = HashMap::new();
         for (tname, shape) in variant.tensors() {
-            let (found_shape, data) = reader.read(&tname)?.ok_or_else(|| {
+            let data = reader.read(&tname, &shape)?.ok_or_else(|| {
                 Error::weights(
                     &name,
                     format!("tensor {tname} is missing (expected shape {shape:?} for the {} model)", variant.name()),
                 )
             })?;
-            if found_shape != shape {
-                return Err(Error::weights(
-                    &name,
-                    format!("tensor {tname} has shape {found_shape:?}, expected {shape:?}"),
-                ));
-            }
             if let Some(k) = data.iter().position(|v| !v.is_finite()) {
                 return Err(Error::weights(&name, format!("tensor {tname} holds a non-finite value at index {k}")));
             }
@@ -208,10 +218,19 @@ pub fn random_tensor(name: &str, shape: &[usize], seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// A checkpoint format: the names it holds, and one tensor as f32 on request.
+/// A checkpoint format: the names it holds, and one tensor as f32 on request. The declared
+/// shape is checked against the model's before any data is read, so a hostile shape never
+/// sizes an allocation.
 trait TensorReader {
     fn names(&self) -> Vec<String>;
-    fn read(&mut self, name: &str) -> Result<Option<(Vec<usize>, Vec<f32>)>>;
+    fn read(&mut self, name: &str, expected: &[usize]) -> Result<Option<Vec<f32>>>;
+}
+
+/// The most bytes `data.pkl` may inflate to (a state_dict's is a few KB).
+const MAX_PICKLE_BYTES: u64 = 64 << 20;
+
+fn shape_error(name: &str, found: &[usize], expected: &[usize]) -> String {
+    format!("tensor {name} has shape {found:?}, expected {expected:?}")
 }
 
 fn decode_elements(src: &str, tname: &str, dtype: &str, bytes: &[u8]) -> Result<Vec<f32>> {
@@ -236,16 +255,20 @@ fn element_size(dtype: &str) -> usize {
     }
 }
 
+/// Where checkpoint bytes come from: a file, or memory.
+trait Source: Read + Seek {}
+impl<T: Read + Seek> Source for T {}
+
 /// `torch.save`'s zip layout: `<prefix>/data.pkl` and one `<prefix>/data/<key>` per storage.
 struct PthReader {
     src: String,
-    zip: zip::ZipArchive<std::fs::File>,
+    zip: zip::ZipArchive<Box<dyn Source>>,
     prefix: String,
     tensors: Vec<(String, TensorRef)>,
 }
 
 impl PthReader {
-    fn open(src: &str, f: std::fs::File) -> Result<Self> {
+    fn open(src: &str, f: Box<dyn Source>) -> Result<Self> {
         let bad = |m: String| Error::weights(src, m);
         let mut zip = zip::ZipArchive::new(f).map_err(|e| bad(format!("not a readable zip archive: {e}")))?;
         let pkl = zip
@@ -262,11 +285,16 @@ impl PthReader {
                 return Err(bad(format!("checkpoint byte order is {:?}; only little-endian is supported", s.trim())));
             }
         }
+        // read at most the limit (a deflate bomb inflates without end), whatever the zip claims
         let mut bytes = Vec::new();
         zip.by_name(&pkl)
             .map_err(|e| bad(format!("reading {pkl}: {e}")))?
+            .take(MAX_PICKLE_BYTES + 1)
             .read_to_end(&mut bytes)
             .map_err(|e| bad(format!("reading {pkl}: {e}")))?;
+        if bytes.len() as u64 > MAX_PICKLE_BYTES {
+            return Err(bad(format!("{pkl} inflates past {} MiB: not a state_dict", MAX_PICKLE_BYTES >> 20)));
+        }
         let root = unpickle(&bytes).map_err(|e| bad(format!("{pkl}: {e}")))?;
         let sd = ["state_dict", "model_state_dict", "model"]
             .iter()
@@ -296,22 +324,40 @@ impl TensorReader for PthReader {
         self.tensors.iter().map(|(k, _)| k.clone()).collect()
     }
 
-    fn read(&mut self, name: &str) -> Result<Option<(Vec<usize>, Vec<f32>)>> {
+    fn read(&mut self, name: &str, expected: &[usize]) -> Result<Option<Vec<f32>>> {
         let Some((_, t)) = self.tensors.iter().find(|(k, _)| k == name) else { return Ok(None) };
         let t = t.clone();
+        if t.shape != expected {
+            return Err(Error::weights(&self.src, shape_error(name, &t.shape, expected)));
+        }
         let bad = |m: String| Error::weights(&self.src, format!("tensor {name}: {m}"));
+        if t.stride.len() != t.shape.len() {
+            return Err(bad("stride and shape ranks differ".into()));
+        }
+        // the elements the view reaches: offset + sum((size - 1) * stride) + 1, checked
+        let n: usize = t.shape.iter().product();
+        let mut extent = Some(t.offset);
+        for (&size, &stride) in t.shape.iter().zip(&t.stride) {
+            extent = extent.and_then(|e| e.checked_add(size.saturating_sub(1).checked_mul(stride)?));
+        }
+        let extent = extent
+            .and_then(|e| e.checked_add(1))
+            // a storage shared far beyond its tensor is not what torch.save writes for a
+            // state_dict; refusing it bounds what a hostile view can make us inflate
+            .filter(|&e| e <= n.saturating_mul(4).max(1 << 18))
+            .ok_or_else(|| {
+                bad(format!("view (offset {}, strides {:?}) reaches far past its {n} elements", t.offset, t.stride))
+            })?;
+        let want = (extent as u64).saturating_mul(element_size(&t.dtype) as u64);
         let entry = format!("{}data/{}", self.prefix, t.key);
         let mut bytes = Vec::new();
         self.zip
             .by_name(&entry)
             .map_err(|e| bad(format!("storage {entry}: {e}")))?
+            .take(want)
             .read_to_end(&mut bytes)
             .map_err(|e| bad(format!("storage {entry}: {e}")))?;
         let storage = decode_elements(&self.src, name, &t.dtype, &bytes)?;
-        let n: usize = t.shape.iter().product();
-        if t.stride.len() != t.shape.len() {
-            return Err(bad("stride and shape ranks differ".into()));
-        }
         // gather the view (offset + strides) into row-major order
         let mut out = Vec::with_capacity(n);
         let mut idx = vec![0usize; t.shape.len()];
@@ -330,7 +376,7 @@ impl TensorReader for PthReader {
                 idx[d] = 0;
             }
         }
-        Ok(Some((t.shape.clone(), out)))
+        Ok(Some(out))
     }
 }
 
@@ -338,17 +384,23 @@ impl TensorReader for PthReader {
 /// seeking to their byte ranges, so unused ones stay on disk.
 struct SafetensorsReader {
     src: String,
-    f: std::fs::File,
+    f: Box<dyn Source>,
     data_start: u64,
+    file_len: u64,
     header: HashMap<String, (String, Vec<usize>, [u64; 2])>,
 }
 
 impl SafetensorsReader {
-    fn open(src: &str, mut f: std::fs::File) -> Result<Self> {
+    fn open(src: &str, mut f: Box<dyn Source>) -> Result<Self> {
         let bad = |m: String| Error::weights(src, m);
         let mut len = [0u8; 8];
         f.read_exact(&mut len).map_err(|e| bad(format!("reading safetensors header: {e}")))?;
         let n = u64::from_le_bytes(len);
+        let file_len = f.seek(SeekFrom::End(0)).map_err(|e| bad(format!("reading safetensors header: {e}")))?;
+        f.seek(SeekFrom::Start(8)).map_err(|e| bad(format!("reading safetensors header: {e}")))?;
+        if n > file_len.saturating_sub(8) {
+            return Err(bad(format!("safetensors header of {n} bytes is longer than the file ({file_len} bytes)")));
+        }
         let mut h = vec![0u8; n as usize];
         f.read_exact(&mut h).map_err(|e| bad(format!("reading safetensors header ({n} bytes): {e}")))?;
         let json: serde_json::Value =
@@ -372,7 +424,7 @@ impl SafetensorsReader {
             };
             header.insert(k.clone(), (dtype, shape, [a, b]));
         }
-        Ok(SafetensorsReader { src: src.to_string(), f, data_start: 8 + n, header })
+        Ok(SafetensorsReader { src: src.to_string(), f, data_start: 8 + n, file_len, header })
     }
 }
 
@@ -381,17 +433,23 @@ impl TensorReader for SafetensorsReader {
         self.header.keys().cloned().collect()
     }
 
-    fn read(&mut self, name: &str) -> Result<Option<(Vec<usize>, Vec<f32>)>> {
+    fn read(&mut self, name: &str, expected: &[usize]) -> Result<Option<Vec<f32>>> {
         let Some((dtype, shape, [a, b])) = self.header.get(name).cloned() else { return Ok(None) };
+        if shape != expected {
+            return Err(Error::weights(&self.src, shape_error(name, &shape, expected)));
+        }
         let bad = |m: String| Error::weights(&self.src, format!("tensor {name}: {m}"));
         let n: usize = shape.iter().product();
         if b < a || (b - a) as usize != n * element_size(&dtype) {
             return Err(bad(format!("data_offsets [{a}, {b}] do not fit shape {shape:?} of {dtype}")));
         }
+        if self.data_start.saturating_add(b) > self.file_len {
+            return Err(bad(format!("data_offsets [{a}, {b}] run past the end of the file")));
+        }
         let mut bytes = vec![0u8; (b - a) as usize];
         self.f.seek(SeekFrom::Start(self.data_start + a)).map_err(|e| bad(e.to_string()))?;
         self.f.read_exact(&mut bytes).map_err(|e| bad(format!("reading data: {e}")))?;
-        Ok(Some((shape, decode_elements(&self.src, name, &dtype, &bytes)?)))
+        Ok(Some(decode_elements(&self.src, name, &dtype, &bytes)?))
     }
 }
 

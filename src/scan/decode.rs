@@ -46,6 +46,47 @@ impl ScanFormat {
         }
     }
 
+    /// The format of a scan file: `.bin`, `.pcd` or `.npy` by extension; a file without an
+    /// extension by its content ([`ScanFormat::of_body`]); any other extension is refused by name.
+    pub fn of_file(path: &Path, bytes: &[u8]) -> Result<ScanFormat> {
+        let input = path.display().to_string();
+        match path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref() {
+            Some("pcd") => Ok(ScanFormat::Pcd),
+            Some("npy") => Ok(ScanFormat::Npy),
+            Some("bin") => Ok(ScanFormat::Bin),
+            None => Self::of_body(&input, bytes),
+            Some(other) => Err(Error::invalid(
+                input,
+                format!("unsupported scan file extension .{other} (overlapd reads KITTI .bin, .pcd and .npy)"),
+            )),
+        }
+    }
+
+    /// The format of a scan sent as bytes: a NumPy or PCD header says so; PLY and text are
+    /// recognised and refused by name (a 16-byte-aligned PLY or a text file would otherwise
+    /// decode as KITTI `.bin` garbage); anything else is KITTI `.bin`.
+    pub fn of_body(input: &str, bytes: &[u8]) -> Result<ScanFormat> {
+        let head = &bytes[..bytes.len().min(256)];
+        match Self::sniff(head) {
+            ScanFormat::Bin => {}
+            other => return Ok(other),
+        }
+        if head.starts_with(b"ply\n") || head.starts_with(b"ply\r\n") {
+            return Err(Error::invalid(
+                input,
+                "this is a PLY file; send a KITTI .bin or a PCD (convert it, e.g. with pcl_ply2pcd)",
+            ));
+        }
+        let text = |b: &u8| matches!(b, b'\t' | b'\n' | b'\r' | 0x20..=0x7e);
+        if !head.is_empty() && head.iter().all(text) {
+            return Err(Error::invalid(
+                input,
+                "this looks like text, not a KITTI .bin (little-endian f32 x, y, z, intensity) or a PCD",
+            ));
+        }
+        Ok(ScanFormat::Bin)
+    }
+
     /// The format of bytes by their magic: NumPy's `\x93NUMPY`, a PCD header, else KITTI `.bin`.
     pub fn sniff(head: &[u8]) -> ScanFormat {
         if head.starts_with(b"\x93NUMPY") {
@@ -74,7 +115,7 @@ impl Default for DecodeLimits {
 /// Reads and decodes a scan file.
 pub fn decode_file(path: &Path, limits: &DecodeLimits) -> Result<Decoded> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let format = ScanFormat::detect(path, &bytes);
+    let format = ScanFormat::of_file(path, &bytes)?;
     decode(&path.display().to_string(), &bytes, format, limits)
 }
 
@@ -146,6 +187,69 @@ pub fn decode_bin(input: &str, bytes: &[u8], limits: &DecodeLimits) -> Result<Po
 
 /// PCD, ascii or binary; fields x, y, z and an optional intensity in any order, others skipped.
 pub fn decode_pcd(input: &str, bytes: &[u8], limits: &DecodeLimits) -> Result<PointCloud> {
+    check_pcd_compressed_sizes(input, bytes, limits)?;
+    // pcd-rs is third-party code on untrusted bytes: a panic inside it is a refusal, not a crash
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode_pcd_unchecked(input, bytes, limits))) {
+        Ok(r) => r,
+        Err(_) => Err(Error::invalid(input, "malformed PCD: the reader failed on its data")),
+    }
+}
+
+/// A `binary_compressed` body starts with its compressed and uncompressed sizes: both must fit
+/// the file and the point limit before pcd-rs sizes anything by them.
+fn check_pcd_compressed_sizes(input: &str, bytes: &[u8], limits: &DecodeLimits) -> Result<()> {
+    let tag = b"\nDATA binary_compressed";
+    let Some(at) = bytes.windows(tag.len()).position(|w| w == tag) else { return Ok(()) };
+    let Some(eol) = bytes[at + 1..].iter().position(|&b| b == b'\n').map(|p| at + 1 + p) else {
+        return Err(Error::invalid(input, "malformed PCD: no data after DATA binary_compressed"));
+    };
+    let body = &bytes[eol + 1..];
+    if body.len() < 8 {
+        return Err(Error::invalid(input, "malformed PCD: binary_compressed body shorter than its 8-byte size header"));
+    }
+    let compressed = u32::from_le_bytes(body[..4].try_into().unwrap()) as usize;
+    let raw = u32::from_le_bytes(body[4..8].try_into().unwrap()) as usize;
+    // the inflated body must be exactly POINTS records of sum(SIZE x COUNT) bytes (pcd-rs
+    // indexes past a shorter one)
+    let header = String::from_utf8_lossy(&bytes[..at]);
+    let numbers = |key: &str| -> Option<Vec<usize>> {
+        let line = header.lines().find(|l| l.split_whitespace().next() == Some(key))?;
+        line.split_whitespace().skip(1).map(|t| t.parse().ok()).collect()
+    };
+    let record = match (numbers("SIZE"), numbers("COUNT")) {
+        (Some(size), Some(count)) if size.len() == count.len() => {
+            size.iter().zip(&count).try_fold(0usize, |acc, (s, c)| acc.checked_add(s.checked_mul(*c)?))
+        }
+        (Some(size), None) => size.iter().try_fold(0usize, |acc, s| acc.checked_add(*s)),
+        _ => None,
+    };
+    let points = numbers("POINTS").and_then(|p| p.first().copied());
+    match (record, points) {
+        (Some(r), Some(p)) if r.checked_mul(p) == Some(raw) => {}
+        _ => {
+            return Err(Error::invalid(
+                input,
+                format!("malformed PCD: binary_compressed body inflates to {raw} bytes, not POINTS x the record size"),
+            ))
+        }
+    }
+    if compressed > body.len() - 8 {
+        return Err(Error::invalid(
+            input,
+            format!(
+                "malformed PCD: compressed size {compressed} is larger than the {} bytes that follow",
+                body.len() - 8
+            ),
+        ));
+    }
+    // 8 fields of 8 bytes per point is more than any x, y, z, intensity layout needs
+    if raw > limits.max_points.saturating_mul(64) {
+        return Err(Error::invalid(input, format!("PCD body inflates to {raw} bytes, past the point limit")));
+    }
+    Ok(())
+}
+
+fn decode_pcd_unchecked(input: &str, bytes: &[u8], limits: &DecodeLimits) -> Result<PointCloud> {
     use pcd_rs::{DynReader, Field};
     let bad = |m: String| Error::invalid(input, m);
     let reader = DynReader::from_bytes(bytes).map_err(|e| bad(format!("malformed PCD header: {e}")))?;
@@ -202,9 +306,39 @@ pub fn decode_pcd(input: &str, bytes: &[u8], limits: &DecodeLimits) -> Result<Po
     Ok(cloud)
 }
 
+/// A range image's `.npy` header is a short dict of plain values (`{'descr': '<f4',
+/// 'fortran_order': False, 'shape': (64, 900), }`). Anything longer or nested is refused before
+/// the header parser sees it (nested brackets made it take seconds per 300-byte file).
+fn check_npy_header(bytes: &[u8]) -> std::result::Result<(), String> {
+    if !bytes.starts_with(b"\x93NUMPY") || bytes.len() < 10 {
+        return Err("no NumPy magic".into());
+    }
+    let (len, start) = match bytes[6] {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize, 12),
+        v => return Err(format!("format version {v} is not 1, 2 or 3")),
+    };
+    if len > 4096 || start + len > bytes.len() {
+        return Err(format!("header of {len} bytes does not fit a {}-byte file or the 4096-byte limit", bytes.len()));
+    }
+    let header = &bytes[start..start + len];
+    let plain = |b: &u8| b.is_ascii_alphanumeric() || b" \t\n'\"{}():,<>|=_.-".contains(b);
+    if !header.iter().all(plain) || header.iter().filter(|&&b| b == b'(').count() > 1 {
+        return Err(
+            "header is not a plain dict of descr, fortran_order and shape (structured dtypes are not range images)"
+                .into(),
+        );
+    }
+    Ok(())
+}
+
+/// The largest range image side accepted (sensor images are 32-128 x 900-2048).
+pub const MAX_IMAGE_SIDE: usize = 1 << 14;
+
 /// `.npy` range image: a 2-D float32 (or float64) array, C or Fortran order.
 pub fn decode_npy(input: &str, bytes: &[u8]) -> Result<RangeImage> {
     let bad = |m: String| Error::invalid(input, m);
+    check_npy_header(bytes).map_err(|m| bad(format!("malformed .npy: {m}")))?;
     let npy = npyz::NpyFile::new(bytes).map_err(|e| bad(format!("malformed .npy: {e}")))?;
     let shape: Vec<u64> = npy.shape().to_vec();
     let order = npy.order();
@@ -218,6 +352,17 @@ pub fn decode_npy(input: &str, bytes: &[u8]) -> Result<RangeImage> {
     }
     let dtype = npy.dtype();
     let descr = dtype.descr().trim_matches(|c| c == '\'' || c == '"').to_string();
+    // the shape must fit the bytes the file really has, before anything is sized by it
+    let esize = if descr.ends_with('8') { 8 } else { 4 };
+    let fits = h.checked_mul(w).filter(|&n| {
+        h <= MAX_IMAGE_SIDE && w <= MAX_IMAGE_SIDE && n.checked_mul(esize).is_some_and(|b| b <= bytes.len())
+    });
+    if fits.is_none() {
+        return Err(bad(format!(
+            "shape {shape:?} does not fit the file's {} bytes (at most {MAX_IMAGE_SIDE} pixels a side)",
+            bytes.len()
+        )));
+    }
     let mut data: Vec<f32> = match descr.as_str() {
         "<f4" | "|f4" => npy.into_vec::<f32>().map_err(|e| bad(format!("reading .npy data: {e}")))?,
         "<f8" => npy
@@ -353,5 +498,13 @@ mod tests {
         assert_eq!(ScanFormat::detect(Path::new("a.scan"), b"\x93NUMPY"), ScanFormat::Npy);
         assert_eq!(ScanFormat::detect(Path::new("a"), b"# .PCD v0.7"), ScanFormat::Pcd);
         assert_eq!(ScanFormat::detect(Path::new("000001"), &[0u8; 16]), ScanFormat::Bin);
+        let e = ScanFormat::of_file(Path::new("cloud.ply"), b"ply\n").unwrap_err().to_string();
+        assert!(e.contains("unsupported scan file extension .ply"), "{e}");
+        let e = ScanFormat::of_body("scan", b"ply\nformat binary_little_endian 1.0\n").unwrap_err().to_string();
+        assert!(e.contains("PLY"), "{e}");
+        let e = ScanFormat::of_body("scan", &b"0.1 0.2 0.3 0.4\n".repeat(4)).unwrap_err().to_string();
+        assert!(e.contains("looks like text"), "{e}");
+        assert_eq!(ScanFormat::of_body("scan", b"VERSION 0.7\n").unwrap(), ScanFormat::Pcd);
+        assert_eq!(ScanFormat::of_body("scan", &1.5f32.to_le_bytes().repeat(16)).unwrap(), ScanFormat::Bin);
     }
 }

@@ -52,10 +52,28 @@ fn map_place_key(map_id: u32, id: u64) -> [u8; 12] {
 impl SledStore {
     /// Opens (or creates) the store in `dir` and brings its schema up to date.
     pub fn open(dir: &Path) -> Result<SledStore> {
-        let db = sled::Config::new()
-            .path(dir)
-            .open()
-            .map_err(|e| Error::Store(format!("opening {}: {e}", dir.display())))?;
+        // sled's lock is released when its last thread lets go of a dropped store: a reopen in
+        // the same process may need a moment; another process holding it is named
+        let mut tries = 0;
+        let db = loop {
+            match sled::Config::new().path(dir).open() {
+                Ok(db) => break db,
+                Err(e) if e.to_string().contains("lock") && tries < 40 => {
+                    tries += 1;
+                    std::thread::sleep(std::time::Duration::from_millis(50));
+                }
+                Err(e) if e.to_string().contains("lock") => {
+                    let holder = lock_holder(&dir.join("db"))
+                        .map(|(pid, cmd)| format!("process {pid} ({cmd}) holds it"))
+                        .unwrap_or_else(|| "another process holds it".into());
+                    return Err(Error::Store(format!(
+                        "{} is in use: {holder}; one overlapd serve owns a --data-dir (for many nodes, use --store postgres://...)",
+                        dir.display()
+                    )));
+                }
+                Err(e) => return Err(Error::Store(format!("opening {}: {e}", dir.display()))),
+            }
+        };
         let t = |n: &str| db.open_tree(n).map_err(st);
         let s = SledStore {
             dir: dir.to_path_buf(),
@@ -261,6 +279,23 @@ impl SledStore {
         tx::<(), Error>(r)?;
         self.flush()
     }
+}
+
+/// The process holding a POSIX lock on `file`, from /proc/locks (Linux), with its command line.
+fn lock_holder(file: &Path) -> Option<(u32, String)> {
+    use std::os::unix::fs::MetadataExt;
+    let inode = std::fs::metadata(file).ok()?.ino();
+    let locks = std::fs::read_to_string("/proc/locks").ok()?;
+    let pid: u32 = locks.lines().find_map(|l| {
+        let f: Vec<&str> = l.split_whitespace().collect();
+        // "1: POSIX  ADVISORY  WRITE 12345 08:01:123456 0 EOF"
+        let dev_inode = f.get(5)?;
+        (dev_inode.rsplit(':').next()? == inode.to_string()).then(|| f.get(4)?.parse().ok())?
+    })?;
+    let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+    let cmd: Vec<String> =
+        cmd.split(|b| *b == 0).filter(|a| !a.is_empty()).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+    Some((pid, cmd.join(" ")))
 }
 
 /// Runs a blocking sled call on tokio's blocking pool.

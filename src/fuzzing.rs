@@ -1,0 +1,50 @@
+//! Entry points of the fuzz targets (`fuzz/`, run with `cargo fuzz`) and of their bounded smoke
+//! test (`tests/fuzz_smoke.rs`): each takes untrusted bytes as one format and must return, never
+//! panic, overflow the stack or allocate past the limits. Errors are the expected outcome.
+
+use crate::model::{pickle, Weights};
+use crate::scan::{decode, project, DecodeLimits, Decoded, Preprocess, ScanFormat};
+
+/// The formats the fuzzers cover, by target name.
+pub const TARGETS: &[&str] = &["scan_bin", "scan_pcd", "scan_npy", "pickle", "weights"];
+
+/// Limits small enough that a fuzzer iterates quickly, large enough for real inputs.
+fn limits() -> DecodeLimits {
+    DecodeLimits { max_points: 1 << 20 }
+}
+
+/// A scan in `format`, decoded and, when it decodes, turned into the network's input.
+pub fn scan(format: ScanFormat, data: &[u8]) {
+    let pre = Preprocess::default();
+    match decode("fuzz", data, format, &limits()) {
+        Ok(Decoded::Cloud(c)) => {
+            let _ = project(&c, &pre.sensor, pre.max_range);
+        }
+        Ok(d @ Decoded::Image(_)) => {
+            let _ = pre.image("fuzz", d);
+        }
+        Err(_) => {}
+    }
+}
+
+/// A `data.pkl` through the restricted unpickler.
+pub fn unpickle(data: &[u8]) {
+    let _ = pickle::unpickle(data);
+}
+
+/// A checkpoint (`torch.save` zip or `.safetensors`) through the weights loader.
+pub fn weights(data: &[u8]) {
+    let _ = Weights::from_bytes("fuzz", data.to_vec());
+}
+
+/// Runs target `name` on `data` (the smoke test's dispatch).
+pub fn run(name: &str, data: &[u8]) {
+    match name {
+        "scan_bin" => scan(ScanFormat::Bin, data),
+        "scan_pcd" => scan(ScanFormat::Pcd, data),
+        "scan_npy" => scan(ScanFormat::Npy, data),
+        "pickle" => unpickle(data),
+        "weights" => weights(data),
+        other => panic!("no fuzz target {other}"),
+    }
+}
