@@ -6,6 +6,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     unsafe { std::env::set_var("PROTOC", protoc) };
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     tonic_prost_build::configure()
+        // decode failures are INVALID_ARGUMENT (src/api/codec.rs)
+        .codec_path("crate::api::codec::Codec")
         .file_descriptor_set_path(out.join("overlapd_descriptor.bin"))
         .compile_protos(&["proto/overlapd/v1/overlapd.proto"], &["proto"])?;
     println!("cargo:rerun-if-changed=proto");

@@ -43,7 +43,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn descriptor_query(q: Vec<f32>) -> pb::LocalizeRequest {
     pb::LocalizeRequest {
         map: "bench".into(),
-        k: 10,
+        k: Some(10),
         query: Some(pb::localize_request::Query::Descriptor(pb::DescriptorQuery {
             values: q,
             fingerprint: String::new(),
@@ -200,7 +200,7 @@ fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
     let url = s.grpc_url();
     let scan_query = |scan: Vec<u8>| pb::LocalizeRequest {
         map: "scans".into(),
-        k: 10,
+        k: Some(10),
         query: Some(pb::localize_request::Query::Scan(scan)),
         ..Default::default()
     };

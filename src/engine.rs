@@ -189,12 +189,16 @@ pub fn validate_map_name(name: &str) -> Result<()> {
         || name.len() > 64
         || !name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
     {
-        return Err(Error::invalid(format!("map name {name:?}"), "must match [a-z0-9_-]{1,64}"));
+        return Err(Error::invalid(format!("map name {}", crate::error::shown(name)), "must match [a-z0-9_-]{1,64}"));
     }
     Ok(())
 }
 
-/// Checks a descriptor: 256 finite values, not all zero.
+/// How far from 1 a descriptor's L2 norm may be (reduced-precision round trips stay far inside).
+pub const DESCRIPTOR_NORM_TOLERANCE: f64 = 0.01;
+
+/// Checks a descriptor: 256 finite values with unit L2 norm (the one rule: refused otherwise,
+/// never silently normalized, so a broken on-board pipeline is noticed).
 pub fn validate_descriptor(input: &str, d: &[f32]) -> Result<()> {
     if d.len() != DESC_DIM {
         return Err(Error::invalid(input, format!("descriptor has {} values, expected {DESC_DIM}", d.len())));
@@ -204,6 +208,15 @@ pub fn validate_descriptor(input: &str, d: &[f32]) -> Result<()> {
     }
     if d.iter().all(|v| *v == 0.0) {
         return Err(Error::invalid(input, "descriptor is all zeros"));
+    }
+    let norm = d.iter().map(|v| (*v as f64) * (*v as f64)).sum::<f64>().sqrt();
+    if (norm - 1.0).abs() > DESCRIPTOR_NORM_TOLERANCE {
+        return Err(Error::invalid(
+            input,
+            format!(
+                "descriptor has L2 norm {norm:.4}; descriptors are unit vectors (the network L2-normalizes its output), so normalize it (within {DESCRIPTOR_NORM_TOLERANCE} of 1)"
+            ),
+        ));
     }
     Ok(())
 }
@@ -389,7 +402,7 @@ impl Engine {
             .unwrap()
             .get(name)
             .map(|m| m.rec.clone())
-            .ok_or_else(|| Error::NotFound { what: format!("map {name}") })
+            .ok_or_else(|| Error::NotFound { what: format!("map {}", crate::error::shown(name)) })
     }
 
     /// Creates a map with a fingerprint (empty: the server's model's).
@@ -420,7 +433,7 @@ impl Engine {
     /// A map and its place count.
     pub fn get_map(&self, name: &str) -> Result<(MapRecord, u64)> {
         let maps = self.maps.read().unwrap();
-        let m = maps.get(name).ok_or_else(|| Error::NotFound { what: format!("map {name}") })?;
+        let m = maps.get(name).ok_or_else(|| Error::NotFound { what: format!("map {}", crate::error::shown(name)) })?;
         Ok((m.rec.clone(), m.rows.len() as u64))
     }
 
@@ -559,7 +572,13 @@ impl Engine {
             return Err(Error::invalid("k", format!("must be 1..={MAX_K}, got {k}")));
         }
         if let Some((x, y, r)) = opts.prior {
-            if !(x.is_finite() && y.is_finite() && r.is_finite()) || r < 0.0 {
+            if !(x.is_finite() && y.is_finite()) {
+                return Err(Error::invalid(
+                    "prior",
+                    format!("x and y must be finite numbers of metres, got ({x}, {y})"),
+                ));
+            }
+            if !r.is_finite() || r < 0.0 {
                 return Err(Error::invalid(
                     "prior",
                     format!("radius must be a non-negative number of metres, got {r}"),
@@ -588,7 +607,7 @@ impl Engine {
         let k = Self::validate_options(opts)?;
         validate_descriptor("query", d)?;
         let maps = self.maps.read().unwrap();
-        let st = maps.get(map).ok_or_else(|| Error::NotFound { what: format!("map {map}") })?;
+        let st = maps.get(map).ok_or_else(|| Error::NotFound { what: format!("map {}", crate::error::shown(map)) })?;
         self.check_fingerprint(&st.rec, fingerprint)?;
         let rows = &st.rows;
         let keep = |r: usize| -> bool {

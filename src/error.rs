@@ -48,6 +48,18 @@ pub enum Error {
     Internal(String),
 }
 
+/// A client-supplied name as messages show it: as is when short and plain, quoted when it holds
+/// spaces or control characters, cut at 64 characters (with its length) when longer.
+pub fn shown(name: &str) -> String {
+    if name.len() <= 64 && !name.is_empty() && name.bytes().all(|b| b.is_ascii_graphic()) {
+        name.to_string()
+    } else if name.chars().count() <= 64 {
+        format!("{name:?}")
+    } else {
+        format!("{:?}... ({} bytes)", name.chars().take(64).collect::<String>(), name.len())
+    }
+}
+
 impl Error {
     /// An [`Error::InvalidInput`] naming `input`.
     pub fn invalid(input: impl Into<String>, problem: impl Into<String>) -> Self {

@@ -224,7 +224,7 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl(b: &Backend) {
         let reqs: Vec<pb::LocalizeRequest> = (0..3)
             .map(|_| pb::LocalizeRequest {
                 map: "kitti".into(),
-                k: 1,
+                k: Some(1),
                 query: Some(pb::localize_request::Query::Descriptor(pb::DescriptorQuery {
                     values: d.clone(),
                     fingerprint: String::new(),

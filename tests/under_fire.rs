@@ -172,3 +172,110 @@ fn upload_streams_beyond_the_limit_are_refused() {
     });
     s.stop();
 }
+
+/// Raw bytes as a gRPC request body, for messages that do not decode.
+#[derive(Clone, Default)]
+struct RawCodec;
+struct RawEncoder;
+struct RawDecoder;
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = Vec<u8>;
+    type Encoder = RawEncoder;
+    type Decoder = RawDecoder;
+    fn encoder(&mut self) -> RawEncoder {
+        RawEncoder
+    }
+    fn decoder(&mut self) -> RawDecoder {
+        RawDecoder
+    }
+}
+
+impl tonic::codec::Encoder for RawEncoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(&mut self, item: Vec<u8>, dst: &mut tonic::codec::EncodeBuf<'_>) -> Result<(), tonic::Status> {
+        use bytes_put::BufMut;
+        dst.put_slice(&item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawDecoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn decode(&mut self, src: &mut tonic::codec::DecodeBuf<'_>) -> Result<Option<Vec<u8>>, tonic::Status> {
+        use bytes_put::Buf;
+        let n = src.remaining();
+        let mut v = vec![0u8; n];
+        src.copy_to_slice(&mut v);
+        Ok(Some(v))
+    }
+}
+
+mod bytes_put {
+    pub use prost::bytes::{Buf, BufMut};
+}
+
+/// Malformed protobuf is INVALID_ARGUMENT; k = 0 is refused as over REST; a LocalizeStream
+/// answers a bad request with an error in its answer and goes on.
+#[test]
+fn grpc_bad_requests_get_invalid_argument_and_streams_go_on() {
+    let b = Backend::sled();
+    let s = Server::on(&b, &[]);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
+        maps.create_map(pb::CreateMapRequest { name: "m".into(), fingerprint: "fp".into() }).await.unwrap();
+        let mut c = places_client(&s, false).await;
+        let d = unit(5);
+        c.add_descriptors(pb::AddDescriptorsRequest {
+            map: "m".into(),
+            fingerprint: "fp".into(),
+            entries: vec![pb::DescriptorEntry {
+                meta: Some(pb::PlaceMeta { session: "s".into(), sequence: 1, pose: identity(), ..Default::default() }),
+                descriptor: d.clone(),
+            }],
+        })
+        .await
+        .unwrap();
+        // a field 1 of wire type 2 whose length runs past the message
+        let channel = tonic::transport::Endpoint::from_shared(s.grpc_url()).unwrap().connect().await.unwrap();
+        let mut raw = tonic::client::Grpc::new(channel);
+        raw.ready().await.unwrap();
+        let path = axum::http::uri::PathAndQuery::from_static("/overlapd.v1.Places/Localize");
+        let e = raw
+            .unary(tonic::Request::new(vec![0x0a, 0x7f, 0x01]), path, RawCodec)
+            .await
+            .map(|r: tonic::Response<Vec<u8>>| r.into_inner())
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+        assert!(e.message().contains("malformed protobuf"), "{}", e.message());
+        let q = |k: Option<u32>, values: Vec<f32>| pb::LocalizeRequest {
+            map: "m".into(),
+            k,
+            query: Some(pb::localize_request::Query::Descriptor(pb::DescriptorQuery {
+                values,
+                fingerprint: String::new(),
+            })),
+            ..Default::default()
+        };
+        let e = c.localize(q(Some(0), d.clone())).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+        assert_eq!(c.localize(q(None, d.clone())).await.unwrap().into_inner().candidates.len(), 1);
+        let reqs = vec![q(Some(1), d.clone()), q(Some(1), vec![1.0; 3]), q(Some(1), d.clone())];
+        let mut stream = c.localize_stream(tokio_stream::iter(reqs)).await.unwrap().into_inner();
+        let mut answers = Vec::new();
+        while let Some(r) = stream.message().await.unwrap() {
+            answers.push(r);
+        }
+        assert_eq!(answers.len(), 3, "one answer per request");
+        assert!(answers[0].error.is_none() && answers[2].error.is_none());
+        let err = answers[1].error.as_ref().unwrap();
+        assert_eq!(err.code, "invalid_argument");
+        assert!(err.message.contains("3 values"), "{}", err.message);
+        assert_eq!(answers[2].candidates[0].place_id, answers[0].candidates[0].place_id);
+    });
+    s.stop();
+}

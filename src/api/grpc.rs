@@ -55,6 +55,7 @@ fn place_pb(map: String, p: PlaceRecord, with_descriptor: bool) -> pb::Place {
 
 fn candidates_pb(c: Vec<Candidate>) -> pb::LocalizeResponse {
     pb::LocalizeResponse {
+        error: None,
         candidates: c
             .into_iter()
             .map(|c| pb::Candidate { place_id: c.place_id, distance: c.distance, meta: Some(meta_pb(&c.meta)) })
@@ -91,26 +92,22 @@ impl Maps for Service {
 /// Options of a localize request.
 fn options(r: &pb::LocalizeRequest) -> LocalizeOptions {
     LocalizeOptions {
-        k: (r.k != 0).then_some(r.k as usize),
+        k: r.k.map(|k| k as usize),
         prior: r.prior.as_ref().map(|p| (p.x, p.y, p.radius_m)),
         exclude_session: (!r.exclude_session.is_empty()).then(|| r.exclude_session.clone()),
         loop_exclusion: r.loop_exclusion.as_ref().map(|l| (l.session.clone(), l.sequence, l.within)),
     }
 }
 
-async fn localize_one(engine: &Arc<Engine>, r: pb::LocalizeRequest) -> Result<pb::LocalizeResponse, Status> {
+async fn localize_one(engine: &Arc<Engine>, r: pb::LocalizeRequest) -> crate::Result<pb::LocalizeResponse> {
     let opts = options(&r);
-    if r.k > crate::engine::MAX_K as u32 {
-        return Err(grpc_status(&Error::invalid("k", format!("must be 1..={}, got {}", crate::engine::MAX_K, r.k))));
-    }
     let c = match r.query {
         Some(pb::localize_request::Query::Scan(bytes)) => engine.localize_scan(&r.map, bytes, &opts).await,
         Some(pb::localize_request::Query::Descriptor(d)) => {
             engine.localize_descriptor(&r.map, d.values, d.fingerprint, opts.clone()).await
         }
-        None => return Err(Status::invalid_argument("localize needs a scan or a descriptor")),
-    }
-    .map_err(|e| grpc_status(&e))?;
+        None => return Err(Error::invalid("localize", "needs a scan or a descriptor")),
+    }?;
     Ok(candidates_pb(c))
 }
 
@@ -191,7 +188,7 @@ impl Places for Service {
     }
 
     async fn localize(&self, r: Request<pb::LocalizeRequest>) -> Result<Response<pb::LocalizeResponse>, Status> {
-        Ok(Response::new(localize_one(&self.engine, r.into_inner()).await?))
+        Ok(Response::new(localize_one(&self.engine, r.into_inner()).await.map_err(|e| grpc_status(&e))?))
     }
 
     type LocalizeStreamStream = LocalizeStream;
@@ -203,9 +200,20 @@ impl Places for Service {
         let mut input = r.into_inner();
         let engine = self.engine.clone();
         let out = async_stream(move |tx| async move {
+            // a request that fails gets an answer carrying its error, and the stream goes on;
+            // only a broken stream (transport, undecodable message) ends it
             while let Some(req) = input.next().await {
                 let reply = match req {
-                    Ok(req) => localize_one(&engine, req).await,
+                    Ok(req) => Ok(localize_one(&engine, req).await.unwrap_or_else(|e| {
+                        let status = grpc_status(&e);
+                        pb::LocalizeResponse {
+                            candidates: Vec::new(),
+                            error: Some(pb::LocalizeError {
+                                code: super::error_code(&e).to_string(),
+                                message: status.message().to_string(),
+                            }),
+                        }
+                    })),
                     Err(e) => Err(e),
                 };
                 let stop = reply.is_err();

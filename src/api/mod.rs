@@ -2,6 +2,7 @@
 //! handler validates the request's shape, calls the engine, converts the reply. The engine's one
 //! error type maps to gRPC codes and HTTP statuses in one exhaustive function each.
 
+pub mod codec;
 pub mod grpc;
 pub mod rest;
 
@@ -14,14 +15,7 @@ pub mod pb {
 
 use crate::error::Error;
 
-/// A client-supplied name as messages show it: at most 64 characters, then an ellipsis.
-pub fn shown(name: &str) -> String {
-    if name.chars().count() <= 64 {
-        format!("{name:?}")
-    } else {
-        format!("{:?}... ({} bytes)", name.chars().take(64).collect::<String>(), name.len())
-    }
-}
+pub use crate::error::shown;
 
 /// The gRPC status for an engine error.
 pub fn grpc_status(e: &Error) -> tonic::Status {

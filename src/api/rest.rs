@@ -6,7 +6,10 @@ use crate::engine::{Candidate, Engine, LocalizeOptions};
 use crate::error::Error;
 use crate::store::{MapRecord, PlaceMeta, PlaceRecord};
 use axum::body::Bytes;
-use axum::extract::{rejection::JsonRejection, FromRequest, MatchedPath, Path, Query, Request, State};
+use axum::extract::{
+    rejection::JsonRejection, FromRequest, FromRequestParts, MatchedPath, Path, Query, Request, State,
+};
+use axum::http::request::Parts;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -65,6 +68,7 @@ impl IntoResponse for ApiError {
             StatusCode::SERVICE_UNAVAILABLE => "unavailable",
             StatusCode::PAYLOAD_TOO_LARGE => "payload_too_large",
             StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
+            StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
             _ => "internal",
         });
         let mut r = (self.0, Json(json!({"error": {"code": code, "message": self.1}}))).into_response();
@@ -97,6 +101,42 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequest<S> for ApiJson<
                 other => rejection(other.status(), other.body_text()),
             }),
         }
+    }
+}
+
+/// `Path` whose rejections (`/v1/places/abc`) use [`ApiError`].
+pub struct ApiPath<T>(pub T);
+
+impl<S: Send + Sync, T: serde::de::DeserializeOwned + Send> FromRequestParts<S> for ApiPath<T> {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        Path::<T>::from_request_parts(parts, state)
+            .await
+            .map(|Path(v)| ApiPath(v))
+            .map_err(|r| rejection(r.status(), format!("path: {}", r.body_text())))
+    }
+}
+
+/// `Query` whose rejections (`?k=abc`, an unknown parameter) use [`ApiError`].
+pub struct ApiQuery<T>(pub T);
+
+impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequestParts<S> for ApiQuery<T> {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|Query(v)| ApiQuery(v))
+            .map_err(|r| rejection(StatusCode::BAD_REQUEST, format!("query parameters: {}", r.body_text())))
+    }
+}
+
+/// The raw body, whose rejection (over the body limit) is a JSON 413.
+pub struct ApiBytes(pub Bytes);
+
+impl<S: Send + Sync> FromRequest<S> for ApiBytes {
+    type Rejection = ApiError;
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        Bytes::from_request(req, state).await.map(ApiBytes).map_err(|r| rejection(r.status(), r.body_text()))
     }
 }
 
@@ -146,17 +186,18 @@ async fn list_maps(State(s): State<AppState>) -> Json<Value> {
     Json(json!({"maps": s.engine.list_maps().iter().map(|(m, n)| map_json(m, *n)).collect::<Vec<_>>()}))
 }
 
-async fn get_map(State(s): State<AppState>, Path(map): Path<String>) -> ApiResult<Json<Value>> {
+async fn get_map(State(s): State<AppState>, ApiPath(map): ApiPath<String>) -> ApiResult<Json<Value>> {
     let (m, n) = s.engine.get_map(&map)?;
     Ok(Json(map_json(&m, n)))
 }
 
-async fn delete_map(State(s): State<AppState>, Path(map): Path<String>) -> ApiResult<Json<Value>> {
+async fn delete_map(State(s): State<AppState>, ApiPath(map): ApiPath<String>) -> ApiResult<Json<Value>> {
     let n = s.engine.delete_map(&map).await?;
     Ok(Json(json!({"places_deleted": n})))
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct Page {
     cursor: Option<u64>,
     limit: Option<usize>,
@@ -164,8 +205,8 @@ struct Page {
 
 async fn list_places(
     State(s): State<AppState>,
-    Path(map): Path<String>,
-    Query(p): Query<Page>,
+    ApiPath(map): ApiPath<String>,
+    ApiQuery(p): ApiQuery<Page>,
 ) -> ApiResult<Json<Value>> {
     let (page, next) = s.engine.list_places(&map, p.cursor.unwrap_or(0), p.limit.unwrap_or(100)).await?;
     Ok(Json(
@@ -174,16 +215,21 @@ async fn list_places(
 }
 
 #[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct Include {
     include: Option<String>,
 }
 
-async fn get_place(State(s): State<AppState>, Path(id): Path<u64>, Query(q): Query<Include>) -> ApiResult<Json<Value>> {
+async fn get_place(
+    State(s): State<AppState>,
+    ApiPath(id): ApiPath<u64>,
+    ApiQuery(q): ApiQuery<Include>,
+) -> ApiResult<Json<Value>> {
     let (map, p) = s.engine.get_place(id).await?;
     Ok(Json(place_json(&map, &p, q.include.as_deref() == Some("descriptor"))))
 }
 
-async fn delete_place(State(s): State<AppState>, Path(id): Path<u64>) -> ApiResult<StatusCode> {
+async fn delete_place(State(s): State<AppState>, ApiPath(id): ApiPath<u64>) -> ApiResult<StatusCode> {
     s.engine.delete_place(id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
@@ -232,7 +278,7 @@ struct AddDescriptors {
 
 async fn add_descriptors(
     State(s): State<AppState>,
-    Path(map): Path<String>,
+    ApiPath(map): ApiPath<String>,
     ApiJson(r): ApiJson<AddDescriptors>,
 ) -> ApiResult<(StatusCode, Json<Value>)> {
     let entries = r
@@ -249,19 +295,38 @@ async fn add_descriptors(
     ))
 }
 
-/// Query parameters that carry a scan's metadata (`pose` as 16 comma-separated numbers).
+/// Query parameters that carry a scan's metadata (`pose` as 16 comma-separated numbers);
+/// any other parameter is refused.
 #[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
 struct ScanParams {
     session: Option<String>,
     vehicle: Option<String>,
     sequence: Option<u64>,
     timestamp_ms: Option<i64>,
     pose: Option<String>,
+}
+
+/// Query parameters of a localize by scan; any other parameter is refused (`?radius=5` is not
+/// `radius_m` and must not return unfiltered results).
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct LocalizeParams {
     k: Option<usize>,
     x: Option<f64>,
     y: Option<f64>,
     radius_m: Option<f64>,
     exclude_session: Option<String>,
+}
+
+impl LocalizeParams {
+    fn is_empty(&self) -> bool {
+        self.k.is_none()
+            && self.x.is_none()
+            && self.y.is_none()
+            && self.radius_m.is_none()
+            && self.exclude_session.is_none()
+    }
 }
 
 fn parse_pose(s: &str) -> crate::Result<Vec<f64>> {
@@ -283,10 +348,10 @@ fn require_octet(h: &HeaderMap) -> ApiResult<()> {
 
 async fn add_scan(
     State(s): State<AppState>,
-    Path(map): Path<String>,
-    Query(q): Query<ScanParams>,
+    ApiPath(map): ApiPath<String>,
+    ApiQuery(q): ApiQuery<ScanParams>,
     headers: HeaderMap,
-    body: Bytes,
+    ApiBytes(body): ApiBytes,
 ) -> ApiResult<(StatusCode, Json<Value>)> {
     require_octet(&headers)?;
     let pose = parse_pose(
@@ -338,8 +403,8 @@ struct LocalizeJson {
 
 async fn localize(
     State(s): State<AppState>,
-    Path(map): Path<String>,
-    Query(q): Query<ScanParams>,
+    ApiPath(map): ApiPath<String>,
+    ApiQuery(q): ApiQuery<LocalizeParams>,
     headers: HeaderMap,
     req: Request,
 ) -> ApiResult<Json<Value>> {
@@ -356,6 +421,13 @@ async fn localize(
         let opts = LocalizeOptions { k: q.k, prior, exclude_session: q.exclude_session, loop_exclusion: None };
         let c = s.engine.localize_scan(&map, body.to_vec(), &opts).await?;
         return Ok(Json(candidates_json(&c)));
+    }
+    if !q.is_empty() {
+        return Err(Error::invalid(
+            "query parameters",
+            "a JSON localize takes its options (k, prior, exclude_session, loop_exclusion) in the body",
+        )
+        .into());
     }
     let ApiJson(r) = ApiJson::<LocalizeJson>::from_request(req, &s).await?;
     let opts = LocalizeOptions {
@@ -473,6 +545,10 @@ async fn record(State(s): State<AppState>, req: Request, next: Next) -> Response
     res
 }
 
+async fn method_not_allowed() -> ApiError {
+    rejection(StatusCode::METHOD_NOT_ALLOWED, "this route does not take that method (see /openapi.json)".into())
+}
+
 async fn not_found() -> ApiError {
     rejection(StatusCode::NOT_FOUND, "no such route (see /openapi.json)".into())
 }
@@ -493,6 +569,7 @@ pub fn app(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), record))
         .layer(axum::extract::DefaultBodyLimit::max(limit))
         .with_state(state)

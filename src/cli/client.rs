@@ -145,7 +145,7 @@ pub fn localize(a: LocalizeArgs) -> anyhow::Result<()> {
         let ch = connect(&a.server).await?;
         let mut places = pb::places_client::PlacesClient::new(ch).send_compressed(CompressionEncoding::Gzip).max_encoding_message_size(64 << 20);
         let r = places
-            .localize(pb::LocalizeRequest { map: a.map.clone(), query: Some(pb::localize_request::Query::Scan(bytes)), k: a.k, ..Default::default() })
+            .localize(pb::LocalizeRequest { map: a.map.clone(), query: Some(pb::localize_request::Query::Scan(bytes)), k: Some(a.k), ..Default::default() })
             .await
             .map_err(status)?
             .into_inner();

@@ -60,6 +60,9 @@ pub struct Args {
     /// Seconds an upload stream may stay silent before it is closed [default: 30].
     #[arg(long, env = "OVERLAPD_STREAM_IDLE_S")]
     pub stream_idle_s: Option<u64>,
+    /// The most points a scan may have [default: 4000000].
+    #[arg(long, env = "OVERLAPD_MAX_POINTS")]
+    pub max_points: Option<usize>,
     /// Upload streams open at once; one more gets RESOURCE_EXHAUSTED [default: 4].
     #[arg(long, env = "OVERLAPD_MAX_STREAMS")]
     pub max_streams: Option<usize>,
@@ -88,6 +91,7 @@ struct FileConfig {
     inflight_mib: Option<usize>,
     stream_idle_s: Option<u64>,
     max_streams: Option<usize>,
+    max_points: Option<usize>,
     threads: Option<usize>,
 }
 
@@ -144,7 +148,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             store,
             model,
             queue_capacity: queue,
-            limits: DecodeLimits::default(),
+            limits: DecodeLimits {
+                max_points: a.max_points.or(f.max_points).unwrap_or(DecodeLimits::default().max_points),
+            },
             inflight_bytes,
             stream_idle,
             max_streams: a.max_streams.or(f.max_streams).unwrap_or(4),

@@ -323,7 +323,8 @@ fn check_npy_header(bytes: &[u8]) -> std::result::Result<(), String> {
     }
     let header = &bytes[start..start + len];
     let plain = |b: &u8| b.is_ascii_alphanumeric() || b" \t\n'\"{}():,<>|=_.-".contains(b);
-    if !header.iter().all(plain) || header.iter().filter(|&&b| b == b'(').count() > 1 {
+    let count = |c: u8| header.iter().filter(|&&b| b == c).count();
+    if !header.iter().all(plain) || count(b'{') != 1 || count(b'}') != 1 || count(b'(') > 1 || count(b')') > 1 {
         return Err(
             "header is not a plain dict of descr, fortran_order and shape (structured dtypes are not range images)"
                 .into(),
