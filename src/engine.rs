@@ -20,6 +20,9 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
+/// Places per page when a listing does not say.
+pub const DEFAULT_PAGE: usize = 100;
+
 /// The most candidates a localize returns.
 pub const MAX_K: usize = 1000;
 
@@ -52,23 +55,29 @@ pub struct Candidate {
     pub meta: PlaceMeta,
 }
 
-/// What to localize.
-pub enum Query {
-    /// KITTI .bin bytes.
-    Scan(Vec<u8>),
-    /// A descriptor and the fingerprint it was computed with (empty: assume the map's).
-    Descriptor { values: Vec<f32>, fingerprint: String },
-}
-
 /// Restrictions on the candidates.
 #[derive(Clone, Debug, Default)]
 pub struct LocalizeOptions {
     pub k: Option<usize>,
-    /// (x, y, radius in metres).
-    pub prior: Option<(f64, f64, f64)>,
+    pub prior: Option<Prior>,
     pub exclude_session: Option<String>,
-    /// (session, sequence, within): loop-closure mode.
-    pub loop_exclusion: Option<(String, u64, u64)>,
+    pub loop_exclusion: Option<LoopExclusion>,
+}
+
+/// Only places within `radius_m` of (x, y) in the map frame (planar distance).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Prior {
+    pub x: f64,
+    pub y: f64,
+    pub radius_m: f64,
+}
+
+/// Loop-closure mode: never the query's own session within `within` sequence numbers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoopExclusion {
+    pub session: String,
+    pub sequence: u64,
+    pub within: u64,
 }
 
 /// A map's in-memory state: its record, descriptors and the metadata filters need.
@@ -571,7 +580,7 @@ impl Engine {
         if k == 0 || k > MAX_K {
             return Err(Error::invalid("k", format!("must be 1..={MAX_K}, got {k}")));
         }
-        if let Some((x, y, r)) = opts.prior {
+        if let Some(Prior { x, y, radius_m: r }) = opts.prior {
             if !(x.is_finite() && y.is_finite()) {
                 return Err(Error::invalid(
                     "prior",
@@ -612,7 +621,7 @@ impl Engine {
         let rows = &st.rows;
         let keep = |r: usize| -> bool {
             let m = &rows[r].1;
-            if let Some((x, y, rad)) = opts.prior {
+            if let Some(Prior { x, y, radius_m: rad }) = opts.prior {
                 if (m.pose[3] - x).powi(2) + (m.pose[7] - y).powi(2) > rad * rad {
                     return false;
                 }
@@ -620,8 +629,8 @@ impl Engine {
             if opts.exclude_session.as_deref().is_some_and(|s| !s.is_empty() && s == m.session) {
                 return false;
             }
-            if let Some((s, seq, within)) = &opts.loop_exclusion {
-                if *s == m.session && m.sequence.abs_diff(*seq) <= *within {
+            if let Some(l) = &opts.loop_exclusion {
+                if l.session == m.session && m.sequence.abs_diff(l.sequence) <= l.within {
                     return false;
                 }
             }
@@ -738,7 +747,8 @@ impl Engine {
     }
 
     /// A page of places after `cursor`; returns the page and the next cursor (0: no more).
-    pub async fn list_places(&self, map: &str, cursor: u64, limit: usize) -> Result<(Vec<PlaceRecord>, u64)> {
+    pub async fn list_places(&self, map: &str, cursor: u64, limit: Option<usize>) -> Result<(Vec<PlaceRecord>, u64)> {
+        let limit = limit.unwrap_or(DEFAULT_PAGE);
         if limit == 0 || limit > 1000 {
             return Err(Error::invalid("limit", format!("must be 1..=1000, got {limit}")));
         }
@@ -1002,8 +1012,10 @@ mod tests {
         assert!(validate_pose("p", &mirror).unwrap_err().to_string().contains("determinant"));
         assert!(Engine::validate_options(&LocalizeOptions { k: Some(0), ..Default::default() }).is_err());
         assert!(Engine::validate_options(&LocalizeOptions { k: Some(1001), ..Default::default() }).is_err());
-        assert!(
-            Engine::validate_options(&LocalizeOptions { prior: Some((0.0, 0.0, -1.0)), ..Default::default() }).is_err()
-        );
+        assert!(Engine::validate_options(&LocalizeOptions {
+            prior: Some(Prior { x: 0.0, y: 0.0, radius_m: -1.0 }),
+            ..Default::default()
+        })
+        .is_err());
     }
 }

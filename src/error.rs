@@ -15,13 +15,10 @@ pub enum Error {
     /// A weights file is unusable: missing tensors, wrong shapes, an unsupported format.
     #[error("weights {source_name}: {problem}")]
     Weights { source_name: String, problem: String },
-    /// Reading or writing a file failed.
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// Reading or writing a file failed. (The OS error is in the message, not also a `source`,
+    /// so `{:#}` chains print it once.)
+    #[error("{}: {cause}", path.display())]
+    Io { path: PathBuf, cause: std::io::Error },
     /// A named thing (map, place) does not exist.
     #[error("{what} not found")]
     NotFound { what: String },
@@ -73,6 +70,6 @@ impl Error {
 
     /// An [`Error::Io`] for `path`.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io { path: path.into(), cause: source }
     }
 }

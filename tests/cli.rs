@@ -151,11 +151,33 @@ fn bad_inputs_fail_with_the_input_named() {
             "random:SEED",
         ),
     ];
-    for (args, want) in cases {
+    let ply = dir.path().join("cloud.ply");
+    std::fs::write(&ply, "ply\nformat ascii 1.0\n").unwrap();
+    let more: Vec<(Vec<std::ffi::OsString>, &str)> = vec![
+        (vec!["project".into(), "--out".into(), dir.path().into(), ply.into()], "unsupported scan file extension .ply"),
+        (
+            vec!["project".into(), "--out".into(), dir.path().into(), dir.path().join("missing.bin").into()],
+            "missing.bin: No such file or directory",
+        ),
+        (
+            vec![
+                "describe".into(),
+                "--weights".into(),
+                "random".into(),
+                "--out".into(),
+                dir.path().join("o.npy").into(),
+                bad.clone().into(),
+            ],
+            "random:SEED (for example random:7)",
+        ),
+    ];
+    for (args, want) in cases.into_iter().chain(more) {
         let out = overlapd().args(&args).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{args:?} should fail");
         assert!(stderr.contains(want), "{args:?}: {stderr}");
+        assert!(stderr.matches("(os error").count() <= 1, "the OS error once: {stderr}");
+        assert!(!stderr.contains("\u{1b}["), "no colour codes when stderr is not a terminal: {stderr}");
         if want.contains("16") || want.contains("empty") || want.contains("PCD") {
             assert!(stderr.contains(".bin") || stderr.contains(".pcd"), "names the file: {stderr}");
         }
@@ -179,4 +201,20 @@ fn custom_sensor_profile_from_toml() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let (shape, _) = read_npy(&dir.path().join("000000.npy"));
     assert_eq!(shape, vec![16, 1800]);
+}
+
+#[test]
+fn a_second_server_on_a_data_dir_names_the_process_holding_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let s = common::server::Server::start(&data, &[]);
+    let out = overlapd()
+        .args(["serve", "--grpc-listen", "127.0.0.1:0", "--http-listen", "127.0.0.1:0", "--data-dir"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains(&format!("process {} (", s.child.id())) && stderr.contains("holds it"), "{stderr}");
+    s.stop();
 }

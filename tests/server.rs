@@ -163,6 +163,51 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl(b: &Backend) {
         "{}",
         String::from_utf8_lossy(&out.stdout)
     );
+    let out_text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out_text.contains("poses: LiDAR poses (poses.txt through calib Tr) in the poses file's frame"),
+        "{out_text}"
+    );
+    // a second drive of the same streets, registered 60 m east: its poses land in the map frame
+    let t = "1,0,0,60, 0,1,0,0, 0,0,1,0, 0,0,0,1";
+    let out = cli(&[
+        "ingest",
+        "--server",
+        &server,
+        "--map",
+        "kitti",
+        "--session",
+        "east",
+        "--drive-to-map",
+        t,
+        seq.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (_, page) = s.json("GET", "/v1/maps/kitti/places?limit=100", &serde_json::json!(null));
+    let pose_of = |session: &str, seq: u64| -> Vec<f64> {
+        let p = page["places"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["session"] == session && p["sequence"] == seq)
+            .unwrap();
+        p["pose"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()
+    };
+    for seq in [0u64, 5, 15] {
+        let (a, b) = (pose_of("drive0", seq), pose_of("east", seq));
+        assert!((b[3] - a[3] - 60.0).abs() < 1e-9 && (b[7] - a[7]).abs() < 1e-9, "{a:?} {b:?}");
+    }
+    let bad = cli(&[
+        "ingest",
+        "--server",
+        &server,
+        "--map",
+        "kitti",
+        "--drive-to-map",
+        "2,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1",
+        seq.to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("not rigid"));
     let out = cli(&[
         "localize",
         "--server",
@@ -180,7 +225,7 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl(b: &Backend) {
     assert_eq!(c.len(), 3);
     assert_eq!(c[0]["sequence"], 0, "frame 1 localizes to frame 0: {r}");
     assert_eq!(c[0]["pose"].as_array().unwrap().len(), 16);
-    assert_eq!(c[0]["session"], "drive0");
+    assert!(c[0]["session"] == "drive0" || c[0]["session"] == "east", "{r}");
 
     // the tonic client: bad inputs over gRPC
     let rt = tokio::runtime::Runtime::new().unwrap();

@@ -25,6 +25,15 @@ fn repeated_point_scan(n: usize) -> Vec<u8> {
     p.repeat(n)
 }
 
+/// A KITTI .bin of `n` points: the golden scan's first 2000 points over and over, so it fills
+/// enough pixels to be described, and repeats within gzip's 32 KiB window.
+fn repeated_block_scan(n: usize) -> Vec<u8> {
+    let block = std::fs::read(scan_path("000000")).unwrap()[..2000 * 16].to_vec();
+    let mut out = block.repeat(n.div_ceil(2000));
+    out.truncate(n * 16);
+    out
+}
+
 fn upload(map: &str, seq: u64, scan: &[u8]) -> pb::ScanUpload {
     pb::ScanUpload {
         map: map.into(),
@@ -59,7 +68,7 @@ fn upload_streams_hold_one_scan_at_a_time_plain_or_gzip() {
     let s = Server::on(&b, &["--weights", "random:7", "--max-message-mib", "64"]);
     let (_, idle) = memory_mib(&s);
     let (n, mib) = (3u64, 50usize);
-    let big = repeated_point_scan(mib << 20 >> 4); // 3.3 M points
+    let big = repeated_block_scan(mib << 20 >> 4); // 3.3 M points
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         create_map(&s, "m").await;

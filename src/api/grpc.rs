@@ -93,9 +93,13 @@ impl Maps for Service {
 fn options(r: &pb::LocalizeRequest) -> LocalizeOptions {
     LocalizeOptions {
         k: r.k.map(|k| k as usize),
-        prior: r.prior.as_ref().map(|p| (p.x, p.y, p.radius_m)),
+        prior: r.prior.as_ref().map(|p| crate::engine::Prior { x: p.x, y: p.y, radius_m: p.radius_m }),
         exclude_session: (!r.exclude_session.is_empty()).then(|| r.exclude_session.clone()),
-        loop_exclusion: r.loop_exclusion.as_ref().map(|l| (l.session.clone(), l.sequence, l.within)),
+        loop_exclusion: r.loop_exclusion.as_ref().map(|l| crate::engine::LoopExclusion {
+            session: l.session.clone(),
+            sequence: l.sequence,
+            within: l.within,
+        }),
     }
 }
 
@@ -233,7 +237,8 @@ impl Places for Service {
 
     async fn list_places(&self, r: Request<pb::ListPlacesRequest>) -> Result<Response<pb::ListPlacesResponse>, Status> {
         let r = r.into_inner();
-        let limit = if r.limit == 0 { 100 } else { r.limit as usize };
+        // proto3: 0 is unset
+        let limit = (r.limit != 0).then_some(r.limit as usize);
         let (page, next) = self.engine.list_places(&r.map, r.cursor, limit).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(pb::ListPlacesResponse {
             places: page.into_iter().map(|p| place_pb(r.map.clone(), p, false)).collect(),

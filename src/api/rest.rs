@@ -2,7 +2,7 @@
 //! `/openapi.json`. `app(state)` builds the router so tests can call it without a socket.
 
 use super::{error_code, http_status};
-use crate::engine::{Candidate, Engine, LocalizeOptions};
+use crate::engine::{self, Candidate, Engine, LocalizeOptions};
 use crate::error::Error;
 use crate::store::{MapRecord, PlaceMeta, PlaceRecord};
 use axum::body::Bytes;
@@ -208,7 +208,7 @@ async fn list_places(
     ApiPath(map): ApiPath<String>,
     ApiQuery(p): ApiQuery<Page>,
 ) -> ApiResult<Json<Value>> {
-    let (page, next) = s.engine.list_places(&map, p.cursor.unwrap_or(0), p.limit.unwrap_or(100)).await?;
+    let (page, next) = s.engine.list_places(&map, p.cursor.unwrap_or(0), p.limit).await?;
     Ok(Json(
         json!({"places": page.iter().map(|p| place_json(&map, p, false)).collect::<Vec<_>>(), "next_cursor": next}),
     ))
@@ -414,7 +414,7 @@ async fn localize(
             rejection(StatusCode::PAYLOAD_TOO_LARGE, format!("body larger than the limit of {} bytes", s.body_limit))
         })?;
         let prior = match (q.x, q.y, q.radius_m) {
-            (Some(x), Some(y), Some(r)) => Some((x, y, r)),
+            (Some(x), Some(y), Some(r)) => Some(engine::Prior { x, y, radius_m: r }),
             (None, None, None) => None,
             _ => return Err(Error::invalid("prior", "give x, y and radius_m together").into()),
         };
@@ -432,9 +432,13 @@ async fn localize(
     let ApiJson(r) = ApiJson::<LocalizeJson>::from_request(req, &s).await?;
     let opts = LocalizeOptions {
         k: r.k,
-        prior: r.prior.map(|p| (p.x, p.y, p.radius_m)),
+        prior: r.prior.map(|p| engine::Prior { x: p.x, y: p.y, radius_m: p.radius_m }),
         exclude_session: r.exclude_session,
-        loop_exclusion: r.loop_exclusion.map(|l| (l.session, l.sequence, l.within)),
+        loop_exclusion: r.loop_exclusion.map(|l| engine::LoopExclusion {
+            session: l.session,
+            sequence: l.sequence,
+            within: l.within,
+        }),
     };
     let c = s.engine.localize_descriptor(&map, r.descriptor, r.fingerprint, opts).await?;
     Ok(Json(candidates_json(&c)))

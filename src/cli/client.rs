@@ -22,8 +22,35 @@ pub struct IngestArgs {
     /// Vehicle id.
     #[arg(long, default_value = "")]
     pub vehicle: String,
+    /// LiDAR poses in the map frame (12 numbers per line, KITTI's layout, one per scan) instead
+    /// of poses.txt and calib.txt.
+    #[arg(long)]
+    pub lidar_poses: Option<PathBuf>,
+    /// The drive's frame in the map frame: 16 comma-separated numbers (a rigid 4x4, row-major)
+    /// applied to every pose, for a drive whose poses are in its own frame.
+    #[arg(long, value_name = "T")]
+    pub drive_to_map: Option<String>,
+    /// Store poses relative to the drive's first frame (the reference's convention; only for a
+    /// map of one drive: every drive would start at the origin).
+    #[arg(long, conflicts_with_all = ["drive_to_map"])]
+    pub first_frame: bool,
     /// A sequence in the KITTI odometry layout (velodyne/, poses.txt, calib.txt, times.txt).
     pub seq_dir: PathBuf,
+}
+
+/// The rigid transform `--drive-to-map` gives.
+fn drive_to_map(text: &str) -> anyhow::Result<[[f64; 4]; 4]> {
+    let v: Vec<f64> = text
+        .split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|t| !t.is_empty())
+        .map(|t| t.parse::<f64>().with_context(|| format!("--drive-to-map: {t:?} is not a number")))
+        .collect::<anyhow::Result<_>>()?;
+    let p = overlapd::engine::validate_pose("--drive-to-map", &v)?;
+    Ok(std::array::from_fn(|i| std::array::from_fn(|j| p[i * 4 + j])))
+}
+
+fn mul4(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
+    std::array::from_fn(|i| std::array::from_fn(|j| (0..4).map(|k| a[i][k] * b[k][j]).sum()))
 }
 
 #[derive(clap::Args, Debug)]
@@ -56,11 +83,51 @@ fn rt() -> anyhow::Result<tokio::runtime::Runtime> {
 }
 
 fn status(e: tonic::Status) -> anyhow::Error {
+    // an HTTP/1 server (the REST port) answers a gRPC call with a protocol error
+    let text = format!("{e:?}");
+    let transport = matches!(e.code(), tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Unavailable);
+    let not_grpc = [
+        "h2 protocol error",
+        "frame with invalid size",
+        "HTTP/1",
+        "invalid compression flag",
+        "while receiving response with status",
+    ];
+    if transport && not_grpc.iter().any(|p| text.contains(p)) {
+        return anyhow::anyhow!(
+            "{:?}: {} (is --server the gRPC port? overlapd serve listens for gRPC on 50051 and REST on 8080 by default)",
+            e.code(),
+            e.message()
+        );
+    }
     anyhow::anyhow!("{:?}: {}", e.code(), e.message())
 }
 
 pub fn ingest(a: IngestArgs) -> anyhow::Result<()> {
-    let seq = Sequence::open(&a.seq_dir, PoseFrame::FirstFrame, None)?;
+    // poses go into the map in one frame for every drive: the poses file's (or --lidar-poses),
+    // moved by --drive-to-map; --first-frame keeps the reference's per-drive origin
+    let frame = if a.first_frame { PoseFrame::FirstFrame } else { PoseFrame::Absolute };
+    let mut seq = Sequence::open(&a.seq_dir, frame, a.lidar_poses.as_deref())?;
+    let moved = a.drive_to_map.as_deref().map(drive_to_map).transpose()?;
+    if let Some(t) = &moved {
+        for f in &mut seq.frames {
+            f.pose = mul4(t, &f.pose);
+        }
+    }
+    let frame_note = match (a.first_frame, &a.lidar_poses, moved.is_some()) {
+        (true, _, _) => "LiDAR poses relative to the drive's first frame".to_string(),
+        (false, Some(p), m) => {
+            format!(
+                "LiDAR poses from {} in the map frame{}",
+                p.display(),
+                if m { ", moved by --drive-to-map" } else { "" }
+            )
+        }
+        (false, None, m) => format!(
+            "LiDAR poses (poses.txt through calib Tr) in the poses file's frame{}",
+            if m { ", moved by --drive-to-map into the map frame" } else { ", taken as the map frame" }
+        ),
+    };
     let session = a.session.clone().unwrap_or_else(|| {
         std::fs::canonicalize(&a.seq_dir)
             .ok()
@@ -115,7 +182,7 @@ pub fn ingest(a: IngestArgs) -> anyhow::Result<()> {
         reader.await??;
         pb_bar.finish_and_clear();
         let r = reply.map_err(status)?.into_inner();
-        println!("stored {} places, skipped {} already stored", r.place_ids.len(), r.skipped);
+        println!("stored {} places, skipped {} already stored; poses: {frame_note}", r.place_ids.len(), r.skipped);
         Ok(())
     })
 }

@@ -33,5 +33,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let out = model.describe_files(&paths, &limits, &mut Workspace::default(), &|n| pb.inc(n as u64))?;
     pb.finish_and_clear();
     overlapd::scan::decode::write_npy_f32(&a.out, &[a.scans.len(), DESC_DIM], &out)?;
+    println!(
+        "wrote {} descriptors ({} x {DESC_DIM} float32 .npy, fingerprint {}) to {}",
+        a.scans.len(),
+        a.scans.len(),
+        model.fingerprint.id(),
+        a.out.display()
+    );
     Ok(())
 }

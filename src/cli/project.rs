@@ -38,5 +38,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Ok(())
     })?;
     pb.finish_and_clear();
+    let (h, w) = (pre.sensor.height, pre.sensor.width);
+    println!("wrote {} range images ({h} x {w} float32 .npy) to {}", a.scans.len(), a.out.display());
     Ok(())
 }

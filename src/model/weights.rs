@@ -24,6 +24,9 @@ impl WeightsSpec {
         if s.trim().is_empty() {
             return Err(Error::weights(s, "empty: expected a checkpoint path or random:SEED"));
         }
+        if s == "random" || s == "random:" {
+            return Err(Error::weights(s, "random weights need a seed: random:SEED (for example random:7)"));
+        }
         if let Some(rest) = s.strip_prefix("random:") {
             let mut parts = rest.splitn(2, ':');
             let seed_s = parts.next().unwrap_or("");
@@ -88,9 +91,15 @@ impl Weights {
 
     /// Reads a `torch.save` zip checkpoint or a `.safetensors` file, by content.
     pub fn from_file(path: &Path) -> Result<Weights> {
+        if !path.exists() && path.extension().is_none() && path.to_string_lossy().starts_with("random") {
+            return Err(Error::weights(
+                path.display().to_string(),
+                "no such file; deterministic untrained weights are random:SEED (for example random:7)",
+            ));
+        }
         let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
         Self::from_source(&path.display().to_string(), Box::new(f)).map_err(|e| {
-            if let Error::Io { source, .. } = e {
+            if let Error::Io { cause: source, .. } = e {
                 Error::io(path, source)
             } else {
                 e
