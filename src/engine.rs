@@ -14,8 +14,10 @@ use crate::index::{Filter, Index};
 use crate::model::{Descriptor, Model, Workspace, DESC_DIM, MAX_BATCH};
 use crate::scan::{self, DecodeLimits, RangeImage, ScanFormat};
 use crate::store::{Changes, Cursor, Event, MapRecord, NewPlace, PlaceMeta, PlaceRecord, Store, StoreSpec};
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
@@ -114,16 +116,33 @@ impl MapState {
     }
 }
 
-/// Counters for /metrics.
-#[derive(Default)]
+/// The engine's own metrics (prometheus-client types; `api::metrics` registers them).
 pub struct EngineStats {
-    pub inference_scans: AtomicU64,
-    pub inference_micros: AtomicU64,
-    pub rejected_busy: AtomicU64,
-    /// Catch-ups from a shared store's change feed, and places they brought in.
-    pub feed_catch_ups: AtomicU64,
-    pub feed_places: AtomicU64,
-    pub feed_errors: AtomicU64,
+    pub inference_scans: Counter,
+    pub inference_seconds: Counter<f64, std::sync::atomic::AtomicU64>,
+    /// Images per inference batch, and the seconds each batch took.
+    pub batch_size: Histogram,
+    pub batch_seconds: Histogram,
+    pub rejected_busy: Counter,
+    /// Catch-ups from a shared store's change feed, places they brought in, failures.
+    pub feed_catch_ups: Counter,
+    pub feed_places: Counter,
+    pub feed_errors: Counter,
+}
+
+impl Default for EngineStats {
+    fn default() -> Self {
+        EngineStats {
+            inference_scans: Counter::default(),
+            inference_seconds: Counter::default(),
+            batch_size: Histogram::new([1.0, 2.0, 4.0, 8.0, 12.0, 16.0]),
+            batch_seconds: Histogram::new(exponential_buckets(0.005, 2.0, 10)),
+            rejected_busy: Counter::default(),
+            feed_catch_ups: Counter::default(),
+            feed_places: Counter::default(),
+            feed_errors: Counter::default(),
+        }
+    }
 }
 
 /// Gives memory freed by the allocator back to the system (glibc keeps freed heap pages
@@ -176,6 +195,7 @@ pub struct Engine {
     inflight_kib: u32,
     stream_idle: Duration,
     stream_slots: Arc<tokio::sync::Semaphore>,
+    queue_capacity: usize,
     /// Exact search runs here, off the async runtime and apart from inference's rayon pool.
     search_pool: rayon::ThreadPool,
 }
@@ -314,6 +334,7 @@ impl Engine {
             inflight_kib,
             stream_idle: cfg.stream_idle,
             stream_slots: Arc::new(tokio::sync::Semaphore::new(cfg.max_streams.max(1))),
+            queue_capacity: cfg.queue_capacity.max(1),
             search_pool,
         });
         if engine.store.shared() {
@@ -345,7 +366,7 @@ impl Engine {
                 Ok(ch) => ch,
                 Err(e) => {
                     self.feed_ok.store(false, Ordering::Relaxed);
-                    self.stats.feed_errors.fetch_add(1, Ordering::Relaxed);
+                    self.stats.feed_errors.inc();
                     return Err(e);
                 }
             };
@@ -363,8 +384,8 @@ impl Engine {
         if ch.events.is_empty() && ch.places.is_empty() {
             return;
         }
-        self.stats.feed_catch_ups.fetch_add(1, Ordering::Relaxed);
-        self.stats.feed_places.fetch_add(ch.places.len() as u64, Ordering::Relaxed);
+        self.stats.feed_catch_ups.inc();
+        self.stats.feed_places.inc_by(ch.places.len() as u64);
         let mut maps = self.maps.write().unwrap();
         for ev in ch.events {
             match ev {
@@ -532,7 +553,7 @@ impl Engine {
         match queue.try_send((images, tx)) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
-                self.stats.rejected_busy.fetch_add(1, Ordering::Relaxed);
+                self.stats.rejected_busy.inc();
                 return Err(Error::ResourceExhausted("inference queue is full; retry later".into()));
             }
             Err(TrySendError::Disconnected(_)) => return Err(Error::Internal("inference worker stopped".into())),
@@ -671,7 +692,7 @@ impl Engine {
     }
 
     fn busy(&self) -> Error {
-        self.stats.rejected_busy.fetch_add(1, Ordering::Relaxed);
+        self.stats.rejected_busy.inc();
         Error::ResourceExhausted("the server is busy with other scans (inference queue full); retry later".into())
     }
 
@@ -711,11 +732,22 @@ impl Engine {
     /// a few times the largest message while it is read, so their number bounds memory.
     pub fn open_stream(&self) -> Result<StreamSlot> {
         self.stream_slots.clone().try_acquire_owned().map(StreamSlot).map_err(|_| {
-            self.stats.rejected_busy.fetch_add(1, Ordering::Relaxed);
+            self.stats.rejected_busy.inc();
             Error::ResourceExhausted(
                 "the server has as many upload streams open as it takes (--max-streams); retry later".into(),
             )
         })
+    }
+
+    /// Scans admitted now (decoding, waiting for or in inference), and the most there may be.
+    pub fn scans_in_flight(&self) -> (usize, usize) {
+        let cap = self.queue_capacity;
+        (cap.saturating_sub(self.scan_slots.available_permits()), cap)
+    }
+
+    /// The store's size on disk, when it can tell.
+    pub async fn store_bytes(&self) -> Option<u64> {
+        self.store.size_bytes().await
     }
 
     /// How long an upload stream may stay silent.
@@ -965,8 +997,10 @@ fn inference_worker(model: Arc<Model>, rx: Receiver<Job>, stats: Arc<EngineStats
         let t = Instant::now();
         let images: Vec<&RangeImage> = jobs.iter().flat_map(|j| j.0.iter()).collect();
         let result = model.describe(&images, &mut ws);
-        stats.inference_scans.fetch_add(images.len() as u64, Ordering::Relaxed);
-        stats.inference_micros.fetch_add(t.elapsed().as_micros() as u64, Ordering::Relaxed);
+        stats.inference_scans.inc_by(images.len() as u64);
+        stats.inference_seconds.inc_by(t.elapsed().as_secs_f64());
+        stats.batch_size.observe(images.len() as f64);
+        stats.batch_seconds.observe(t.elapsed().as_secs_f64());
         match result {
             Ok(all) => {
                 let mut it = all.into_iter();

@@ -46,7 +46,8 @@ fn rest_errors_are_json_with_the_error_code() {
         })
         .await
         .unwrap();
-        let r = app(AppState { engine, metrics: Default::default(), body_limit: 1 << 16 });
+        let metrics = std::sync::Arc::new(overlapd::api::metrics::Metrics::new(&engine));
+        let r = app(AppState { engine, metrics, body_limit: 1 << 16 });
         let j = |v: Value| v.to_string().into_bytes();
         let (st, _) = call(&r, "POST", "/v1/maps", "application/json", j(json!({"name": "m", "fingerprint": "fp"}))).await;
         assert_eq!(st, StatusCode::CREATED);

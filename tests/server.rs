@@ -134,6 +134,13 @@ fn descriptors_rest_errors_restart(store: &Backend) {
     assert_eq!(st, 200);
     let (_, metrics) = s.http("GET", "/metrics", "text/plain", b"");
     assert!(metrics.contains("overlapd_places{map=\"town\"} 50"), "{metrics}");
+    assert!(
+        metrics.contains(
+            "overlapd_requests_total{transport=\"http\",route=\"POST /v1/maps/{map}/localize\",code=\"400\"}"
+        ),
+        "{metrics}"
+    );
+    assert!(metrics.contains("overlapd_request_seconds_bucket{"), "{metrics}");
     let (_, api) = s.json("GET", "/openapi.json", &serde_json::json!(null));
     assert!(api["paths"]["/v1/maps/{map}/localize"]["post"].is_object());
     s.stop();

@@ -4,6 +4,7 @@
 
 pub mod codec;
 pub mod grpc;
+pub mod metrics;
 pub mod rest;
 
 /// Generated protobuf types and service stubs of `overlapd.v1`.

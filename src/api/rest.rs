@@ -17,24 +17,14 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
-use std::collections::BTreeMap;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Instant;
-
-/// (method, route, status) -> (requests, seconds).
-type RouteStats = BTreeMap<(String, String, u16), (u64, f64)>;
-
-/// Request counts and latency sums per (method, route, status).
-#[derive(Default)]
-pub struct HttpMetrics {
-    by_route: Mutex<RouteStats>,
-}
 
 /// What the handlers share.
 #[derive(Clone)]
 pub struct AppState {
     pub engine: Arc<Engine>,
-    pub metrics: Arc<HttpMetrics>,
+    pub metrics: Arc<super::metrics::Metrics>,
     pub body_limit: usize,
 }
 
@@ -462,31 +452,8 @@ async fn readyz(State(s): State<AppState>) -> Response {
 }
 
 async fn metrics(State(s): State<AppState>) -> Response {
-    let mut out = String::new();
-    out.push_str("# HELP overlapd_http_requests_total HTTP requests by method, route and status.\n# TYPE overlapd_http_requests_total counter\n");
-    let by = s.metrics.by_route.lock().unwrap().clone();
-    for ((m, r, st), (n, _)) in &by {
-        out.push_str(&format!("overlapd_http_requests_total{{method=\"{m}\",route=\"{r}\",status=\"{st}\"}} {n}\n"));
-    }
-    out.push_str("# HELP overlapd_http_request_seconds_sum Total HTTP request latency.\n# TYPE overlapd_http_request_seconds_sum counter\n");
-    for ((m, r, st), (_, secs)) in &by {
-        out.push_str(&format!(
-            "overlapd_http_request_seconds_sum{{method=\"{m}\",route=\"{r}\",status=\"{st}\"}} {secs:.6}\n"
-        ));
-    }
-    out.push_str("# HELP overlapd_places Places per map.\n# TYPE overlapd_places gauge\n");
-    for (name, n) in s.engine.places_per_map() {
-        out.push_str(&format!("overlapd_places{{map=\"{name}\"}} {n}\n"));
-    }
-    let st = &s.engine.stats;
-    use std::sync::atomic::Ordering::Relaxed;
-    out.push_str(&format!(
-        "# HELP overlapd_inference_scans_total Scans described.\n# TYPE overlapd_inference_scans_total counter\noverlapd_inference_scans_total {}\n# HELP overlapd_inference_seconds_total Time spent in the network.\n# TYPE overlapd_inference_seconds_total counter\noverlapd_inference_seconds_total {:.6}\n# HELP overlapd_inference_rejected_total Requests turned away because the inference queue was full.\n# TYPE overlapd_inference_rejected_total counter\noverlapd_inference_rejected_total {}\n",
-        st.inference_scans.load(Relaxed),
-        st.inference_micros.load(Relaxed) as f64 / 1e6,
-        st.rejected_busy.load(Relaxed)
-    ));
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
+    let out = s.metrics.render(&s.engine).await;
+    ([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], out).into_response()
 }
 
 /// Every route: method, path, summary, request body. The router below and `/openapi.json` are
@@ -542,10 +509,12 @@ async fn record(State(s): State<AppState>, req: Request, next: Next) -> Response
     let secs = t.elapsed().as_secs_f64();
     let status = res.status().as_u16();
     tracing::info!(%method, %route, status, ms = format!("{:.2}", secs * 1e3), "http");
-    let mut m = s.metrics.by_route.lock().unwrap();
-    let e = m.entry((method, route, status)).or_insert((0, 0.0));
-    e.0 += 1;
-    e.1 += secs;
+    s.metrics.observe(
+        "http",
+        &format!("{method} {route}"),
+        &status.to_string(),
+        std::time::Duration::from_secs_f64(secs),
+    );
     res
 }
 

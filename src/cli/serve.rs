@@ -187,6 +187,7 @@ async fn serve(
         let _ = tx.send(true);
     });
 
+    let metrics = Arc::new(overlapd::api::metrics::Metrics::new(&engine));
     let svc = grpc::Service { engine: engine.clone() };
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<pb::maps_server::MapsServer<grpc::Service>>().await;
@@ -220,6 +221,7 @@ async fn serve(
         );
     let grpc = tonic::transport::Server::builder()
         .layer(trace)
+        .layer(overlapd::api::metrics::GrpcMetricsLayer(metrics.clone()))
         .add_service(health)
         .add_service(reflection_v1)
         .add_service(reflection_v1a)
@@ -232,7 +234,7 @@ async fn serve(
             }),
             shutdown_signal(rx.clone()),
         );
-    let state = rest::AppState { engine: engine.clone(), metrics: Default::default(), body_limit };
+    let state = rest::AppState { engine: engine.clone(), metrics, body_limit };
     let http_listener = axum::serve::ListenerExt::tap_io(http_listener, |tcp| {
         let _ = tcp.set_nodelay(true);
     });

@@ -110,6 +110,10 @@ pub trait Store: Send + Sync + 'static {
     async fn delete_place(&self, p: &PlaceRecord) -> Result<()>;
     /// Whether the store answers now.
     async fn ping(&self) -> Result<()>;
+    /// Bytes the store takes on disk, when it can tell (for /metrics).
+    async fn size_bytes(&self) -> Option<u64> {
+        None
+    }
     /// Makes every acknowledged write durable (shutdown).
     async fn flush(&self) -> Result<()>;
 }

@@ -577,6 +577,18 @@ impl Store for PgStore {
         Ok(())
     }
 
+    async fn size_bytes(&self) -> Option<u64> {
+        let c = self.client().await.ok()?;
+        let r = c
+            .query_one(
+                "SELECT (pg_total_relation_size('places') + pg_total_relation_size('maps') + pg_total_relation_size('events'))::int8",
+                &[],
+            )
+            .await
+            .ok()?;
+        Some(r.get::<_, i64>(0) as u64)
+    }
+
     async fn flush(&self) -> Result<()> {
         // every acknowledged write has committed; nothing is buffered here
         Ok(())

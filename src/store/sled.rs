@@ -379,6 +379,10 @@ impl Store for SledStore {
         Ok(())
     }
 
+    async fn size_bytes(&self) -> Option<u64> {
+        blocking(self, |s| s.db.size_on_disk().map_err(st)).await.ok()
+    }
+
     async fn flush(&self) -> Result<()> {
         blocking(self, |s| s.flush()).await
     }
