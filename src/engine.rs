@@ -814,7 +814,8 @@ impl Engine {
         self.list_maps().into_iter().map(|(m, n)| (m.name, n)).collect()
     }
 
-    /// Whether the last catch-up of a shared store's feed reached it (always true for sled).
+    /// Whether the last catch-up of a shared store's feed reached it (always true for sled);
+    /// `/readyz` shows it as `following`.
     pub fn feed_ok(&self) -> bool {
         self.feed_ok.load(Ordering::Relaxed)
     }

@@ -442,7 +442,10 @@ async fn healthz() -> &'static str {
 async fn readyz(State(s): State<AppState>) -> Response {
     let (model, maps, store) = (s.engine.has_model(), s.engine.list_maps().len(), s.engine.store_name());
     match s.engine.ready().await {
-        Ok(()) => Json(json!({"ready": true, "model": model, "maps": maps, "store": store})).into_response(),
+        Ok(()) => {
+            Json(json!({"ready": true, "model": model, "maps": maps, "store": store, "following": s.engine.feed_ok()}))
+                .into_response()
+        }
         Err(e) => (
             StatusCode::SERVICE_UNAVAILABLE,
             Json(json!({"ready": false, "model": model, "maps": maps, "store": store, "reason": e.to_string()})),
