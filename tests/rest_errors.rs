@@ -86,3 +86,53 @@ fn rest_errors_are_json_with_the_error_code() {
         assert_eq!(m["places"], 1);
     });
 }
+
+/// The document and the router come from one list: every documented operation is routed (no
+/// "no such route", no 405), each with its responses, and the typed schemas are there.
+#[test]
+fn every_documented_route_is_routed_and_typed() {
+    let dir = tempfile::tempdir().unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let engine = Engine::open(EngineConfig {
+            store: StoreSpec::Sled(dir.path().join("data")),
+            model: None,
+            queue_capacity: 4,
+            limits: DecodeLimits::default(),
+            inflight_bytes: 1 << 20,
+            stream_idle: Duration::from_secs(30),
+            max_streams: 4,
+            search_threads: 1,
+        })
+        .await
+        .unwrap();
+        let metrics = std::sync::Arc::new(overlapd::api::metrics::Metrics::new(&engine));
+        let r = app(AppState { engine, metrics, body_limit: 1 << 16 });
+        let doc = serde_json::to_value(overlapd::api::rest::openapi_document()).unwrap();
+        let (st, served) = call(&r, "GET", "/openapi.json", "text/plain", vec![]).await;
+        assert_eq!(st, StatusCode::OK);
+        assert_eq!(served, doc, "/openapi.json serves the generated document");
+        let paths = doc["paths"].as_object().unwrap();
+        let mut ops = 0;
+        for (path, item) in paths {
+            for (method, op) in item.as_object().unwrap() {
+                ops += 1;
+                assert!(op["responses"].as_object().is_some_and(|r| !r.is_empty()), "{method} {path}");
+                let uri = path.replace("{map}", "m").replace("{id}", "1");
+                let (st, v) = call(&r, &method.to_uppercase(), &uri, "application/json", vec![]).await;
+                assert_ne!(st, StatusCode::METHOD_NOT_ALLOWED, "{method} {path}: {v}");
+                assert!(!v.to_string().contains("no such route"), "{method} {path} is documented but not routed: {v}");
+            }
+        }
+        assert_eq!(ops, 14, "{:?}", paths.keys().collect::<Vec<_>>());
+        for schema in ["MapOut", "PlaceOut", "PlacesPage", "LocalizeOut", "LocalizeJson", "AddDescriptors", "ErrorOut"]
+        {
+            assert!(doc["components"]["schemas"][schema].is_object(), "schema {schema}");
+        }
+        let localize = &doc["paths"]["/v1/maps/{map}/localize"]["post"];
+        for code in ["200", "400", "404", "429"] {
+            assert!(localize["responses"][code].is_object(), "localize documents {code}");
+        }
+        assert!(localize["requestBody"]["content"]["application/octet-stream"].is_object());
+    });
+}

@@ -13,12 +13,12 @@ use axum::http::request::Parts;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
 use std::sync::Arc;
 use std::time::Instant;
+use utoipa::{IntoParams, OpenApi, ToSchema};
+use utoipa_axum::{router::OpenApiRouter, routes};
 
 /// What the handlers share.
 #[derive(Clone)]
@@ -61,7 +61,8 @@ impl IntoResponse for ApiError {
             StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
             _ => "internal",
         });
-        let mut r = (self.0, Json(json!({"error": {"code": code, "message": self.1}}))).into_response();
+        let body = ErrorOut { error: ErrorDetail { code: code.into(), message: self.1 } };
+        let mut r = (self.0, Json(body)).into_response();
         if code == "unavailable" || code == "resource_exhausted" {
             // both are retryable: say when
             r.headers_mut().insert(header::RETRY_AFTER, header::HeaderValue::from_static("1"));
@@ -132,34 +133,153 @@ impl<S: Send + Sync> FromRequest<S> for ApiBytes {
 
 type ApiResult<T> = Result<T, ApiError>;
 
-fn map_json(m: &MapRecord, places: u64) -> Value {
-    json!({"name": m.name, "created_ms": m.created_ms, "fingerprint": m.fingerprint, "fingerprint_id": m.fingerprint_id, "places": places})
+/// A map.
+#[derive(Serialize, ToSchema)]
+pub struct MapOut {
+    pub name: String,
+    pub created_ms: i64,
+    /// The model and preprocessing its descriptors come from.
+    pub fingerprint: String,
+    pub fingerprint_id: String,
+    pub places: u64,
 }
 
-fn meta_json(m: &PlaceMeta) -> Value {
-    json!({"session": m.session, "vehicle": m.vehicle, "sequence": m.sequence, "timestamp_ms": m.timestamp_ms, "pose": m.pose.to_vec()})
-}
-
-fn place_json(map: &str, p: &PlaceRecord, with_descriptor: bool) -> Value {
-    let mut v = json!({"id": p.id, "map": map, "created_ms": p.created_ms});
-    if let (Value::Object(o), Value::Object(m)) = (&mut v, meta_json(&p.meta)) {
-        o.extend(m);
-        if with_descriptor {
-            o.insert("descriptor".into(), json!(p.descriptor));
+impl MapOut {
+    fn new(m: &MapRecord, places: u64) -> MapOut {
+        MapOut {
+            name: m.name.clone(),
+            created_ms: m.created_ms,
+            fingerprint: m.fingerprint.clone(),
+            fingerprint_id: m.fingerprint_id.clone(),
+            places,
         }
     }
-    v
 }
 
-fn candidates_json(c: &[Candidate]) -> Value {
-    json!({"distance": "L2", "candidates": c.iter().map(|c| {
-        let mut v = json!({"place_id": c.place_id, "distance": c.distance});
-        if let (Value::Object(o), Value::Object(m)) = (&mut v, meta_json(&c.meta)) { o.extend(m); }
-        v
-    }).collect::<Vec<_>>()})
+#[derive(Serialize, ToSchema)]
+pub struct MapsOut {
+    pub maps: Vec<MapOut>,
 }
 
-#[derive(Deserialize)]
+/// A stored place; `pose` is the 4x4 LiDAR pose in the map frame, row-major.
+#[derive(Serialize, ToSchema)]
+pub struct PlaceOut {
+    pub id: u64,
+    pub map: String,
+    pub created_ms: i64,
+    pub session: String,
+    pub vehicle: String,
+    pub sequence: u64,
+    pub timestamp_ms: i64,
+    pub pose: Vec<f64>,
+    /// With `?include=descriptor`: the 256 floats.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub descriptor: Option<Vec<f32>>,
+}
+
+impl PlaceOut {
+    fn new(map: &str, p: PlaceRecord, with_descriptor: bool) -> PlaceOut {
+        PlaceOut {
+            id: p.id,
+            map: map.to_string(),
+            created_ms: p.created_ms,
+            session: p.meta.session,
+            vehicle: p.meta.vehicle,
+            sequence: p.meta.sequence,
+            timestamp_ms: p.meta.timestamp_ms,
+            pose: p.meta.pose.to_vec(),
+            descriptor: with_descriptor.then_some(p.descriptor),
+        }
+    }
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct PlacesPage {
+    pub places: Vec<PlaceOut>,
+    /// Pass as `cursor` for the next page; 0: no more.
+    pub next_cursor: u64,
+}
+
+/// A candidate place, nearest first.
+#[derive(Serialize, ToSchema)]
+pub struct CandidateOut {
+    pub place_id: u64,
+    /// L2 distance between the descriptors.
+    pub distance: f32,
+    pub session: String,
+    pub vehicle: String,
+    pub sequence: u64,
+    pub timestamp_ms: i64,
+    pub pose: Vec<f64>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct LocalizeOut {
+    /// Always "L2".
+    pub distance: &'static str,
+    pub candidates: Vec<CandidateOut>,
+}
+
+impl LocalizeOut {
+    fn new(c: Vec<Candidate>) -> LocalizeOut {
+        LocalizeOut {
+            distance: "L2",
+            candidates: c
+                .into_iter()
+                .map(|c| CandidateOut {
+                    place_id: c.place_id,
+                    distance: c.distance,
+                    session: c.meta.session,
+                    vehicle: c.meta.vehicle,
+                    sequence: c.meta.sequence,
+                    timestamp_ms: c.meta.timestamp_ms,
+                    pose: c.meta.pose.to_vec(),
+                })
+                .collect(),
+        }
+    }
+}
+
+/// New place ids in order, and how many entries the map already held.
+#[derive(Serialize, ToSchema)]
+pub struct AddedOut {
+    pub place_ids: Vec<u64>,
+    pub skipped: u64,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct DeletedOut {
+    pub places_deleted: u64,
+}
+
+/// Every error: `{"error": {"code", "message"}}`.
+#[derive(Serialize, ToSchema)]
+pub struct ErrorOut {
+    pub error: ErrorDetail,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ErrorDetail {
+    /// invalid_argument, not_found, already_exists, failed_precondition, resource_exhausted,
+    /// unavailable, payload_too_large, unsupported_media_type, method_not_allowed, internal
+    pub code: String,
+    pub message: String,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ReadyOut {
+    pub ready: bool,
+    pub model: bool,
+    pub maps: usize,
+    pub store: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub following: Option<bool>,
+    /// Why not ready.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct CreateMap {
     name: String,
@@ -167,65 +287,87 @@ struct CreateMap {
     fingerprint: String,
 }
 
-async fn create_map(State(s): State<AppState>, ApiJson(r): ApiJson<CreateMap>) -> ApiResult<(StatusCode, Json<Value>)> {
+#[utoipa::path(post, path = "/v1/maps", request_body = CreateMap, responses(
+    (status = 201, body = MapOut), (status = 400, body = ErrorOut), (status = 409, body = ErrorOut)))]
+async fn create_map(
+    State(s): State<AppState>,
+    ApiJson(r): ApiJson<CreateMap>,
+) -> ApiResult<(StatusCode, Json<MapOut>)> {
     let (m, n) = s.engine.create_map(&r.name, &r.fingerprint).await?;
-    Ok((StatusCode::CREATED, Json(map_json(&m, n))))
+    Ok((StatusCode::CREATED, Json(MapOut::new(&m, n))))
 }
 
-async fn list_maps(State(s): State<AppState>) -> Json<Value> {
-    Json(json!({"maps": s.engine.list_maps().iter().map(|(m, n)| map_json(m, *n)).collect::<Vec<_>>()}))
+#[utoipa::path(get, path = "/v1/maps", responses((status = 200, body = MapsOut)))]
+async fn list_maps(State(s): State<AppState>) -> Json<MapsOut> {
+    Json(MapsOut { maps: s.engine.list_maps().iter().map(|(m, n)| MapOut::new(m, *n)).collect() })
 }
 
-async fn get_map(State(s): State<AppState>, ApiPath(map): ApiPath<String>) -> ApiResult<Json<Value>> {
+#[utoipa::path(get, path = "/v1/maps/{map}", params(("map" = String, Path)), responses(
+    (status = 200, body = MapOut), (status = 404, body = ErrorOut)))]
+async fn get_map(State(s): State<AppState>, ApiPath(map): ApiPath<String>) -> ApiResult<Json<MapOut>> {
     let (m, n) = s.engine.get_map(&map)?;
-    Ok(Json(map_json(&m, n)))
+    Ok(Json(MapOut::new(&m, n)))
 }
 
-async fn delete_map(State(s): State<AppState>, ApiPath(map): ApiPath<String>) -> ApiResult<Json<Value>> {
+#[utoipa::path(delete, path = "/v1/maps/{map}", params(("map" = String, Path)), responses(
+    (status = 200, body = DeletedOut), (status = 404, body = ErrorOut), (status = 503, body = ErrorOut)))]
+async fn delete_map(State(s): State<AppState>, ApiPath(map): ApiPath<String>) -> ApiResult<Json<DeletedOut>> {
     let n = s.engine.delete_map(&map).await?;
-    Ok(Json(json!({"places_deleted": n})))
+    Ok(Json(DeletedOut { places_deleted: n }))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct Page {
+    /// The last place id of the previous page (0: from the start).
     cursor: Option<u64>,
+    /// 1..=1000, default 100.
     limit: Option<usize>,
 }
 
+#[utoipa::path(get, path = "/v1/maps/{map}/places", params(("map" = String, Path), Page), responses(
+    (status = 200, body = PlacesPage), (status = 400, body = ErrorOut), (status = 404, body = ErrorOut)))]
 async fn list_places(
     State(s): State<AppState>,
     ApiPath(map): ApiPath<String>,
     ApiQuery(p): ApiQuery<Page>,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<PlacesPage>> {
     let (page, next) = s.engine.list_places(&map, p.cursor.unwrap_or(0), p.limit).await?;
-    Ok(Json(
-        json!({"places": page.iter().map(|p| place_json(&map, p, false)).collect::<Vec<_>>(), "next_cursor": next}),
-    ))
+    Ok(Json(PlacesPage {
+        places: page.into_iter().map(|p| PlaceOut::new(&map, p, false)).collect(),
+        next_cursor: next,
+    }))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct Include {
+    /// `descriptor` adds the 256 floats.
     include: Option<String>,
 }
 
+#[utoipa::path(get, path = "/v1/places/{id}", params(("id" = u64, Path), Include), responses(
+    (status = 200, body = PlaceOut), (status = 400, body = ErrorOut), (status = 404, body = ErrorOut)))]
 async fn get_place(
     State(s): State<AppState>,
     ApiPath(id): ApiPath<u64>,
     ApiQuery(q): ApiQuery<Include>,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<PlaceOut>> {
     let (map, p) = s.engine.get_place(id).await?;
-    Ok(Json(place_json(&map, &p, q.include.as_deref() == Some("descriptor"))))
+    Ok(Json(PlaceOut::new(&map, p, q.include.as_deref() == Some("descriptor"))))
 }
 
+#[utoipa::path(delete, path = "/v1/places/{id}", params(("id" = u64, Path)), responses(
+    (status = 204), (status = 404, body = ErrorOut), (status = 503, body = ErrorOut)))]
 async fn delete_place(State(s): State<AppState>, ApiPath(id): ApiPath<u64>) -> ApiResult<StatusCode> {
     s.engine.delete_place(id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
 /// Place metadata as JSON fields (flattened into each descriptor entry).
-#[derive(Deserialize, Serialize, Clone)]
+#[derive(Deserialize, Serialize, Clone, ToSchema)]
 pub struct MetaJson {
     #[serde(default)]
     pub session: String,
@@ -251,14 +393,14 @@ impl MetaJson {
     }
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 struct Entry {
     #[serde(flatten)]
     meta: MetaJson,
     descriptor: Vec<f32>,
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct AddDescriptors {
     #[serde(default)]
@@ -266,11 +408,14 @@ struct AddDescriptors {
     entries: Vec<Entry>,
 }
 
+#[utoipa::path(post, path = "/v1/maps/{map}/descriptors", params(("map" = String, Path)), request_body = AddDescriptors,
+    responses((status = 201, body = AddedOut), (status = 400, body = ErrorOut), (status = 404, body = ErrorOut),
+        (status = 409, body = ErrorOut), (status = 413, body = ErrorOut), (status = 503, body = ErrorOut)))]
 async fn add_descriptors(
     State(s): State<AppState>,
     ApiPath(map): ApiPath<String>,
     ApiJson(r): ApiJson<AddDescriptors>,
-) -> ApiResult<(StatusCode, Json<Value>)> {
+) -> ApiResult<(StatusCode, Json<AddedOut>)> {
     let entries = r
         .entries
         .into_iter()
@@ -278,17 +423,15 @@ async fn add_descriptors(
         .map(|(i, e)| Ok((e.meta.into_meta(&format!("entry {i}"))?, e.descriptor)))
         .collect::<crate::Result<Vec<_>>>()?;
     let got = s.engine.add_descriptors(&map, &r.fingerprint, entries).await?;
-    let skipped = got.iter().filter(|i| i.is_none()).count();
-    Ok((
-        StatusCode::CREATED,
-        Json(json!({"place_ids": got.into_iter().flatten().collect::<Vec<_>>(), "skipped": skipped})),
-    ))
+    let skipped = got.iter().filter(|i| i.is_none()).count() as u64;
+    Ok((StatusCode::CREATED, Json(AddedOut { place_ids: got.into_iter().flatten().collect(), skipped })))
 }
 
 /// Query parameters that carry a scan's metadata (`pose` as 16 comma-separated numbers);
 /// any other parameter is refused.
-#[derive(Deserialize, Default)]
+#[derive(Deserialize, Default, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ScanParams {
     session: Option<String>,
     vehicle: Option<String>,
@@ -299,8 +442,9 @@ struct ScanParams {
 
 /// Query parameters of a localize by scan; any other parameter is refused (`?radius=5` is not
 /// `radius_m` and must not return unfiltered results).
-#[derive(Deserialize, Default)]
+#[derive(Deserialize, Default, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct LocalizeParams {
     k: Option<usize>,
     x: Option<f64>,
@@ -336,13 +480,18 @@ fn require_octet(h: &HeaderMap) -> ApiResult<()> {
     Ok(())
 }
 
+#[utoipa::path(post, path = "/v1/maps/{map}/scans", params(("map" = String, Path), ScanParams),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "KITTI .bin, PCD or a .npy range image"),
+    responses((status = 201, body = AddedOut), (status = 400, body = ErrorOut), (status = 404, body = ErrorOut),
+        (status = 409, body = ErrorOut), (status = 413, body = ErrorOut), (status = 415, body = ErrorOut),
+        (status = 429, body = ErrorOut), (status = 503, body = ErrorOut)))]
 async fn add_scan(
     State(s): State<AppState>,
     ApiPath(map): ApiPath<String>,
     ApiQuery(q): ApiQuery<ScanParams>,
     headers: HeaderMap,
     ApiBytes(body): ApiBytes,
-) -> ApiResult<(StatusCode, Json<Value>)> {
+) -> ApiResult<(StatusCode, Json<AddedOut>)> {
     require_octet(&headers)?;
     let pose = parse_pose(
         q.pose
@@ -360,10 +509,10 @@ async fn add_scan(
     let mut ingest = s.engine.begin_scans(&map, false)?;
     ingest.push("scan".into(), meta, body.to_vec()).await?;
     let (ids, skipped) = ingest.finish().await?;
-    Ok((StatusCode::CREATED, Json(json!({"place_ids": ids, "skipped": skipped}))))
+    Ok((StatusCode::CREATED, Json(AddedOut { place_ids: ids, skipped })))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct Prior {
     x: f64,
@@ -371,7 +520,7 @@ struct Prior {
     radius_m: f64,
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct LoopExclusion {
     session: String,
@@ -379,7 +528,7 @@ struct LoopExclusion {
     within: u64,
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct LocalizeJson {
     descriptor: Vec<f32>,
@@ -391,13 +540,20 @@ struct LocalizeJson {
     loop_exclusion: Option<LoopExclusion>,
 }
 
+#[utoipa::path(post, path = "/v1/maps/{map}/localize", params(("map" = String, Path), LocalizeParams),
+    request_body(content(
+        (LocalizeJson = "application/json"),
+        (Vec<u8> = "application/octet-stream")),
+        description = "a descriptor query as JSON (options in the body), or a scan (options as query parameters)"),
+    responses((status = 200, body = LocalizeOut), (status = 400, body = ErrorOut), (status = 404, body = ErrorOut),
+        (status = 409, body = ErrorOut), (status = 413, body = ErrorOut), (status = 429, body = ErrorOut)))]
 async fn localize(
     State(s): State<AppState>,
     ApiPath(map): ApiPath<String>,
     ApiQuery(q): ApiQuery<LocalizeParams>,
     headers: HeaderMap,
     req: Request,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<LocalizeOut>> {
     let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
     if ct.starts_with("application/octet-stream") {
         let body = axum::body::to_bytes(req.into_body(), s.body_limit).await.map_err(|_| {
@@ -410,7 +566,7 @@ async fn localize(
         };
         let opts = LocalizeOptions { k: q.k, prior, exclude_session: q.exclude_session, loop_exclusion: None };
         let c = s.engine.localize_scan(&map, body.to_vec(), &opts).await?;
-        return Ok(Json(candidates_json(&c)));
+        return Ok(Json(LocalizeOut::new(c)));
     }
     if !q.is_empty() {
         return Err(Error::invalid(
@@ -431,76 +587,73 @@ async fn localize(
         }),
     };
     let c = s.engine.localize_descriptor(&map, r.descriptor, r.fingerprint, opts).await?;
-    Ok(Json(candidates_json(&c)))
+    Ok(Json(LocalizeOut::new(c)))
 }
 
+#[utoipa::path(get, path = "/healthz", responses((status = 200, body = String, description = "the process is up")))]
 async fn healthz() -> &'static str {
     "ok\n"
 }
 
 /// Ready when the store answers: 503 with the reason while a database is unreachable.
+#[utoipa::path(get, path = "/readyz", responses((status = 200, body = ReadyOut), (status = 503, body = ReadyOut)))]
 async fn readyz(State(s): State<AppState>) -> Response {
-    let (model, maps, store) = (s.engine.has_model(), s.engine.list_maps().len(), s.engine.store_name());
+    let mut r = ReadyOut {
+        ready: true,
+        model: s.engine.has_model(),
+        maps: s.engine.list_maps().len(),
+        store: s.engine.store_name(),
+        following: Some(s.engine.feed_ok()),
+        reason: None,
+    };
     match s.engine.ready().await {
-        Ok(()) => {
-            Json(json!({"ready": true, "model": model, "maps": maps, "store": store, "following": s.engine.feed_ok()}))
-                .into_response()
+        Ok(()) => Json(r).into_response(),
+        Err(e) => {
+            (r.ready, r.following, r.reason) = (false, None, Some(e.to_string()));
+            (StatusCode::SERVICE_UNAVAILABLE, Json(r)).into_response()
         }
-        Err(e) => (
-            StatusCode::SERVICE_UNAVAILABLE,
-            Json(json!({"ready": false, "model": model, "maps": maps, "store": store, "reason": e.to_string()})),
-        )
-            .into_response(),
     }
 }
 
+#[utoipa::path(get, path = "/metrics", responses((status = 200, body = String, content_type = "application/openmetrics-text",
+    description = "Prometheus / OpenMetrics text")))]
 async fn metrics(State(s): State<AppState>) -> Response {
     let out = s.metrics.render(&s.engine).await;
     ([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], out).into_response()
 }
 
-/// Every route: method, path, summary, request body. The router below and `/openapi.json` are
-/// both built from this table, so the document cannot drift from the handlers.
-pub const ROUTES: &[(&str, &str, &str, &str)] = &[
-    ("get", "/v1/maps", "List maps", ""),
-    ("post", "/v1/maps", "Create a map {name, fingerprint?}", "application/json"),
-    ("get", "/v1/maps/{map}", "Get a map", ""),
-    ("delete", "/v1/maps/{map}", "Delete a map and its places", ""),
-    ("get", "/v1/maps/{map}/places", "List places (?cursor=&limit=)", ""),
-    ("post", "/v1/maps/{map}/descriptors", "Add places with descriptors {fingerprint, entries: [{session, vehicle, sequence, timestamp_ms, pose[16], descriptor[256]}]}", "application/json"),
-    ("post", "/v1/maps/{map}/scans", "Add a scan (KITTI .bin body; ?session=&vehicle=&sequence=&timestamp_ms=&pose=16 comma-separated numbers)", "application/octet-stream"),
-    ("post", "/v1/maps/{map}/localize", "Localize: JSON {descriptor[256], k?, prior?{x,y,radius_m}, exclude_session?, loop_exclusion?} or a KITTI .bin body with ?k=&x=&y=&radius_m=", "application/json | application/octet-stream"),
-    ("get", "/v1/places/{id}", "Get a place (?include=descriptor)", ""),
-    ("delete", "/v1/places/{id}", "Delete a place", ""),
-    ("get", "/healthz", "Liveness", ""),
-    ("get", "/readyz", "Readiness", ""),
-    ("get", "/metrics", "Prometheus metrics", ""),
-    ("get", "/openapi.json", "This document", ""),
-];
+#[derive(OpenApi)]
+#[openapi(info(
+    title = "overlapd",
+    description = "LiDAR place recognition: maps of places and localization (REST beside gRPC overlapd.v1)"
+))]
+struct ApiDoc;
 
-async fn openapi() -> Json<Value> {
-    let mut paths = serde_json::Map::new();
-    for (method, path, summary, body) in ROUTES {
-        let entry = paths.entry(path.to_string()).or_insert_with(|| json!({}));
-        let mut op = json!({"summary": summary, "responses": {"200": {"description": "success"}, "4XX": {"description": "error: {\"error\": {\"code\", \"message\"}}"}}});
-        let params: Vec<Value> = path
-            .split('/')
-            .filter(|s| s.starts_with('{'))
-            .map(|s| json!({"name": s.trim_matches(|c| c == '{' || c == '}'), "in": "path", "required": true, "schema": {"type": "string"}}))
-            .collect();
-        if !params.is_empty() {
-            op["parameters"] = json!(params);
-        }
-        if !body.is_empty() {
-            let content: serde_json::Map<String, Value> =
-                body.split(" | ").map(|ct| (ct.to_string(), json!({"schema": {}}))).collect();
-            op["requestBody"] = json!({"required": true, "content": content});
-        }
-        entry[*method] = op;
-    }
-    Json(
-        json!({"openapi": "3.0.3", "info": {"title": "overlapd", "version": env!("CARGO_PKG_VERSION")}, "paths": paths}),
-    )
+/// The routes with their documentation: the router and `/openapi.json` come from this one
+/// list (utoipa-axum), so neither can name a route the other lacks.
+fn routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(list_maps, create_map))
+        .routes(routes!(get_map, delete_map))
+        .routes(routes!(list_places))
+        .routes(routes!(add_descriptors))
+        .routes(routes!(add_scan))
+        .routes(routes!(localize))
+        .routes(routes!(get_place, delete_place))
+        .routes(routes!(healthz))
+        .routes(routes!(readyz))
+        .routes(routes!(metrics))
+        .routes(routes!(openapi))
+}
+
+/// The OpenAPI document of every route, generated from the handlers' request and response types.
+pub fn openapi_document() -> utoipa::openapi::OpenApi {
+    routes().split_for_parts().1
+}
+
+#[utoipa::path(get, path = "/openapi.json", responses((status = 200, body = Object, description = "this document")))]
+async fn openapi() -> Json<utoipa::openapi::OpenApi> {
+    Json(openapi_document())
 }
 
 async fn record(State(s): State<AppState>, req: Request, next: Next) -> Response {
@@ -532,18 +685,8 @@ async fn not_found() -> ApiError {
 /// The REST router.
 pub fn app(state: AppState) -> Router {
     let limit = state.body_limit;
-    Router::new()
-        .route("/v1/maps", get(list_maps).post(create_map))
-        .route("/v1/maps/{map}", get(get_map).delete(delete_map))
-        .route("/v1/maps/{map}/places", get(list_places))
-        .route("/v1/maps/{map}/descriptors", post(add_descriptors))
-        .route("/v1/maps/{map}/scans", post(add_scan))
-        .route("/v1/maps/{map}/localize", post(localize))
-        .route("/v1/places/{id}", get(get_place).delete(delete_place))
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
-        .route("/openapi.json", get(openapi))
+    let (router, _) = routes().split_for_parts();
+    router
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), record))
