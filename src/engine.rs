@@ -289,13 +289,8 @@ impl Engine {
         let snap = store.load().await?;
         let mut maps: HashMap<String, MapState> =
             snap.maps.into_iter().map(|rec| (rec.name.clone(), MapState::new(rec))).collect();
-        let names: HashMap<u32, String> = maps.values().map(|m| (m.rec.id, m.rec.name.clone())).collect();
         let places = snap.places.len();
-        for p in &snap.places {
-            if let Some(st) = names.get(&p.map_id).and_then(|n| maps.get_mut(n)) {
-                st.push(p);
-            }
-        }
+        push_places(&mut maps, &snap.places);
         drop(snap.places);
         tracing::info!(store = %store.describe(), maps = maps.len(), places, ms = t.elapsed().as_millis() as u64, "store opened, index rebuilt");
         let stats = Arc::new(EngineStats::default());
@@ -400,12 +395,7 @@ impl Engine {
                 }
             }
         }
-        let names: HashMap<u32, String> = maps.values().map(|m| (m.rec.id, m.rec.name.clone())).collect();
-        for p in &ch.places {
-            if let Some(st) = names.get(&p.map_id).and_then(|n| maps.get_mut(n)) {
-                st.push(p);
-            }
-        }
+        push_places(&mut maps, &ch.places);
     }
 
     /// After a committed write to a shared store: bring the index up to it. The write is
@@ -903,6 +893,16 @@ impl ScanIngest {
     pub async fn finish(mut self) -> Result<(Vec<u64>, u64)> {
         self.flush().await?;
         Ok((std::mem::take(&mut self.ids), self.skipped))
+    }
+}
+
+/// Adds places to the maps they belong to (by map id); places of a map not held are skipped.
+fn push_places(maps: &mut HashMap<String, MapState>, places: &[PlaceRecord]) {
+    let names: HashMap<u32, String> = maps.values().map(|m| (m.rec.id, m.rec.name.clone())).collect();
+    for p in places {
+        if let Some(st) = names.get(&p.map_id).and_then(|n| maps.get_mut(n)) {
+            st.push(p);
+        }
     }
 }
 

@@ -20,6 +20,24 @@ async fn call(router: &axum::Router, method: &str, uri: &str, ctype: &str, body:
     (status, serde_json::from_slice(&bytes).unwrap_or_else(|_| Value::String(String::from_utf8_lossy(&bytes).into())))
 }
 
+/// The REST router over a fresh sled store without a model, with a 64 KiB body limit.
+async fn router(dir: &std::path::Path) -> axum::Router {
+    let engine = Engine::open(EngineConfig {
+        store: StoreSpec::Sled(dir.join("data")),
+        model: None,
+        queue_capacity: 4,
+        limits: DecodeLimits::default(),
+        inflight_bytes: 1 << 20,
+        stream_idle: Duration::from_secs(30),
+        max_streams: 4,
+        search_threads: 1,
+    })
+    .await
+    .unwrap();
+    let metrics = std::sync::Arc::new(overlapd::api::metrics::Metrics::new(&engine));
+    app(AppState { engine, metrics, body_limit: 1 << 16 })
+}
+
 fn unit(i: usize) -> Vec<f32> {
     let mut v = vec![0.0f32; 256];
     v[i] = 1.0;
@@ -34,20 +52,7 @@ fn rest_errors_are_json_with_the_error_code() {
     let dir = tempfile::tempdir().unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let engine = Engine::open(EngineConfig {
-            store: StoreSpec::Sled(dir.path().join("data")),
-            model: None,
-            queue_capacity: 4,
-            limits: DecodeLimits::default(),
-            inflight_bytes: 1 << 20,
-            stream_idle: Duration::from_secs(30),
-            max_streams: 4,
-            search_threads: 1,
-        })
-        .await
-        .unwrap();
-        let metrics = std::sync::Arc::new(overlapd::api::metrics::Metrics::new(&engine));
-        let r = app(AppState { engine, metrics, body_limit: 1 << 16 });
+        let r = router(dir.path()).await;
         let j = |v: Value| v.to_string().into_bytes();
         let (st, _) = call(&r, "POST", "/v1/maps", "application/json", j(json!({"name": "m", "fingerprint": "fp"}))).await;
         assert_eq!(st, StatusCode::CREATED);
@@ -94,20 +99,7 @@ fn every_documented_route_is_routed_and_typed() {
     let dir = tempfile::tempdir().unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let engine = Engine::open(EngineConfig {
-            store: StoreSpec::Sled(dir.path().join("data")),
-            model: None,
-            queue_capacity: 4,
-            limits: DecodeLimits::default(),
-            inflight_bytes: 1 << 20,
-            stream_idle: Duration::from_secs(30),
-            max_streams: 4,
-            search_threads: 1,
-        })
-        .await
-        .unwrap();
-        let metrics = std::sync::Arc::new(overlapd::api::metrics::Metrics::new(&engine));
-        let r = app(AppState { engine, metrics, body_limit: 1 << 16 });
+        let r = router(dir.path()).await;
         let doc = serde_json::to_value(overlapd::api::rest::openapi_document()).unwrap();
         let (st, served) = call(&r, "GET", "/openapi.json", "text/plain", vec![]).await;
         assert_eq!(st, StatusCode::OK);

@@ -651,9 +651,12 @@ pub fn openapi_document() -> utoipa::openapi::OpenApi {
     routes().split_for_parts().1
 }
 
+/// The document, generated once.
+static OPENAPI: std::sync::LazyLock<utoipa::openapi::OpenApi> = std::sync::LazyLock::new(openapi_document);
+
 #[utoipa::path(get, path = "/openapi.json", responses((status = 200, body = Object, description = "this document")))]
-async fn openapi() -> Json<utoipa::openapi::OpenApi> {
-    Json(openapi_document())
+async fn openapi() -> Json<&'static utoipa::openapi::OpenApi> {
+    Json(&OPENAPI)
 }
 
 async fn record(State(s): State<AppState>, req: Request, next: Next) -> Response {

@@ -245,6 +245,20 @@ impl PgStore {
         tx.commit().await.map_err(self.err("committing the migrations"))
     }
 
+    /// Opens a read-only REPEATABLE READ transaction: one snapshot for a load or a catch-up.
+    async fn snapshot_tx<'a>(
+        &self,
+        c: &'a mut deadpool_postgres::Object,
+        what: &str,
+    ) -> Result<deadpool_postgres::Transaction<'a>> {
+        c.build_transaction()
+            .isolation_level(IsolationLevel::RepeatableRead)
+            .read_only(true)
+            .start()
+            .await
+            .map_err(self.err(what))
+    }
+
     /// Opens a write transaction holding the write lock.
     async fn write_tx<'a>(&self, c: &'a mut deadpool_postgres::Object) -> Result<deadpool_postgres::Transaction<'a>> {
         let tx = c.transaction().await.map_err(self.err("beginning a write"))?;
@@ -316,13 +330,7 @@ impl Store for PgStore {
 
     async fn load(&self) -> Result<Snapshot> {
         let mut c = self.client().await?;
-        let tx = c
-            .build_transaction()
-            .isolation_level(IsolationLevel::RepeatableRead)
-            .read_only(true)
-            .start()
-            .await
-            .map_err(self.err("beginning the load"))?;
+        let tx = self.snapshot_tx(&mut c, "beginning the load").await?;
         let event: i64 = tx
             .query_one("SELECT coalesce(max(seq), 0) FROM events", &[])
             .await
@@ -353,13 +361,7 @@ impl Store for PgStore {
 
     async fn changes(&self, since: Cursor, limit: usize) -> Result<Changes> {
         let mut c = self.client().await?;
-        let tx = c
-            .build_transaction()
-            .isolation_level(IsolationLevel::RepeatableRead)
-            .read_only(true)
-            .start()
-            .await
-            .map_err(self.err("beginning a catch-up"))?;
+        let tx = self.snapshot_tx(&mut c, "beginning a catch-up").await?;
         let ev = tx
             .prepare_cached(
                 "SELECT e.seq, e.kind, e.map_id, e.place_id, m.id, m.name, m.created_ms, m.fingerprint, m.fingerprint_id
