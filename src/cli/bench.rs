@@ -63,19 +63,36 @@ pub fn random_unit_descriptors(n: usize, seed: u64) -> Vec<f32> {
     data
 }
 
-/// Search figures over `n` places: (single query ms, ms per query in batches of 64).
-fn bench_search(n: usize, reps: usize) -> (f64, f64) {
+/// Search figures over `n` places.
+struct SearchFigures {
+    single_ms: f64,
+    batch64_ms_per_query: f64,
+    /// One query by a plain scan of the f32 rows (what the reduced copy replaced).
+    f32_single_ms: f64,
+    resident_mb: f64,
+}
+
+/// Search figures over `n` places.
+fn bench_search(n: usize, reps: usize) -> SearchFigures {
     let index = Index::from_rows(random_unit_descriptors(n, 7));
     // queries near stored places, as the FAISS anchor builds them
     let queries: Vec<f32> = (0..64.min(n)).flat_map(|r| index.row(r).iter().map(|v| v + 0.01)).collect();
     let single = median_ms(reps.clamp(3, 10), || {
         std::hint::black_box(index.search(&queries[..DESC_DIM], 10, &Filter::all()));
     });
+    let f32_single = median_ms(reps.clamp(3, 10), || {
+        std::hint::black_box(index.search_f32(&queries[..DESC_DIM], 10, &Filter::all()));
+    });
     let nq = queries.len() / DESC_DIM;
     let batch = median_ms(reps.clamp(3, 5), || {
         std::hint::black_box(index.search_batch(&queries, 10, &Filter::all()));
     }) / nq as f64;
-    (single, batch)
+    SearchFigures {
+        single_ms: single,
+        batch64_ms_per_query: batch,
+        f32_single_ms: f32_single,
+        resident_mb: index.resident_bytes() as f64 / 1e6,
+    }
 }
 
 /// Median wall time of `f` in milliseconds over `reps` runs after one warm-up.
@@ -163,10 +180,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "stages_ms_b8": stages_b8.iter().map(|(n, t)| (n.to_string(), serde_json::Value::from(*t))).collect::<serde_json::Map<String, serde_json::Value>>(),
     });
     let search = a.places.filter(|&n| n > 0).map(|n| (n, bench_search(n, a.reps)));
-    if let Some((n, (single, batch))) = search {
-        obj["search_places"] = n.into();
-        obj["search_single_ms"] = single.into();
-        obj["search_batch64_ms_per_query"] = batch.into();
+    if let Some((n, f)) = &search {
+        obj["search_places"] = (*n).into();
+        obj["search_single_ms"] = f.single_ms.into();
+        obj["search_batch64_ms_per_query"] = f.batch64_ms_per_query.into();
+        obj["search_f32_single_ms"] = f.f32_single_ms.into();
+        obj["search_resident_mb"] = f.resident_mb.into();
     }
     let train = a.train.then(|| bench_train(&img.data, img.h, img.w, a.reps));
     if let Some((ms, _)) = &train {
@@ -184,10 +203,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         for ((name, t1), (_, t8)) in stages_b1.iter().zip(&stages_b8) {
             println!("  {name:<19} {t1:10.2} {t8:10.2}");
         }
-        if let Some((n, (single, batch))) = search {
-            println!("search, {n} places, top-10");
-            println!("  one query           {single:8.2} ms");
-            println!("  batches of 64       {batch:8.3} ms per query");
+        if let Some((n, f)) = &search {
+            println!("search, {n} places, top-10 (exact)");
+            println!("  one query           {:8.2} ms", f.single_ms);
+            println!("  batches of 64       {:8.3} ms per query", f.batch64_ms_per_query);
+            println!("  one query, f32 scan {:8.2} ms", f.f32_single_ms);
+            println!("  index resident      {:8.1} MB", f.resident_mb);
         }
         if let Some((ms, phases)) = &train {
             println!("training step (13)    {ms:8.1} ms");

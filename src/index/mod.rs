@@ -1,15 +1,19 @@
 //! Exact top-k search by L2 distance over a map's descriptors, with filters.
 //!
-//! One contiguous row-major `f32` matrix of descriptors. A single query is one pass over the
-//! rows (a lane loop the compiler vectorizes, AVX2 when present), split across threads, each
-//! keeping its own top-k; a batch of queries goes through one faer product per block of rows
-//! (`|q|^2 + |x|^2 - 2 q.x`), keeps a slightly larger candidate set and re-ranks it with the
-//! exact difference formula, so both paths return exactly what [`naive_search`] returns. Ties are
-//! broken by row, lower first. Distances are squared L2 inside; the APIs report L2.
+//! One contiguous row-major `f32` matrix of descriptors, and beside it a reduced copy (one signed
+//! byte per value and a per-row scale, `reduced.rs`) that the searches scan instead: a quarter of
+//! the memory traffic, with a proven bound on each approximate distance. A search keeps the k
+//! smallest upper bounds and every row whose lower bound is within the k-th of them, then ranks
+//! those rows by their exact `f32` distance, so every path returns exactly what
+//! [`naive_search`] returns. A single query splits the rows across threads; a batch of queries
+//! takes the rows in cache-sized blocks that every query in the batch reuses. Ties are broken by
+//! row, lower first. Distances are squared L2 inside; the APIs report L2.
+
+mod reduced;
+
+use reduced::{Query, Reduced};
 
 use crate::model::DESC_DIM;
-use faer::linalg::matmul::matmul;
-use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 use std::ops::Range;
 
@@ -56,12 +60,80 @@ impl Filter<'_> {
 #[derive(Clone, Debug, Default)]
 pub struct Index {
     data: Vec<f32>,
-    /// `|x|^2` per row, for the batch path's product formula.
-    norms: Vec<f32>,
+    /// The reduced copy the searches scan.
+    reduced: Reduced,
 }
 
-fn norm2(x: &[f32]) -> f32 {
-    x.iter().map(|v| v * v).sum()
+/// Orders f64 bounds (never NaN) for the heap of upper bounds.
+#[derive(Clone, Copy, PartialEq, PartialOrd)]
+struct Bound(f64);
+impl Eq for Bound {}
+impl Ord for Bound {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&o.0)
+    }
+}
+
+/// One pass of the reduced scan: the k smallest upper bounds of admitted rows, and the admitted
+/// rows whose lower bound did not exceed the k-th of them when they were seen.
+struct Pruner {
+    k: usize,
+    uppers: std::collections::BinaryHeap<Bound>,
+    cands: Vec<(usize, f64)>,
+}
+
+impl Pruner {
+    fn new(k: usize) -> Pruner {
+        Pruner { k, uppers: std::collections::BinaryHeap::with_capacity(k + 1), cands: Vec::new() }
+    }
+
+    /// The k-th smallest upper bound so far (infinite until k rows are held).
+    #[inline]
+    fn threshold(&self) -> f64 {
+        if self.uppers.len() < self.k {
+            f64::INFINITY
+        } else {
+            self.uppers.peek().map_or(f64::INFINITY, |b| b.0)
+        }
+    }
+
+    /// Takes a block of rows from `start` with their bounds.
+    #[inline]
+    fn offer(&mut self, start: usize, lower: &[f64], upper: &[f64], filter: &Filter<'_>) {
+        let mut t = self.threshold();
+        for (i, (&lo, &hi)) in lower.iter().zip(upper).enumerate() {
+            if lo > t || !filter.admits(start + i) {
+                continue;
+            }
+            self.cands.push((start + i, lo));
+            if self.uppers.len() < self.k {
+                self.uppers.push(Bound(hi));
+            } else if hi < t {
+                self.uppers.pop();
+                self.uppers.push(Bound(hi));
+            }
+            t = self.threshold();
+        }
+        if self.cands.len() >= 2 * self.k + 4096 {
+            self.cands.retain(|c| c.1 <= t);
+        }
+    }
+
+    /// Joins the passes over disjoint rows, ranks the surviving candidates exactly.
+    fn finish(parts: Vec<Pruner>, k: usize, q: &[f32], index: &Index) -> Vec<Hit> {
+        let mut uppers: Vec<f64> = parts.iter().flat_map(|p| p.uppers.iter().map(|b| b.0)).collect();
+        uppers.sort_by(|a, b| a.total_cmp(b));
+        let t = uppers.get(k.wrapping_sub(1)).copied().unwrap_or(f64::INFINITY);
+        let mut top = TopK::new(k);
+        for p in &parts {
+            for &(row, lower) in &p.cands {
+                if lower <= t {
+                    top.push(Hit { row, dist2: dist2(q, index.row(row)) });
+                }
+            }
+        }
+        top.hits
+    }
 }
 
 /// Orders hits by distance, then row.
@@ -173,15 +245,15 @@ impl Index {
     /// Builds an index from row-major descriptors.
     pub fn from_rows(data: Vec<f32>) -> Index {
         assert_eq!(data.len() % DESC_DIM, 0, "descriptor matrix width");
-        let norms = data.par_chunks_exact(DESC_DIM).map(norm2).collect();
-        Index { data, norms }
+        let reduced = Reduced::from_rows(&data);
+        Index { data, reduced }
     }
 
     /// Appends one descriptor; returns its row.
     pub fn push(&mut self, d: &[f32]) -> usize {
         assert_eq!(d.len(), DESC_DIM);
         self.data.extend_from_slice(d);
-        self.norms.push(norm2(d));
+        self.reduced.push(d);
         self.len() - 1
     }
 
@@ -207,7 +279,12 @@ impl Index {
             head[i * DESC_DIM..(i + 1) * DESC_DIM].copy_from_slice(&tail[..DESC_DIM]);
         }
         self.data.truncate(last * DESC_DIM);
-        self.norms.swap_remove(i);
+        self.reduced.swap_remove(i);
+    }
+
+    /// Bytes held: the `f32` rows and the reduced copy.
+    pub fn resident_bytes(&self) -> usize {
+        4 * self.data.len() + self.reduced.resident_bytes()
     }
 
     /// The `k` nearest admitted rows to `q`, nearest first, split across the current rayon pool.
@@ -217,20 +294,21 @@ impl Index {
         let rows = range.len();
         let threads = rayon::current_num_threads().max(1);
         let chunk = rows.div_ceil(threads).max(4096);
-        if rows <= chunk {
+        if rows <= chunk || k == 0 {
             return self.search_range(q, k, filter, range);
         }
-        let parts: Vec<TopK> = (0..rows.div_ceil(chunk))
+        let query = Query::new(q);
+        let parts: Vec<Pruner> = (0..rows.div_ceil(chunk))
             .into_par_iter()
             .map(|c| {
                 let start = range.start + c * chunk;
                 let end = (start + chunk).min(range.end);
-                let mut top = TopK::new(k);
-                scan_rows(q, &self.data[start * DESC_DIM..end * DESC_DIM], start, filter, &mut top);
-                top
+                let mut p = Pruner::new(k);
+                self.reduced.scan(&query, start..end, |s, lo, hi| p.offer(s, lo, hi, filter));
+                p
             })
             .collect();
-        parts.into_iter().fold(TopK::new(k), TopK::merge).hits
+        Pruner::finish(parts, k, q, self)
     }
 
     /// [`Index::search`] on the calling thread only (for callers that parallelize over queries).
@@ -243,13 +321,39 @@ impl Index {
     }
 
     fn search_range(&self, q: &[f32], k: usize, filter: &Filter<'_>, range: Range<usize>) -> Vec<Hit> {
-        let mut top = TopK::new(k);
-        scan_rows(q, &self.data[range.start * DESC_DIM..range.end * DESC_DIM], range.start, filter, &mut top);
-        top.hits
+        assert_eq!(q.len(), DESC_DIM);
+        if k == 0 {
+            return Vec::new();
+        }
+        let query = Query::new(q);
+        let mut p = Pruner::new(k);
+        self.reduced.scan(&query, range, |s, lo, hi| p.offer(s, lo, hi, filter));
+        Pruner::finish(vec![p], k, q, self)
     }
 
-    /// The `k` nearest admitted rows for each of `nq` queries (row-major `nq x 256`): faer
-    /// products over blocks of rows, then an exact re-rank of the candidates.
+    /// The `k` nearest admitted rows to `q` by a plain scan of the `f32` rows (the path the
+    /// reduced copy replaced; kept for comparison in benchmarks).
+    pub fn search_f32(&self, q: &[f32], k: usize, filter: &Filter<'_>) -> Vec<Hit> {
+        assert_eq!(q.len(), DESC_DIM);
+        let range = self.range_of(filter);
+        let threads = rayon::current_num_threads().max(1);
+        let chunk = range.len().div_ceil(threads).max(4096);
+        let starts: Vec<usize> = range.clone().step_by(chunk).collect();
+        let parts: Vec<TopK> = starts
+            .into_par_iter()
+            .map(|start| {
+                let end = (start + chunk).min(range.end);
+                let mut top = TopK::new(k);
+                scan_rows(q, &self.data[start * DESC_DIM..end * DESC_DIM], start, filter, &mut top);
+                top
+            })
+            .collect();
+        parts.into_iter().fold(TopK::new(k), TopK::merge).hits
+    }
+
+    /// The `k` nearest admitted rows for each of `nq` queries (row-major `nq x 256`): the
+    /// reduced rows in blocks of 8192, each block scanned for every query while it is in cache,
+    /// the blocks in parallel, then an exact re-rank of each query's candidates.
     pub fn search_batch(&self, queries: &[f32], k: usize, filter: &Filter<'_>) -> Vec<Vec<Hit>> {
         assert_eq!(queries.len() % DESC_DIM, 0);
         let nq = queries.len() / DESC_DIM;
@@ -257,71 +361,29 @@ impl Index {
         if nq == 0 || k == 0 || range.is_empty() {
             return vec![Vec::new(); nq];
         }
-        let qn: Vec<f32> = queries.chunks_exact(DESC_DIM).map(norm2).collect();
-        // candidates by the product formula: a generous count, re-ranked exactly below
-        let kc = k + 8;
+        let prepared: Vec<Query> = queries.chunks_exact(DESC_DIM).map(Query::new).collect();
         const BLOCK: usize = 8192;
         let blocks: Vec<Range<usize>> =
             (range.start..range.end).step_by(BLOCK).map(|s| s..(s + BLOCK).min(range.end)).collect();
-        let qmat = MatRef::from_row_major_slice(queries, nq, DESC_DIM);
-        let per_block: Vec<Vec<TopK>> = blocks
+        let mut per_block: Vec<Vec<Pruner>> = blocks
             .par_iter()
             .map(|b| {
-                let rows = b.len();
-                let x = MatRef::from_row_major_slice(&self.data[b.start * DESC_DIM..b.end * DESC_DIM], rows, DESC_DIM);
-                let mut dots = vec![0f32; nq * rows];
-                matmul(
-                    MatMut::from_row_major_slice_mut(&mut dots, nq, rows),
-                    Accum::Replace,
-                    qmat,
-                    x.transpose(),
-                    1.0,
-                    Par::Seq,
-                );
-                let xn = &self.norms[b.start..b.end];
-                (0..nq)
-                    .map(|qi| {
-                        let mut top = TopK::new(kc);
-                        for (j, (&dot, &xnj)) in dots[qi * rows..(qi + 1) * rows].iter().zip(xn).enumerate() {
-                            let d = qn[qi] + xnj - 2.0 * dot;
-                            if d <= top.bound() && filter.admits(b.start + j) {
-                                top.push(Hit { row: b.start + j, dist2: d });
-                            }
-                        }
-                        top
-                    })
-                    .collect()
+                let mut ps: Vec<Pruner> = (0..nq).map(|_| Pruner::new(k)).collect();
+                self.reduced.scan_batch(&prepared, b.clone(), |qi, s, lo, hi| ps[qi].offer(s, lo, hi, filter));
+                ps
             })
             .collect();
-        (0..nq)
+        // regroup by query: each query's passes over every block
+        let mut by_query: Vec<Vec<Pruner>> = (0..nq).map(|_| Vec::with_capacity(blocks.len())).collect();
+        for ps in per_block.iter_mut() {
+            for (qi, p) in ps.drain(..).enumerate() {
+                by_query[qi].push(p);
+            }
+        }
+        by_query
             .into_par_iter()
-            .map(|qi| {
-                let q = &queries[qi * DESC_DIM..(qi + 1) * DESC_DIM];
-                let mut cand: Vec<Hit> = Vec::new();
-                let mut merged = TopK::new(kc);
-                for b in &per_block {
-                    for h in &b[qi].hits {
-                        merged.push(*h);
-                    }
-                }
-                // the product formula errs by at most ~1e-5 on unit-scale vectors; anything within
-                // that slack of the k-th candidate is re-ranked exactly
-                let kth =
-                    merged.hits.get(k.min(merged.hits.len()).saturating_sub(1)).map_or(f32::INFINITY, |h| h.dist2);
-                let slack = 1e-4 * (1.0 + qn[qi]);
-                let complete = merged.hits.len() < kc || merged.hits[kc - 1].dist2 > kth + slack;
-                if complete {
-                    cand.extend(merged.hits.iter().filter(|h| h.dist2 <= kth + slack));
-                    let mut top = TopK::new(k);
-                    for h in cand {
-                        top.push(Hit { row: h.row, dist2: dist2(q, self.row(h.row)) });
-                    }
-                    top.hits
-                } else {
-                    // too many near-ties for the candidate set: answer this query exactly
-                    self.search_seq(q, k, filter)
-                }
-            })
+            .enumerate()
+            .map(|(qi, parts)| Pruner::finish(parts, k, &queries[qi * DESC_DIM..(qi + 1) * DESC_DIM], self))
             .collect()
     }
 }
@@ -363,27 +425,70 @@ mod tests {
         (0..n).flat_map(|i| base[(i * 7919) % base.len()].clone()).collect()
     }
 
+    /// `clusters` random unit centres, each row a centre plus noise of about `noise` per value
+    /// (near-duplicates for a small `noise`), renormalised.
+    fn clustered_rows(n: usize, seed: u64, clusters: usize, noise: f32) -> Vec<f32> {
+        let centres = random_rows(clusters.max(1), seed, clusters.max(1));
+        let jitter = random_rows(n, seed ^ 0x5eed, n.max(1));
+        let mut out = Vec::with_capacity(n * DESC_DIM);
+        for i in 0..n {
+            let c = &centres[(i % clusters.max(1)) * DESC_DIM..][..DESC_DIM];
+            let j = &jitter[i * DESC_DIM..(i + 1) * DESC_DIM];
+            let v: Vec<f32> = c.iter().zip(j).map(|(a, b)| a + noise * b).collect();
+            let m = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            out.extend(v.iter().map(|x| x / m));
+        }
+        out
+    }
+
+    fn check_against_naive(data: &[f32], queries: &[f32], k: usize, start: usize, every: usize) -> Result<(), TestCaseError> {
+        let n = data.len() / DESC_DIM;
+        let idx = Index::from_rows(data.to_vec());
+        let keep = move |r: usize| r % every == 0;
+        let filters = [Filter::all(), Filter::prefix(n / 2), Filter { rows: Some(start..n), keep: Some(&keep) }];
+        for f in &filters {
+            let batch = idx.search_batch(queries, k, f);
+            for (qi, q) in queries.chunks_exact(DESC_DIM).enumerate() {
+                let want = naive_search(data, q, k, f);
+                prop_assert_eq!(&idx.search(q, k, f), &want);
+                prop_assert_eq!(&idx.search_seq(q, k, f), &want);
+                prop_assert_eq!(&idx.search_f32(q, k, f), &want);
+                prop_assert_eq!(&batch[qi], &want);
+            }
+            // a stored row queried exactly: distance 0 and all its duplicates tie, by row
+            let q = idx.row(n - 1).to_vec();
+            prop_assert_eq!(idx.search(&q, k, f), naive_search(data, &q, k, f));
+        }
+        Ok(())
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
         #[test]
         fn single_and_batch_equal_the_naive_reference(n in 1usize..20000, distinct in 1usize..500, k in 1usize..40, seed in any::<u64>(), start in 0usize..100, every in 1usize..4) {
             let data = random_rows(n, seed, distinct);
-            let idx = Index::from_rows(data.clone());
-            let keep = move |r: usize| r % every == 0;
-            let filters = [Filter::all(), Filter::prefix(n / 2), Filter { rows: Some(start..n), keep: Some(&keep) }];
             let queries = random_rows(5, seed ^ 0xabc, 5);
-            for f in &filters {
-                let batch = idx.search_batch(&queries, k, f);
-                for (qi, q) in queries.chunks_exact(DESC_DIM).enumerate() {
-                    let want = naive_search(&data, q, k, f);
-                    prop_assert_eq!(&idx.search(q, k, f), &want);
-                    prop_assert_eq!(&idx.search_seq(q, k, f), &want);
-                    prop_assert_eq!(&batch[qi], &want);
-                }
-                // a stored row queried exactly: distance 0 and all its duplicates tie, by row
-                let q = idx.row(n - 1).to_vec();
-                prop_assert_eq!(idx.search(&q, k, f), naive_search(&data, &q, k, f));
-            }
+            check_against_naive(&data, &queries, k, start, every)?;
+        }
+
+        #[test]
+        fn clustered_and_near_duplicate_rows_equal_the_naive_reference(n in 1usize..12000, clusters in 1usize..50, noise_exp in 1i32..7, k in 1usize..40, seed in any::<u64>(), start in 0usize..100, every in 1usize..4) {
+            // noise 1e-1 .. 1e-6 per value: clusters down to rows equal but for rounding
+            let noise = 10f32.powi(-noise_exp);
+            let data = clustered_rows(n, seed, clusters, noise);
+            // queries: near a centre, and halfway between two stored rows
+            let mut queries = clustered_rows(3, seed, clusters, noise * 0.5);
+            let (a, b) = (&data[..DESC_DIM], &data[(n - 1) * DESC_DIM..]);
+            queries.extend(a.iter().zip(b).map(|(x, y)| 0.5 * (x + y)));
+            check_against_naive(&data, &queries, k, start, every)?;
+        }
+
+        #[test]
+        fn rows_of_any_scale_equal_the_naive_reference(n in 1usize..3000, exp in -30i32..30, k in 1usize..20, seed in any::<u64>()) {
+            let s = 2f32.powi(exp);
+            let data: Vec<f32> = random_rows(n, seed, n).iter().map(|v| v * s).collect();
+            let queries: Vec<f32> = random_rows(3, seed ^ 7, 3).iter().map(|v| v * s).collect();
+            check_against_naive(&data, &queries, k, 0, 1)?;
         }
     }
 
