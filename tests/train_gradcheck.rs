@@ -1,7 +1,7 @@
 //! Finite differences against the backward pass, a few entries per layer, on a small input
 //! (8 columns, so a perturbation moves the loss measurably in f32).
 
-use overlapd::model::backward::Tape;
+use overlapd::model::tape::Tape;
 use overlapd::model::{Network, Variant, Weights, Workspace, DESC_DIM};
 
 /// `L = sum(desc . r)`, a fixed random functional of the descriptors: its gradient is `r`.

@@ -3,7 +3,7 @@
 
 mod common;
 use common::*;
-use overlapd::model::backward::Tape;
+use overlapd::model::tape::Tape;
 use overlapd::model::{Network, Variant, Weights, Workspace, DESC_DIM};
 use overlapd::train::{triplet_loss, Adam};
 

@@ -268,10 +268,17 @@ fn dots_block(qs: &[&[i16; DESC_DIM]], x: &[i8], dots: &mut [i32]) {
     #[cfg(target_arch = "x86_64")]
     if qs.len() == 4 && std::arch::is_x86_feature_detected!("avx2") {
         let q4 = [qs[0], qs[1], qs[2], qs[3]];
-        for (r, xr) in x.chunks_exact(DESC_DIM).enumerate() {
-            // SAFETY: the CPU has AVX2; each query and row holds DESC_DIM elements.
-            let d = unsafe { avx2::dot4(&q4, xr) };
-            dots[r * 4..r * 4 + 4].copy_from_slice(&d);
+        let pairs = x.chunks_exact(2 * DESC_DIM);
+        let rest = pairs.remainder();
+        for (p, xr) in pairs.enumerate() {
+            // SAFETY: the CPU has AVX2; each query holds DESC_DIM codes and xr two rows of them.
+            let d = unsafe { avx2::dot2x4(&q4, xr) };
+            dots[p * 8..p * 8 + 8].copy_from_slice(&d);
+        }
+        if !rest.is_empty() {
+            // SAFETY: as above, one row.
+            let d = unsafe { avx2::dot4(&q4, rest) };
+            dots[(rows - 1) * 4..rows * 4].copy_from_slice(&d);
         }
         return;
     }
@@ -342,6 +349,29 @@ mod avx2 {
         }
         [hsum(acc[0]), hsum(acc[1]), hsum(acc[2]), hsum(acc[3])]
     }
+
+    /// Four queries against two rows (`x` holds both, back to back): each query's codes are
+    /// loaded once for both rows. Returns row 0's four products, then row 1's.
+    ///
+    /// # Safety
+    /// The CPU has AVX2; `x` holds `2 * DESC_DIM` codes.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn dot2x4(q: &[&[i16; DESC_DIM]; 4], x: &[i8]) -> [i32; 8] {
+        let (x0p, x1p) = (x.as_ptr(), x.as_ptr().add(DESC_DIM));
+        let qp = [q[0].as_ptr(), q[1].as_ptr(), q[2].as_ptr(), q[3].as_ptr()];
+        let mut a = [_mm256_setzero_si256(); 8];
+        for c in (0..DESC_DIM).step_by(16) {
+            // SAFETY: c + 16 <= DESC_DIM elements of both rows and of each query.
+            let x0 = _mm256_cvtepi8_epi16(_mm_loadu_si128(x0p.add(c) as *const __m128i));
+            let x1 = _mm256_cvtepi8_epi16(_mm_loadu_si128(x1p.add(c) as *const __m128i));
+            for j in 0..4 {
+                let qv = _mm256_loadu_si256(qp[j].add(c) as *const __m256i);
+                a[j] = _mm256_add_epi32(a[j], _mm256_madd_epi16(x0, qv));
+                a[4 + j] = _mm256_add_epi32(a[4 + j], _mm256_madd_epi16(x1, qv));
+            }
+        }
+        std::array::from_fn(|i| hsum(a[i]))
+    }
 }
 
 #[cfg(test)]
@@ -372,10 +402,17 @@ mod tests {
             let x: Vec<i8> = (0..DESC_DIM).map(|_| (next() % 255 - 127) as i8).collect();
             let want: i64 = q.iter().zip(&x).map(|(&a, &b)| a as i64 * b as i64).sum();
             assert_eq!(dot_i16_i8(&q, &x) as i64, want);
-            let q4 = [&q, &q, &q, &q];
-            let mut d = [0i32; 4];
-            dots_block(&q4, &x, &mut d);
-            assert_eq!(d, [want as i32; 4]);
+            // one, two and three rows through the 4-query kernels (pairs and the odd row)
+            let q2: [i16; DESC_DIM] = std::array::from_fn(|i| q[DESC_DIM - 1 - i]);
+            let want2: i64 = q2.iter().zip(&x).map(|(&a, &b)| a as i64 * b as i64).sum();
+            for rows in 1..=3 {
+                let xs: Vec<i8> = (0..rows).flat_map(|_| x.iter().copied()).collect();
+                let mut d = vec![0i32; rows * 4];
+                dots_block(&[&q, &q2, &q, &q2], &xs, &mut d);
+                for r in 0..rows {
+                    assert_eq!(d[r * 4..r * 4 + 4], [want as i32, want2 as i32, want as i32, want2 as i32]);
+                }
+            }
         }
         // the extremes do not overflow
         let q = [i16::MAX; DESC_DIM];

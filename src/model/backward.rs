@@ -12,55 +12,14 @@
 //! (sequence, head) rather than stored (13 x 4 x 900 x 900 floats would be 170 MB).
 
 use super::forward::{
-    par, rm, rm_mut, Conv, EncoderLayer, LayerNorm, Linear, NetVlad, Network, SendPtr, Workspace, CLUSTERS, DESC_DIM,
-    D_MODEL, HEADS, HEAD_DIM, LN_EPS, VLAD_FEATURES,
+    Conv, EncoderLayer, LayerNorm, Linear, NetVlad, Network, Workspace, CLUSTERS, DESC_DIM, D_MODEL, HEADS, HEAD_DIM,
+    LN_EPS, VLAD_FEATURES,
 };
-use super::kernels;
-use super::weights::Weights;
+use super::kernels::{self, par, rm, rm_mut, SendPtr};
+use super::tape::Tape;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
-use std::collections::HashMap;
-
-/// Activations of one forward pass that the backward pass reads.
-#[derive(Default)]
-pub struct Tape {
-    pub(crate) b: usize,
-    pub(crate) w: usize,
-    /// `enc[0]`: the image rows the encoder reads (`rows x 1 x N`); `enc[i + 1]`: conv `i`'s
-    /// output after ReLU (`enc_rows[i] x cout x N`).
-    pub(crate) enc: Vec<Vec<f32>>,
-    pub(crate) enc_rows: Vec<usize>,
-    /// convLast1 output after ReLU, `N x 256`.
-    pub(crate) f: Vec<f32>,
-    pub(crate) qkv: Vec<f32>,
-    pub(crate) attn: Vec<f32>,
-    /// `f + out_proj(attn)`, before norm1.
-    pub(crate) u1: Vec<f32>,
-    /// norm1's output.
-    pub(crate) x1: Vec<f32>,
-    /// `relu(linear1(x1))`.
-    pub(crate) hidden: Vec<f32>,
-    /// `x1 + linear2(hidden)`, before norm2.
-    pub(crate) u2: Vec<f32>,
-    /// The transformer's output, `N x 256`.
-    pub(crate) t: Vec<f32>,
-    /// convLast2 after ReLU, before the L2 normalization (`N x 1024`), and after it.
-    pub(crate) g: Vec<f32>,
-    pub(crate) gn: Vec<f32>,
-    /// NetVLAD: soft assignments (`N x 64`), their per-image sums, the VLAD before
-    /// intra-normalization (`B x 65536`), the norm before the global normalization, the
-    /// normalized VLAD (`B x 65536`), hidden1's output, the gate logits and the gated output
-    /// before the final L2.
-    pub(crate) act: Vec<f32>,
-    pub(crate) asum: Vec<f32>,
-    pub(crate) vlad_raw: Vec<f32>,
-    pub(crate) vnorm: Vec<f32>,
-    pub(crate) v2: Vec<f32>,
-    pub(crate) o: Vec<f32>,
-    pub(crate) gates: Vec<f32>,
-    pub(crate) out: Vec<f32>,
-}
 
 fn mm(dst: MatMut<'_, f32>, acc: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
     matmul(dst, acc, a, b, 1.0, par());
@@ -465,107 +424,6 @@ impl NetVlad {
 }
 
 impl Network {
-    /// A network of the same shapes with every tensor zero: the shape of gradients and moments.
-    pub fn zeros_like(&self) -> Network {
-        let z = |v: &Vec<f32>| vec![0f32; v.len()];
-        let zl = |l: &Linear| Linear { w: z(&l.w), b: l.b.as_ref().map(z), out: l.out, inp: l.inp };
-        let zn = |l: &LayerNorm| LayerNorm { g: z(&l.g), b: z(&l.b) };
-        let t = &self.transformer;
-        let v = &self.net_vlad;
-        Network {
-            variant: self.variant,
-            encoder: self.encoder.iter().map(|c| Conv { spec: c.spec, w: z(&c.w) }).collect(),
-            conv_last1: zl(&self.conv_last1),
-            transformer: EncoderLayer {
-                in_proj: zl(&t.in_proj),
-                out_proj: zl(&t.out_proj),
-                linear1: zl(&t.linear1),
-                linear2: zl(&t.linear2),
-                norm1: zn(&t.norm1),
-                norm2: zn(&t.norm2),
-            },
-            conv_last2: zl(&self.conv_last2),
-            net_vlad: NetVlad {
-                cluster_w: z(&v.cluster_w),
-                cluster_b: z(&v.cluster_b),
-                cluster_w2: z(&v.cluster_w2),
-                hidden1: z(&v.hidden1),
-                gating_w: z(&v.gating_w),
-                gating_b: z(&v.gating_b),
-            },
-        }
-    }
-
-    /// Every tensor, in [`super::variant::Variant::tensors`] order, in the layers' layouts.
-    pub fn tensors(&self) -> Vec<&[f32]> {
-        let t = &self.transformer;
-        let v = &self.net_vlad;
-        let mut out: Vec<&[f32]> = self.encoder.iter().map(|c| c.w.as_slice()).collect();
-        out.push(&self.conv_last1.w);
-        for l in [&t.in_proj, &t.out_proj, &t.linear1, &t.linear2] {
-            out.push(&l.w);
-            out.push(l.b.as_deref().expect("transformer linears have biases"));
-        }
-        for n in [&t.norm1, &t.norm2] {
-            out.push(&n.g);
-            out.push(&n.b);
-        }
-        out.push(&self.conv_last2.w);
-        out.extend([v.cluster_w.as_slice(), &v.cluster_b, &v.cluster_w2, &v.hidden1, &v.gating_w, &v.gating_b]);
-        out
-    }
-
-    /// [`Network::tensors`], mutable.
-    pub fn tensors_mut(&mut self) -> Vec<&mut [f32]> {
-        let t = &mut self.transformer;
-        let v = &mut self.net_vlad;
-        let mut out: Vec<&mut [f32]> = self.encoder.iter_mut().map(|c| c.w.as_mut_slice()).collect();
-        out.push(&mut self.conv_last1.w);
-        for l in [&mut t.in_proj, &mut t.out_proj, &mut t.linear1, &mut t.linear2] {
-            out.push(&mut l.w);
-            out.push(l.b.as_deref_mut().expect("transformer linears have biases"));
-        }
-        for n in [&mut t.norm1, &mut t.norm2] {
-            out.push(&mut n.g);
-            out.push(&mut n.b);
-        }
-        out.push(&mut self.conv_last2.w);
-        out.extend([
-            v.cluster_w.as_mut_slice(),
-            &mut v.cluster_b,
-            &mut v.cluster_w2,
-            &mut v.hidden1,
-            &mut v.gating_w,
-            &mut v.gating_b,
-        ]);
-        out
-    }
-
-    /// The tensors in the reference layout, by reference name (convolution kernels back to
-    /// `cout x cin x k x 1`).
-    pub fn to_weights(&self, source: &str, untrained: bool) -> Weights {
-        let names = self.variant.tensors();
-        let mut tensors = HashMap::new();
-        for (i, ((name, _), data)) in names.into_iter().zip(self.tensors()).enumerate() {
-            let v = if i < self.encoder.len() {
-                let s = self.encoder[i].spec;
-                let mut r = vec![0f32; data.len()];
-                for o in 0..s.cout {
-                    for c in 0..s.cin {
-                        for kk in 0..s.k {
-                            r[(o * s.cin + c) * s.k + kk] = data[o * s.k * s.cin + kk * s.cin + c];
-                        }
-                    }
-                }
-                r
-            } else {
-                data.to_vec()
-            };
-            tensors.insert(name, v);
-        }
-        Weights { variant: self.variant, source: source.to_string(), untrained, tensors }
-    }
-
     /// One forward pass that keeps its activations on `tape` for [`Network::backward`].
     #[allow(clippy::too_many_arguments)]
     pub fn forward_train(

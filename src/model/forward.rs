@@ -19,10 +19,9 @@
 //! Each layer's `forward` is a pure function of its inputs into a caller-owned buffer, so a
 //! training tape can keep the inputs it needs for the backward pass.
 
-use super::backward::Tape;
-use super::kernels;
-use super::variant::{ConvSpec, Variant, TRANSFORMER};
-use super::weights::Weights;
+use super::kernels::{self, par, rm, rm_mut, row_blocks_matmul, SendPtr};
+use super::tape::Tape;
+use super::variant::{ConvSpec, Variant};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -37,62 +36,6 @@ pub(crate) const VLAD_FEATURES: usize = 1024;
 pub(crate) const CLUSTERS: usize = 64;
 pub(crate) const LN_EPS: f32 = 1e-5;
 
-/// A row-major `rows x cols` view.
-#[inline]
-pub(crate) fn rm(s: &[f32], rows: usize, cols: usize) -> MatRef<'_, f32> {
-    MatRef::from_row_major_slice(&s[..rows * cols], rows, cols)
-}
-
-/// A mutable row-major `rows x cols` view.
-#[inline]
-pub(crate) fn rm_mut(s: &mut [f32], rows: usize, cols: usize) -> MatMut<'_, f32> {
-    MatMut::from_row_major_slice_mut(&mut s[..rows * cols], rows, cols)
-}
-
-pub(crate) fn par() -> Par {
-    Par::rayon(0)
-}
-
-/// `y (n x m) (+)= x (n x k) @ wt (k x m)`, then `epilogue` on each finished block of rows of
-/// `y`, with the rows split into blocks that run in parallel, each a sequential product. The
-/// epilogue (bias, ReLU) then touches rows while they are in cache, and the threads share no
-/// product (measured: convLast1 0.66-0.75x the time of faer's parallel product, the
-/// transformer 0.96-0.98x).
-pub(crate) fn row_blocks_matmul(
-    y: &mut [f32],
-    accum: bool,
-    x: MatRef<'_, f32>,
-    wt: MatRef<'_, f32>,
-    epilogue: impl Fn(&mut [f32]) + Sync,
-) {
-    let (n, m) = (x.nrows(), wt.ncols());
-    let acc = if accum { Accum::Add } else { Accum::Replace };
-    assert!(y.len() >= n * m);
-    let threads = rayon::current_num_threads().max(1);
-    let block = n.div_ceil(2 * threads).next_multiple_of(16).max(16);
-    y[..n * m].par_chunks_mut(block * m).enumerate().for_each(|(i, rows)| {
-        let r = rows.len() / m;
-        matmul(rm_mut(rows, r, m), acc, x.subrows(i * block, r), wt, 1.0, Par::Seq);
-        epilogue(rows);
-    });
-}
-
-/// A raw pointer that parallel tasks use to write disjoint blocks of one buffer.
-#[derive(Clone, Copy)]
-pub(crate) struct SendPtr(pub(crate) *mut f32);
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    /// The pointer `k` elements on. A method, so closures capture the whole `SendPtr`.
-    ///
-    /// # Safety
-    /// As `pointer::add`.
-    pub(crate) unsafe fn at(self, k: usize) -> *mut f32 {
-        self.0.add(k)
-    }
-}
-
 /// A `(k x 1)` convolution without bias, followed by ReLU; weights stored `cout x (k * cin)`
 /// with the kernel row outermost, matching the `H x C x N` activation layout.
 pub struct Conv {
@@ -101,20 +44,6 @@ pub struct Conv {
 }
 
 impl Conv {
-    fn new(spec: ConvSpec, weights: &Weights) -> Conv {
-        let src = weights.get(&format!("{}.weight", spec.name)); // cout x cin x k x 1
-        let (ci, k) = (spec.cin, spec.k);
-        let mut w = vec![0f32; spec.cout * k * ci];
-        for o in 0..spec.cout {
-            for c in 0..ci {
-                for kk in 0..k {
-                    w[o * k * ci + kk * ci + c] = src[(o * ci + c) * k + kk];
-                }
-            }
-        }
-        Conv { spec, w }
-    }
-
     /// Output height for an input of `h` rows.
     pub fn out_height(&self, h: usize) -> usize {
         (h - self.spec.k) / self.spec.stride + 1
@@ -165,10 +94,6 @@ pub struct Linear {
 }
 
 impl Linear {
-    fn new(weights: &Weights, w: &str, b: Option<&str>, out: usize, inp: usize) -> Linear {
-        Linear { w: weights.get(w).to_vec(), b: b.map(|b| weights.get(b).to_vec()), out, inp }
-    }
-
     /// `x`: `n x inp` row-major (or any view); `y`: `n x out` row-major. `accum` adds into `y`.
     pub fn forward_view(&self, x: MatRef<'_, f32>, y: &mut [f32], accum: bool) {
         let wt = rm(&self.w, self.out, self.inp).transpose();
@@ -191,13 +116,6 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
-    fn new(weights: &Weights, prefix: &str) -> LayerNorm {
-        LayerNorm {
-            g: weights.get(&format!("{prefix}.weight")).to_vec(),
-            b: weights.get(&format!("{prefix}.bias")).to_vec(),
-        }
-    }
-
     pub fn forward(&self, x: &mut [f32]) {
         kernels::layer_norm_rows(x, &self.g, &self.b, LN_EPS);
     }
@@ -228,42 +146,6 @@ thread_local! {
 }
 
 impl EncoderLayer {
-    fn new(weights: &Weights) -> EncoderLayer {
-        let p = TRANSFORMER;
-        EncoderLayer {
-            in_proj: Linear::new(
-                weights,
-                &format!("{p}.self_attn.in_proj_weight"),
-                Some(&format!("{p}.self_attn.in_proj_bias")),
-                3 * D_MODEL,
-                D_MODEL,
-            ),
-            out_proj: Linear::new(
-                weights,
-                &format!("{p}.self_attn.out_proj.weight"),
-                Some(&format!("{p}.self_attn.out_proj.bias")),
-                D_MODEL,
-                D_MODEL,
-            ),
-            linear1: Linear::new(
-                weights,
-                &format!("{p}.linear1.weight"),
-                Some(&format!("{p}.linear1.bias")),
-                D_FF,
-                D_MODEL,
-            ),
-            linear2: Linear::new(
-                weights,
-                &format!("{p}.linear2.weight"),
-                Some(&format!("{p}.linear2.bias")),
-                D_MODEL,
-                D_FF,
-            ),
-            norm1: LayerNorm::new(weights, &format!("{p}.norm1")),
-            norm2: LayerNorm::new(weights, &format!("{p}.norm2")),
-        }
-    }
-
     /// `x`: `B*W x 256` token-major, the sequences are consecutive blocks of `w` rows.
     /// Writes the layer's output to `y` (same shape).
     pub fn forward(&self, x: &[f32], b: usize, w: usize, y: &mut [f32], bufs: &mut EncoderBuffers) {
@@ -382,18 +264,6 @@ pub struct VladBuffers {
 }
 
 impl NetVlad {
-    fn new(weights: &Weights) -> NetVlad {
-        let g = |n: &str| weights.get(&format!("net_vlad.{n}")).to_vec();
-        NetVlad {
-            cluster_w: g("cluster_weights"),
-            cluster_b: g("cluster_biases"),
-            cluster_w2: g("cluster_weights2"),
-            hidden1: g("hidden1_weights"),
-            gating_w: g("context_gating.gating_weights"),
-            gating_b: g("context_gating.gating_biases"),
-        }
-    }
-
     /// `x`: `B*W x 1024` token-major, L2-normalized rows. Writes `B x 256` descriptors.
     pub fn forward(&self, x: &[f32], b: usize, w: usize, out: &mut [f32], bufs: &mut VladBuffers) {
         self.forward_keep(x, b, w, out, bufs, None)
@@ -577,18 +447,6 @@ impl Workspace {
 pub type Tracer<'a> = &'a mut dyn FnMut(&str, Vec<usize>, Vec<f32>);
 
 impl Network {
-    /// Builds the network from loaded (and shape-checked) weights.
-    pub fn new(weights: &Weights) -> Network {
-        Network {
-            variant: weights.variant,
-            encoder: weights.variant.encoder().iter().map(|s| Conv::new(*s, weights)).collect(),
-            conv_last1: Linear::new(weights, "convLast1.weight", None, D_MODEL, 128),
-            transformer: EncoderLayer::new(weights),
-            conv_last2: Linear::new(weights, "convLast2.weight", None, VLAD_FEATURES, 2 * D_MODEL),
-            net_vlad: NetVlad::new(weights),
-        }
-    }
-
     /// Bytes of weights held in memory.
     pub fn resident_bytes(&self) -> usize {
         4 * self.tensors().iter().map(|t| t.len()).sum::<usize>()

@@ -5,7 +5,9 @@ pub mod backward;
 pub mod fingerprint;
 pub mod forward;
 pub mod kernels;
+pub mod params;
 pub mod pickle;
+pub mod tape;
 pub mod variant;
 pub mod weights;
 

@@ -107,42 +107,6 @@ impl Variant {
     pub fn encoder_output_height(self, h: usize) -> Option<usize> {
         self.encoder().iter().try_fold(h, |h, s| (h >= s.k).then(|| (h - s.k) / s.stride + 1))
     }
-
-    /// Every tensor the forward pass reads, with its shape in the reference `state_dict`.
-    pub fn tensors(self) -> Vec<(String, Vec<usize>)> {
-        let mut t: Vec<(String, Vec<usize>)> =
-            self.encoder().iter().map(|s| (format!("{}.weight", s.name), vec![s.cout, s.cin, s.k, 1])).collect();
-        t.push(("convLast1.weight".into(), vec![256, 128, 1, 1]));
-        let p = TRANSFORMER;
-        for (n, s) in [
-            ("self_attn.in_proj_weight", vec![768, 256]),
-            ("self_attn.in_proj_bias", vec![768]),
-            ("self_attn.out_proj.weight", vec![256, 256]),
-            ("self_attn.out_proj.bias", vec![256]),
-            ("linear1.weight", vec![1024, 256]),
-            ("linear1.bias", vec![1024]),
-            ("linear2.weight", vec![256, 1024]),
-            ("linear2.bias", vec![256]),
-            ("norm1.weight", vec![256]),
-            ("norm1.bias", vec![256]),
-            ("norm2.weight", vec![256]),
-            ("norm2.bias", vec![256]),
-        ] {
-            t.push((format!("{p}.{n}"), s));
-        }
-        t.push(("convLast2.weight".into(), vec![1024, 512, 1, 1]));
-        for (n, s) in [
-            ("net_vlad.cluster_weights", vec![1024, 64]),
-            ("net_vlad.cluster_biases", vec![64]),
-            ("net_vlad.cluster_weights2", vec![1, 1024, 64]),
-            ("net_vlad.hidden1_weights", vec![65536, 256]),
-            ("net_vlad.context_gating.gating_weights", vec![256, 256]),
-            ("net_vlad.context_gating.gating_biases", vec![256]),
-        ] {
-            t.push((n.into(), s));
-        }
-        t
-    }
 }
 
 #[cfg(test)]

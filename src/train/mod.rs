@@ -15,7 +15,7 @@ pub use data::{PlaceSet, TrainSet};
 pub use loss::{batch_hard_loss, triplet_loss, BatchHard, Relation};
 
 use crate::error::{Error, Result};
-use crate::model::backward::Tape;
+use crate::model::tape::Tape;
 use crate::model::{Network, Variant, Weights, Workspace, DESC_DIM};
 use std::collections::HashMap;
 use std::path::Path;

@@ -1,6 +1,13 @@
-//! Small numeric kernels the matrix products leave over: softmax, layer norm, L2 normalization,
-//! ReLU. Written as fixed-width lane loops the compiler vectorizes, compiled twice (baseline and
-//! AVX2+FMA) and picked at run time, the way faer picks its own kernels.
+//! The model's kernels, in one place: the matrix products (`matmul.rs`: row-major views, the
+//! parallel split, the row-blocked product with a fused epilogue, and the batch-1..16 product
+//! with NetVLAD's `hidden1_weights`), and the small numeric kernels the products leave over:
+//! softmax, layer norm, L2 normalization, ReLU. The elementwise kernels are fixed-width lane
+//! loops the compiler vectorizes, compiled twice (baseline and AVX2+FMA) and picked at run time,
+//! the way faer picks its own kernels.
+
+mod matmul;
+
+pub use matmul::{par, rm, rm_mut, row_blocks_matmul, SendPtr};
 
 /// `exp(x)` for f32 to about 1 ulp on the range softmax uses (Cephes' `expf` polynomial),
 /// branch-free so it vectorizes. Inputs below -87.3 give 0.

@@ -1,0 +1,64 @@
+//! The matrix products of the forward and backward passes, with one safe API each: row-major
+//! views over slices, the parallel policy, and the row-blocked product with a fused epilogue.
+//! faer computes the products; these helpers decide how they are split across threads.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// A row-major `rows x cols` view.
+#[inline]
+pub fn rm(s: &[f32], rows: usize, cols: usize) -> MatRef<'_, f32> {
+    MatRef::from_row_major_slice(&s[..rows * cols], rows, cols)
+}
+
+/// A mutable row-major `rows x cols` view.
+#[inline]
+pub fn rm_mut(s: &mut [f32], rows: usize, cols: usize) -> MatMut<'_, f32> {
+    MatMut::from_row_major_slice_mut(&mut s[..rows * cols], rows, cols)
+}
+
+pub fn par() -> Par {
+    Par::rayon(0)
+}
+
+/// `y (n x m) (+)= x (n x k) @ wt (k x m)`, then `epilogue` on each finished block of rows of
+/// `y`, with the rows split into blocks that run in parallel, each a sequential product. The
+/// epilogue (bias, ReLU) then touches rows while they are in cache, and the threads share no
+/// product (measured: convLast1 0.66-0.75x the time of faer's parallel product, the
+/// transformer 0.96-0.98x).
+pub fn row_blocks_matmul(
+    y: &mut [f32],
+    accum: bool,
+    x: MatRef<'_, f32>,
+    wt: MatRef<'_, f32>,
+    epilogue: impl Fn(&mut [f32]) + Sync,
+) {
+    let (n, m) = (x.nrows(), wt.ncols());
+    let acc = if accum { Accum::Add } else { Accum::Replace };
+    assert!(y.len() >= n * m);
+    let threads = rayon::current_num_threads().max(1);
+    let block = n.div_ceil(2 * threads).next_multiple_of(16).max(16);
+    y[..n * m].par_chunks_mut(block * m).enumerate().for_each(|(i, rows)| {
+        let r = rows.len() / m;
+        matmul(rm_mut(rows, r, m), acc, x.subrows(i * block, r), wt, 1.0, Par::Seq);
+        epilogue(rows);
+    });
+}
+
+/// A raw pointer that parallel tasks use to write disjoint blocks of one buffer.
+#[derive(Clone, Copy)]
+pub struct SendPtr(pub *mut f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// The pointer `k` elements on. A method, so closures capture the whole `SendPtr`.
+    ///
+    /// # Safety
+    /// As `pointer::add`.
+    pub unsafe fn at(self, k: usize) -> *mut f32 {
+        self.0.add(k)
+    }
+}
+
