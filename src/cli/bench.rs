@@ -37,9 +37,8 @@ fn bench_train(img: &[f32], h: usize, w: usize, reps: usize) -> (f64, Vec<(&'sta
         std::hint::black_box(trainer.step(&batch, h, w, 6, 6, 0.5));
     });
     // the phases of one more (warm) step, for the table
-    trainer.profile = Some(Vec::new());
-    trainer.step(&batch, h, w, 6, 6, 0.5);
-    (step, trainer.profile.take().unwrap())
+    let (_, phases) = overlapd::profile::span_times(overlapd::profile::PHASE, || trainer.step(&batch, h, w, 6, 6, 0.5));
+    (step, phases)
 }
 
 /// `n` random unit descriptors (row-major), deterministic in `seed`.
@@ -155,9 +154,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut stages = |b: usize, input: &[f32]| {
         let mut runs: Vec<Vec<(&'static str, f64)>> = Vec::new();
         for _ in 0..a.reps.clamp(1, 5) {
-            ws.profile = Some(Vec::new());
-            std::hint::black_box(model.describe_raw(input, b, &mut ws));
-            runs.push(ws.profile.take().unwrap());
+            let (_, t) = overlapd::profile::span_times(overlapd::profile::STAGE, || {
+                std::hint::black_box(model.describe_raw(input, b, &mut ws));
+            });
+            runs.push(t);
         }
         // per-stage median, ms per scan
         (0..runs[0].len())

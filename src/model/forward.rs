@@ -21,6 +21,7 @@
 
 use super::kernels::{self, par, rm, rm_mut, row_blocks_matmul, SendPtr};
 use super::tape::Tape;
+use crate::profile::STAGE;
 use super::variant::{ConvSpec, Variant};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -428,18 +429,6 @@ pub struct Workspace {
     g: Vec<f32>,
     enc: EncoderBuffers,
     vlad: VladBuffers,
-    /// When set, each forward pass appends (stage, milliseconds) here; `overlapd bench` shows it.
-    pub profile: Option<Vec<(&'static str, f64)>>,
-}
-
-impl Workspace {
-    /// Records the time since `*t0` under `stage` (if profiling) and restarts the clock.
-    fn mark(&mut self, stage: &'static str, t0: &mut std::time::Instant) {
-        if let Some(p) = self.profile.as_mut() {
-            p.push((stage, t0.elapsed().as_secs_f64() * 1e3));
-            *t0 = std::time::Instant::now();
-        }
-    }
 }
 
 /// Receives intermediate activations in the reference layout (`C x H x W` or `C x W`, first
@@ -482,7 +471,7 @@ impl Network {
     ) {
         let n = b * w;
         assert_eq!(images.len(), b * h * w, "batch buffer size");
-        let mut t0 = std::time::Instant::now();
+        let stage = tracing::trace_span!(target: STAGE, "encoder").entered();
         // H x 1 x N: row r of every image side by side
         ws.a.resize(h * n, 0.0);
         for s in 0..b {
@@ -530,18 +519,21 @@ impl Network {
             }
         }
         assert_eq!(height, 1, "encoder output height (checked when the model was built)");
-        ws.mark("encoder", &mut t0);
+        drop(stage);
+        let stage = tracing::trace_span!(target: STAGE, "convLast1").entered();
         // encoder output: 128 x N channel-major = N x 128 token-major view
         let tokens = rm(&ws.a, 128, n).transpose();
         ws.f.resize(n * D_MODEL, 0.0);
         self.conv_last1.forward_view(tokens, &mut ws.f, false);
         kernels::relu(&mut ws.f);
         trace_tokens(&mut tracer, "act.convLast1", &ws.f, D_MODEL, w);
-        ws.mark("convLast1", &mut t0);
+        drop(stage);
+        let stage = tracing::trace_span!(target: STAGE, "transformer").entered();
         ws.t.resize(n * D_MODEL, 0.0);
         self.transformer.forward_keep(&ws.f, b, w, &mut ws.t, &mut ws.enc, tape.as_deref_mut());
         trace_tokens(&mut tracer, "act.transformer", &ws.t, D_MODEL, w);
-        ws.mark("transformer", &mut t0);
+        drop(stage);
+        let stage = tracing::trace_span!(target: STAGE, "convLast2").entered();
         // convLast2 on concat(F, A) as two products into one buffer
         ws.g.resize(n * VLAD_FEATURES, 0.0);
         let wl = rm(&self.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
@@ -570,7 +562,8 @@ impl Network {
         }
         kernels::l2_normalize_rows(&mut ws.g, VLAD_FEATURES);
         trace_tokens(&mut tracer, "act.netvlad_in", &ws.g, VLAD_FEATURES, w);
-        ws.mark("convLast2", &mut t0);
+        drop(stage);
+        let stage = tracing::trace_span!(target: STAGE, "netvlad").entered();
         self.net_vlad.forward_keep(&ws.g, b, w, out, &mut ws.vlad, tape.as_deref_mut());
         if let Some(t) = tape.as_mut() {
             t.gn.clone_from(&ws.g);
@@ -578,7 +571,7 @@ impl Network {
             t.out.extend_from_slice(&out[..b * DESC_DIM]);
         }
         kernels::l2_normalize_rows(&mut out[..b * DESC_DIM], DESC_DIM);
-        ws.mark("netvlad", &mut t0);
+        drop(stage);
         if let Some(t) = tracer.as_mut() {
             t("act.descriptor", vec![DESC_DIM], out[..DESC_DIM].to_vec());
         }

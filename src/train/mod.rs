@@ -28,8 +28,6 @@ pub struct Trainer {
     tape: Tape,
     grads: Network,
     desc: Vec<f32>,
-    /// When set, each step appends (phase, milliseconds) here; `overlapd bench --train` shows it.
-    pub profile: Option<Vec<(&'static str, f64)>>,
 }
 
 /// What one step reports.
@@ -42,7 +40,7 @@ pub struct StepStats {
 impl Trainer {
     pub fn new(net: Network, adam: Adam) -> Trainer {
         let grads = net.zeros_like();
-        Trainer { net, adam, ws: Workspace::default(), tape: Tape::default(), grads, desc: Vec::new(), profile: None }
+        Trainer { net, adam, ws: Workspace::default(), tape: Tape::default(), grads, desc: Vec::new() }
     }
 
     /// Forward, triplet loss, backward and one Adam update on a tuple's `1 + kp + kn` images
@@ -63,19 +61,16 @@ impl Trainer {
         clip: Option<f32>,
         loss: impl FnOnce(&[f32]) -> (f32, Vec<f32>),
     ) -> StepStats {
-        let mut t0 = std::time::Instant::now();
-        let mut mark = |p: &mut Option<Vec<(&'static str, f64)>>, name: &'static str| {
-            if let Some(p) = p.as_mut() {
-                p.push((name, t0.elapsed().as_secs_f64() * 1e3));
-                t0 = std::time::Instant::now();
-            }
-        };
+        use crate::profile::PHASE;
+        let phase = tracing::trace_span!(target: PHASE, "forward").entered();
         self.desc.resize(b * DESC_DIM, 0.0);
         self.net.forward_train(images, b, h, w, &mut self.desc, &mut self.ws, &mut self.tape);
-        mark(&mut self.profile, "forward");
+        drop(phase);
+        let phase = tracing::trace_span!(target: PHASE, "backward").entered();
         let (loss, d_desc) = loss(&self.desc);
         self.net.backward(&self.tape, &d_desc, &mut self.grads);
-        mark(&mut self.profile, "backward");
+        drop(phase);
+        let phase = tracing::trace_span!(target: PHASE, "adam").entered();
         let grad_norm =
             self.grads.tensors().iter().flat_map(|t| t.iter()).map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
         if let Some(c) = clip.filter(|&c| grad_norm > c && grad_norm.is_finite()) {
@@ -83,7 +78,7 @@ impl Trainer {
             self.grads.tensors_mut().into_iter().for_each(|t| t.iter_mut().for_each(|v| *v *= s));
         }
         self.adam.update(&mut self.net, &self.grads);
-        mark(&mut self.profile, "adam");
+        drop(phase);
         StepStats { loss, grad_norm }
     }
 }
