@@ -184,8 +184,9 @@ fn suite(
     out
 }
 
-/// Scans localized by 1 client, then by 50 clients that retry on RESOURCE_EXHAUSTED as fast as
-/// they can, while descriptor localizes to the big map measure their latency; and the server's
+/// Scans localized by 1 client, then by 2 clients back to back (inference saturated), then by 50
+/// clients that retry on RESOURCE_EXHAUSTED as fast as they can, while descriptor localizes to the
+/// big map measure their latency; and the server's
 /// resident memory before, at the peak of, and 3 s after the overload.
 fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
     let scan =
@@ -226,6 +227,25 @@ fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
             one.localize(scan_query(scan.clone())).await.unwrap();
         }
         let one_per_s = 20.0 / t.elapsed().as_secs_f64();
+        // inference saturated but not flooded: 2 clients back to back keep the scan queue busy
+        // (within its bound, so nothing is refused) while descriptor localizes are timed
+        let stop_sat = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let busy: Vec<_> = (0..2)
+            .map(|_| {
+                let (mut c, scan, stop) = (c.clone(), scan.clone(), stop_sat.clone());
+                tokio::spawn(async move {
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        c.localize(scan_query(scan.clone())).await.unwrap();
+                    }
+                })
+            })
+            .collect();
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        let saturated = descriptor_latencies(c.clone()).await;
+        stop_sat.store(true, std::sync::atomic::Ordering::Relaxed);
+        for h in busy {
+            h.await.unwrap();
+        }
         // 50 clients retrying at once
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let (done, refused) = (
@@ -266,6 +286,7 @@ fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
             "scans_per_s_50_retrying_clients": overloaded_per_s,
             "refused": refused.load(std::sync::atomic::Ordering::Relaxed),
             "descriptor_localize_ms_quiet": {"median": quiet.0, "p99": quiet.1},
+            "descriptor_localize_ms_inference_saturated": {"median": saturated.0, "p99": saturated.1},
             "descriptor_localize_ms_under_scan_overload": {"median": loaded.0, "p99": loaded.1},
             "rss_mib": {"before": rss_before, "peak": peak, "3_s_after": rss("VmRSS:")},
         })

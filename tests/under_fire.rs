@@ -285,6 +285,28 @@ fn grpc_bad_requests_get_invalid_argument_and_streams_go_on() {
         assert_eq!(err.code, "invalid_argument");
         assert!(err.message.contains("3 values"), "{}", err.message);
         assert_eq!(answers[2].candidates[0].place_id, answers[0].candidates[0].place_id);
+        // a stream that breaks after an answer (its second message does not decode) ends with
+        // INVALID_ARGUMENT in its trailers, and the metrics count it so
+        let mut raw = tonic::client::Grpc::new(
+            tonic::transport::Endpoint::from_shared(s.grpc_url()).unwrap().connect().await.unwrap(),
+        );
+        raw.ready().await.unwrap();
+        let path = axum::http::uri::PathAndQuery::from_static("/overlapd.v1.Places/LocalizeStream");
+        let msgs = vec![prost::Message::encode_to_vec(&q(Some(1), d.clone())), vec![0x0a, 0x7f, 0x01]];
+        let mut out = raw.streaming(tonic::Request::new(tokio_stream::iter(msgs)), path, RawCodec).await.unwrap().into_inner();
+        assert!(out.message().await.unwrap().is_some(), "the first request is answered");
+        let e = out.message().await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     });
+    let (_, metrics) = s.http("GET", "/metrics", "text/plain", b"");
+    let line = |code: &str| {
+        format!("overlapd_requests_total{{transport=\"grpc\",route=\"/overlapd.v1.Places/LocalizeStream\",code=\"{code}\"}} 1")
+    };
+    assert!(metrics.contains(&line("ok")), "the stream that ended well: {metrics}");
+    assert!(metrics.contains(&line("invalid_argument")), "the stream that broke: {metrics}");
+    assert!(
+        metrics.contains("overlapd_requests_total{transport=\"grpc\",route=\"/overlapd.v1.Places/Localize\",code=\"invalid_argument\"} 2"),
+        "{metrics}"
+    );
     s.stop();
 }

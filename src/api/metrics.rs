@@ -117,8 +117,10 @@ fn code_name(v: &str) -> &'static str {
 }
 
 /// A tower layer on the gRPC server that records each call: its method (known services only, so
-/// a client cannot grow the label set) and its code (a `grpc-status` in the response headers,
-/// else ok: an error a stream ends with later is not seen here).
+/// a client cannot grow the label set), its code and how long it took. A call answered with an
+/// error at once carries `grpc-status` in its headers; every other call ends with trailers (a
+/// stream that fails after some answers, or a unary answer), so the response body is watched
+/// until they arrive, and a body dropped before its end (the client went away) is `cancelled`.
 #[derive(Clone)]
 pub struct GrpcMetricsLayer(pub Arc<Metrics>);
 
@@ -135,14 +137,79 @@ pub struct GrpcMetrics<S> {
     metrics: Arc<Metrics>,
 }
 
+/// One call waiting for its code.
+struct Pending {
+    metrics: Arc<Metrics>,
+    route: String,
+    started: Instant,
+}
+
+impl Pending {
+    fn finish(self, code: &str) {
+        self.metrics.observe("grpc", &self.route, code, self.started.elapsed());
+    }
+}
+
+/// A response body that records its call when its trailers (or its end) arrive.
+pub struct MeteredBody<B> {
+    inner: B,
+    pending: Option<Pending>,
+}
+
+impl<B> http_body::Body for MeteredBody<B>
+where
+    B: http_body::Body + Unpin,
+{
+    type Data = B::Data;
+    type Error = B::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        let this = &mut *self;
+        let r = Pin::new(&mut this.inner).poll_frame(cx);
+        let code = match &r {
+            Poll::Ready(Some(Ok(frame))) => frame
+                .trailers_ref()
+                .map(|t| t.get("grpc-status").and_then(|v| v.to_str().ok()).map_or("ok", code_name)),
+            Poll::Ready(Some(Err(_))) => Some("transport"),
+            Poll::Ready(None) => Some("ok"),
+            Poll::Pending => None,
+        };
+        // (take the pending call only once its code is known)
+        if let Some(p) = code.and_then(|c| this.pending.take().map(|p| (p, c))) {
+            p.0.finish(p.1);
+        }
+        r
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+impl<B> Drop for MeteredBody<B> {
+    fn drop(&mut self) {
+        if let Some(p) = self.pending.take() {
+            p.finish("cancelled");
+        }
+    }
+}
+
 impl<S, B, RB> tower::Service<http::Request<B>> for GrpcMetrics<S>
 where
     S: tower::Service<http::Request<B>, Response = http::Response<RB>>,
     S::Future: Send + 'static,
+    RB: http_body::Body + Unpin,
 {
-    type Response = S::Response;
+    type Response = http::Response<MeteredBody<RB>>;
     type Error = S::Error;
-    type Future = Pin<Box<dyn Future<Output = Result<S::Response, S::Error>> + Send>>;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, S::Error>> + Send>>;
 
     fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
         self.inner.poll_ready(cx)
@@ -152,16 +219,26 @@ where
         let path = req.uri().path();
         let known = ["/overlapd.v1.", "/grpc.health.v1.", "/grpc.reflection."];
         let route = if known.iter().any(|k| path.starts_with(k)) { path.to_string() } else { "other".into() };
-        let (t, m) = (Instant::now(), self.metrics.clone());
+        let pending = Pending { metrics: self.metrics.clone(), route, started: Instant::now() };
         let fut = self.inner.call(req);
         Box::pin(async move {
-            let r = fut.await;
-            let code = match &r {
-                Ok(resp) => resp.headers().get("grpc-status").and_then(|v| v.to_str().ok()).map_or("ok", code_name),
-                Err(_) => "transport",
-            };
-            m.observe("grpc", &route, code, t.elapsed());
-            r
+            match fut.await {
+                Ok(resp) => {
+                    let at_once = resp.headers().get("grpc-status").and_then(|v| v.to_str().ok()).map(code_name);
+                    let pending = match at_once {
+                        Some(code) => {
+                            pending.finish(code);
+                            None
+                        }
+                        None => Some(pending),
+                    };
+                    Ok(resp.map(|inner| MeteredBody { inner, pending }))
+                }
+                Err(e) => {
+                    pending.finish("transport");
+                    Err(e)
+                }
+            }
         })
     }
 }
