@@ -293,7 +293,8 @@ fn grpc_bad_requests_get_invalid_argument_and_streams_go_on() {
         raw.ready().await.unwrap();
         let path = axum::http::uri::PathAndQuery::from_static("/overlapd.v1.Places/LocalizeStream");
         let msgs = vec![prost::Message::encode_to_vec(&q(Some(1), d.clone())), vec![0x0a, 0x7f, 0x01]];
-        let mut out = raw.streaming(tonic::Request::new(tokio_stream::iter(msgs)), path, RawCodec).await.unwrap().into_inner();
+        let mut out =
+            raw.streaming(tonic::Request::new(tokio_stream::iter(msgs)), path, RawCodec).await.unwrap().into_inner();
         assert!(out.message().await.unwrap().is_some(), "the first request is answered");
         let e = out.message().await.unwrap_err();
         assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");

@@ -170,9 +170,9 @@ where
         let this = &mut *self;
         let r = Pin::new(&mut this.inner).poll_frame(cx);
         let code = match &r {
-            Poll::Ready(Some(Ok(frame))) => frame
-                .trailers_ref()
-                .map(|t| t.get("grpc-status").and_then(|v| v.to_str().ok()).map_or("ok", code_name)),
+            Poll::Ready(Some(Ok(frame))) => {
+                frame.trailers_ref().map(|t| t.get("grpc-status").and_then(|v| v.to_str().ok()).map_or("ok", code_name))
+            }
             Poll::Ready(Some(Err(_))) => Some("transport"),
             Poll::Ready(None) => Some("ok"),
             Poll::Pending => None,

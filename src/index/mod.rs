@@ -441,7 +441,13 @@ mod tests {
         out
     }
 
-    fn check_against_naive(data: &[f32], queries: &[f32], k: usize, start: usize, every: usize) -> Result<(), TestCaseError> {
+    fn check_against_naive(
+        data: &[f32],
+        queries: &[f32],
+        k: usize,
+        start: usize,
+        every: usize,
+    ) -> Result<(), TestCaseError> {
         let n = data.len() / DESC_DIM;
         let idx = Index::from_rows(data.to_vec());
         let keep = move |r: usize| r % every == 0;

@@ -21,8 +21,8 @@
 
 use super::kernels::{self, par, rm, rm_mut, row_blocks_matmul, SendPtr};
 use super::tape::Tape;
-use crate::profile::STAGE;
 use super::variant::{ConvSpec, Variant};
+use crate::profile::STAGE;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;

@@ -5,7 +5,7 @@
 //! ([`Variant::tensors`]) all read this list, so they cannot drift apart.
 
 use super::forward::{
-    Conv, EncoderLayer, LayerNorm, Linear, NetVlad, Network, CLUSTERS, D_FF, D_MODEL, DESC_DIM, VLAD_FEATURES,
+    Conv, EncoderLayer, LayerNorm, Linear, NetVlad, Network, CLUSTERS, DESC_DIM, D_FF, D_MODEL, VLAD_FEATURES,
 };
 use super::variant::{ConvSpec, Variant, TRANSFORMER};
 use super::weights::Weights;

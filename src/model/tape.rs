@@ -41,4 +41,3 @@ pub struct Tape {
     pub(crate) gates: Vec<f32>,
     pub(crate) out: Vec<f32>,
 }
-

@@ -61,4 +61,3 @@ impl SendPtr {
         self.0.add(k)
     }
 }
-
