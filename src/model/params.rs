@@ -41,7 +41,7 @@ impl Layout {
     }
 
     /// The layer layout of reference-layout `src`, into `dst`.
-    fn from_reference(self, src: &[f32], dst: &mut [f32]) {
+    fn load_into(self, src: &[f32], dst: &mut [f32]) {
         match self {
             Layout::Plain => dst.copy_from_slice(src),
             Layout::ConvRows(s) => {
@@ -92,7 +92,7 @@ macro_rules! param_list {
             push(format!("{p}.{name}{sep}weight"), vec![o, i], Layout::Plain, & $($m)? l.w[..]);
             let b = l.b.as_ref().map(|b| b.len()).expect("transformer linears have biases");
             debug_assert_eq!(b, o);
-            push(format!("{p}.{name}{sep}bias"), vec![o], Layout::Plain, &$($m)? (&$($m)? l.b).as_mut_or_ref()[..]);
+            push(format!("{p}.{name}{sep}bias"), vec![o], Layout::Plain, &$($m)? (&$($m)? l.b).bias_slice()[..]);
         }
         for (name, n) in [("norm1", & $($m)? t.norm1), ("norm2", & $($m)? t.norm2)] {
             push(format!("{p}.{name}.weight"), vec![D_MODEL], Layout::Plain, & $($m)? n.g[..]);
@@ -114,17 +114,17 @@ macro_rules! param_list {
 /// `Option<Vec<f32>>` as the bias slice, through a shared or a mutable reference alike.
 trait BiasSlice {
     type Out;
-    fn as_mut_or_ref(self) -> Self::Out;
+    fn bias_slice(self) -> Self::Out;
 }
 impl<'a> BiasSlice for &'a Option<Vec<f32>> {
     type Out = &'a Vec<f32>;
-    fn as_mut_or_ref(self) -> &'a Vec<f32> {
+    fn bias_slice(self) -> &'a Vec<f32> {
         self.as_ref().expect("transformer linears have biases")
     }
 }
 impl<'a> BiasSlice for &'a mut Option<Vec<f32>> {
     type Out = &'a mut Vec<f32>;
-    fn as_mut_or_ref(self) -> &'a mut Vec<f32> {
+    fn bias_slice(self) -> &'a mut Vec<f32> {
         self.as_mut().expect("transformer linears have biases")
     }
 }
@@ -163,7 +163,7 @@ impl Network {
     pub fn new(weights: &Weights) -> Network {
         let mut net = Network::zeros(weights.variant);
         for p in net.params_mut() {
-            p.layout.from_reference(weights.get(&p.name), p.data);
+            p.layout.load_into(weights.get(&p.name), p.data);
         }
         net
     }
