@@ -90,11 +90,19 @@ struct Pruner {
     k: usize,
     uppers: std::collections::BinaryHeap<Bound>,
     cands: Vec<(usize, f64)>,
+    /// Candidates held before the next pruning; doubles when pruning keeps most of them (many
+    /// near-duplicates), so a pass stays linear.
+    prune_at: usize,
 }
 
 impl Pruner {
     fn new(k: usize) -> Pruner {
-        Pruner { k, uppers: std::collections::BinaryHeap::with_capacity(k + 1), cands: Vec::new() }
+        Pruner {
+            k,
+            uppers: std::collections::BinaryHeap::with_capacity(k + 1),
+            cands: Vec::new(),
+            prune_at: 2 * k + 4096,
+        }
     }
 
     /// The k-th smallest upper bound so far (infinite until k rows are held).
@@ -124,8 +132,9 @@ impl Pruner {
             }
             t = self.threshold();
         }
-        if self.cands.len() >= 2 * self.k + 4096 {
+        if self.cands.len() >= self.prune_at {
             self.cands.retain(|c| c.1 <= t);
+            self.prune_at = (2 * self.cands.len()).max(2 * self.k + 4096);
         }
     }
 
