@@ -306,22 +306,26 @@ impl Index {
         4 * self.data.len() + self.reduced.resident_bytes()
     }
 
+    /// `range` split into one part per thread of the current rayon pool (parts of at least 4096
+    /// rows, so a small range stays one part).
+    fn thread_parts(range: Range<usize>) -> Vec<Range<usize>> {
+        let threads = rayon::current_num_threads().max(1);
+        let chunk = range.len().div_ceil(threads).max(4096);
+        range.clone().step_by(chunk).map(|start| start..(start + chunk).min(range.end)).collect()
+    }
+
     /// The `k` nearest admitted rows to `q`, nearest first, split across the current rayon pool.
     pub fn search(&self, q: &[f32], k: usize, filter: &Filter<'_>) -> Vec<Hit> {
         assert_eq!(q.len(), DESC_DIM);
         let range = self.range_of(filter);
-        let rows = range.len();
-        let threads = rayon::current_num_threads().max(1);
-        let chunk = rows.div_ceil(threads).max(4096);
-        if rows <= chunk || k == 0 {
+        let parts = Self::thread_parts(range.clone());
+        if parts.len() <= 1 || k == 0 {
             return self.search_range(q, k, filter, range);
         }
         let query = Query::new(q);
-        let parts: Vec<Pruner> = (0..rows.div_ceil(chunk))
+        let parts: Vec<Pruner> = parts
             .into_par_iter()
-            .map(|c| {
-                let start = range.start + c * chunk;
-                let end = (start + chunk).min(range.end);
+            .map(|Range { start, end }| {
                 let mut p = Pruner::new(k);
                 self.reduced.scan(&query, start..end, |s, lo, hi| p.offer(s, lo, hi, filter));
                 p
@@ -354,14 +358,9 @@ impl Index {
     /// reduced copy replaced; kept for comparison in benchmarks).
     pub fn search_f32(&self, q: &[f32], k: usize, filter: &Filter<'_>) -> Vec<Hit> {
         assert_eq!(q.len(), DESC_DIM);
-        let range = self.range_of(filter);
-        let threads = rayon::current_num_threads().max(1);
-        let chunk = range.len().div_ceil(threads).max(4096);
-        let starts: Vec<usize> = range.clone().step_by(chunk).collect();
-        let parts: Vec<TopK> = starts
+        let parts: Vec<TopK> = Self::thread_parts(self.range_of(filter))
             .into_par_iter()
-            .map(|start| {
-                let end = (start + chunk).min(range.end);
+            .map(|Range { start, end }| {
                 let mut top = TopK::new(k);
                 scan_rows(q, &self.data[start * DESC_DIM..end * DESC_DIM], start, filter, &mut top);
                 top

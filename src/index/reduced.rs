@@ -67,46 +67,65 @@ pub struct Query {
     resid: f32,
 }
 
+/// What the bound needs of a vector quantized to codes in `[-max, max]` with the scale
+/// `max|x_i| / max` (0 for a zero or non-finite vector): f64 sums of `|x|^2`, `|x - x^|^2` and
+/// `|x^|^2`.
+struct Quantized {
+    scale: f32,
+    norm2: f64,
+    resid2: f64,
+    hat2: f64,
+}
+
+impl Quantized {
+    /// Quantizes `x`, handing each code to `code` in order.
+    fn new(x: &[f32], max: f32, mut code: impl FnMut(f32)) -> Quantized {
+        assert_eq!(x.len(), DESC_DIM);
+        let m = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let scale = if m > 0.0 && m.is_finite() { m / max } else { 0.0 };
+        let (mut norm2, mut resid2, mut hat2) = (0f64, 0f64, 0f64);
+        for &v in x {
+            let c = if scale > 0.0 { (v / scale).round().clamp(-max, max) } else { 0.0 };
+            code(c);
+            let hat = scale as f64 * c as f64;
+            let e = v as f64 - hat;
+            norm2 += v as f64 * v as f64;
+            resid2 += e * e;
+            hat2 += hat * hat;
+        }
+        Quantized { scale, norm2, resid2, hat2 }
+    }
+
+    /// `|x - x^|` rounded up; infinite for a huge vector, which is never pruned.
+    fn resid(&self) -> f32 {
+        if self.norm2 < HUGE {
+            up(self.resid2.sqrt() * (1.0 + 1e-9))
+        } else {
+            f32::INFINITY
+        }
+    }
+}
+
 impl Query {
     pub fn new(q: &[f32]) -> Query {
-        assert_eq!(q.len(), DESC_DIM);
-        let m = q.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let scale = if m > 0.0 && m.is_finite() { m / QUERY_MAX } else { 0.0 };
         let mut codes = [0i16; DESC_DIM];
-        let (mut n2, mut r2) = (0f64, 0f64);
-        for (c, &v) in codes.iter_mut().zip(q) {
-            if scale > 0.0 {
-                *c = (v / scale).round().clamp(-QUERY_MAX, QUERY_MAX) as i16;
-            }
-            let e = v as f64 - scale as f64 * *c as f64;
-            n2 += v as f64 * v as f64;
-            r2 += e * e;
-        }
-        let resid = if n2 < HUGE { up(r2.sqrt() * (1.0 + 1e-9)) } else { f32::INFINITY };
-        Query { codes, scale, norm2: n2 as f32, norm: up(n2.sqrt()), resid }
+        let mut i = 0;
+        let z = Quantized::new(q, QUERY_MAX, |c| {
+            codes[i] = c as i16;
+            i += 1;
+        });
+        Query { codes, scale: z.scale, norm2: z.norm2 as f32, norm: up(z.norm2.sqrt()), resid: z.resid() }
     }
 }
 
 impl Reduced {
     /// Appends one row.
     pub fn push(&mut self, x: &[f32]) {
-        assert_eq!(x.len(), DESC_DIM);
-        let m = x.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let s = if m > 0.0 && m.is_finite() { m / CODE_MAX } else { 0.0 };
-        let (mut n2, mut r2, mut h2) = (0f64, 0f64, 0f64);
-        for &v in x {
-            let c = if s > 0.0 { (v / s).round().clamp(-CODE_MAX, CODE_MAX) } else { 0.0 };
-            self.codes.push(c as i8);
-            let hat = s as f64 * c as f64;
-            let e = v as f64 - hat;
-            n2 += v as f64 * v as f64;
-            r2 += e * e;
-            h2 += hat * hat;
-        }
-        self.scale.push(s);
-        self.norm2.push(n2 as f32);
-        self.resid.push(if n2 < HUGE { up(r2.sqrt() * (1.0 + 1e-9)) } else { f32::INFINITY });
-        self.hat_norm.push(up(h2.sqrt() * (1.0 + 1e-9)));
+        let z = Quantized::new(x, CODE_MAX, |c| self.codes.push(c as i8));
+        self.scale.push(z.scale);
+        self.norm2.push(z.norm2 as f32);
+        self.resid.push(z.resid());
+        self.hat_norm.push(up(z.hat2.sqrt() * (1.0 + 1e-9)));
     }
 
     /// Builds the copy of row-major rows.
@@ -190,13 +209,14 @@ impl Reduced {
         let mut dots = vec![0i32; Self::BLOCK * 4];
         let mut one = [0i32; Self::BLOCK];
         let (mut lower, mut upper) = ([0f64; Self::BLOCK], [0f64; Self::BLOCK]);
+        let codes: Vec<Vec<&[i16; DESC_DIM]>> =
+            qs.chunks(4).map(|group| group.iter().map(|q| &q.codes).collect()).collect();
         let mut start = rows.start;
         while start < rows.end {
             let n = (rows.end - start).min(Self::BLOCK);
             let x = &self.codes[start * DESC_DIM..(start + n) * DESC_DIM];
-            for (g, group) in qs.chunks(4).enumerate() {
-                let qc: Vec<&[i16; DESC_DIM]> = group.iter().map(|q| &q.codes).collect();
-                dots_block(&qc, x, &mut dots);
+            for (g, (group, qc)) in qs.chunks(4).zip(&codes).enumerate() {
+                dots_block(qc, x, &mut dots);
                 for (j, q) in group.iter().enumerate() {
                     for (o, d) in one[..n].iter_mut().zip(dots.chunks_exact(4)) {
                         *o = d[j];
