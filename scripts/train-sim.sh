@@ -11,6 +11,8 @@
 #   FRAMES [600]  STEP [2]    frames per training session and metres between them
 #   BUDGET_MIN [75]           the whole recipe's wall-time budget, minutes
 #   POS_RADIUS [10]           metres within which another scan is a positive
+#   POSITIVE_GAP [20]         an anchor's paired positive is a revisit: another session's scan,
+#                             or one at least this many frames away in its own (0: any)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
 set -euo pipefail
 if [ $# -ne 1 ]; then
@@ -30,6 +32,7 @@ frames="${FRAMES:-600}"
 step="${STEP:-2}"
 budget_min="${BUDGET_MIN:-75}"
 pos_radius="${POS_RADIUS:-10}"
+positive_gap="${POSITIVE_GAP:-20}"
 for s in $seeds; do
   if [ "$s" -ge 1000 ]; then
     echo "TRAIN_SEEDS: $s is not below 1000 (the seeds from 1000 on are for held-out checks)" >&2
@@ -59,7 +62,7 @@ echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >
 "$bin" train --loss batch-hard --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr 1e-4 --warmup 100 --clip-grad 10 --batch-places 16 \
-  --pos-radius "$pos_radius" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
+  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed 1 \
   --out "$out/run"
 # the checkpoint with the best validation Recall@1 (the latest of equals)

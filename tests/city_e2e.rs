@@ -79,6 +79,13 @@ fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
         let d = &m["by_direction"];
         let n = d["same_direction_queries"].as_u64().unwrap() + d["reverse_queries"].as_u64().unwrap();
         assert_eq!(n, m["num_queries"].as_u64().unwrap(), "every query is a same or a reverse revisit");
+        for (count, recall) in
+            [("same_direction_queries", "recall_at_1_same_direction"), ("reverse_queries", "recall_at_1_reverse")]
+        {
+            let none = d[count].as_u64() == Some(0);
+            assert_eq!(d[recall].is_null(), none, "{recall} is null exactly when there are no {count}: {d}");
+            assert!(none || (0.0..=1.0).contains(&d[recall].as_f64().unwrap()), "{d}");
+        }
         let r1 = m["recall_at_1"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&r1));
     }

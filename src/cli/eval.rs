@@ -100,12 +100,13 @@ fn heading(p: &overlapd::eval::dataset::Pose) -> f64 {
 
 /// Recall@1 split by revisit direction: a query is a same-direction revisit when its nearest
 /// true reference (planar distance) faces within 90 degrees of it, else a reverse revisit.
+/// A direction without queries has no Recall@1 (`null` in report.json).
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
 struct DirectionSplit {
     same_direction_queries: usize,
-    recall_at_1_same_direction: f64,
+    recall_at_1_same_direction: Option<f64>,
     reverse_queries: usize,
-    recall_at_1_reverse: f64,
+    recall_at_1_reverse: Option<f64>,
 }
 
 /// Per query with a true reference: whether the nearest one is a reverse revisit.
@@ -131,7 +132,7 @@ fn direction_split(reverse: &[Option<bool>], truth: &[Vec<usize>], cands: &[Cand
     let recall = |want: bool| {
         let qs: Vec<usize> = (0..reverse.len()).filter(|&i| reverse[i] == Some(want)).collect();
         let hits = qs.iter().filter(|&&i| cands[i].first().is_some_and(|c| truth[i].contains(&c.0))).count();
-        (qs.len(), if qs.is_empty() { 0.0 } else { hits as f64 / qs.len() as f64 })
+        (qs.len(), (!qs.is_empty()).then(|| hits as f64 / qs.len() as f64))
     };
     let ((sn, sr), (rn, rr)) = (recall(false), recall(true));
     DirectionSplit {
@@ -346,9 +347,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     print!("{}", report::table(&scored.iter().map(|s| (s.label.as_str(), &s.metrics)).collect::<Vec<_>>()));
     for s in scored.iter().filter(|s| s.directions.is_some()) {
         let d = s.directions.unwrap();
+        let r = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.4}"));
         println!(
-            "  {:<14} Recall@1 same direction {:.4} ({} queries), reverse {:.4} ({} queries)",
-            s.label, d.recall_at_1_same_direction, d.same_direction_queries, d.recall_at_1_reverse, d.reverse_queries
+            "  {:<14} Recall@1 same direction {} ({} queries), reverse {} ({} queries)",
+            s.label,
+            r(d.recall_at_1_same_direction),
+            d.same_direction_queries,
+            r(d.recall_at_1_reverse),
+            d.reverse_queries
         );
     }
     for (k, v) in &timings {

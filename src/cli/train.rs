@@ -48,6 +48,12 @@ pub struct Args {
     /// batch-hard: frames of a group closer than this (metres) are positives.
     #[arg(long, default_value_t = 7.0)]
     pub pos_radius: f64,
+    /// batch-hard: pair each anchor with a revisit of its place: a frame of another sequence of
+    /// its group, or at least this many frames away in its own (0: any frame within
+    /// --pos-radius but its neighbours). The loss still takes every frame within --pos-radius as
+    /// a positive.
+    #[arg(long, default_value_t = 0)]
+    pub positive_gap: usize,
     /// batch-hard: frames of a group farther than this (metres) are negatives.
     #[arg(long, default_value_t = 20.0)]
     pub neg_radius: f64,
@@ -429,7 +435,7 @@ fn place_set(
             k += 1;
         }
     }
-    Ok(PlaceSet::new(pre.sensor.height, pre.sensor.width, imgs, &frames, a.pos_radius, a.neg_radius))
+    Ok(PlaceSet::new(pre.sensor.height, pre.sensor.width, imgs, &frames, a.pos_radius, a.neg_radius, a.positive_gap))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -497,6 +503,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         o.insert("batch_places".into(), a.batch_places.into());
         o.insert("pos_radius".into(), a.pos_radius.into());
         o.insert("neg_radius".into(), a.neg_radius.into());
+        if a.positive_gap > 0 {
+            o.insert("positive_gap".into(), a.positive_gap.into());
+        }
     }
     // schedule settings, recorded only when used (older checkpoints resume unchanged)
     if a.warmup > 0 {
@@ -564,18 +573,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         anyhow::ensure!(
             anchors > 0,
             "no usable anchors: none of the {} frames has another frame of its group within --pos-radius {} m \
-             (its neighbour frames aside); denser frames, revisits, or sessions of one city in one group",
+             (its neighbour frames aside{}); denser frames, revisits, or sessions of one city in one group",
             p.len(),
-            a.pos_radius
+            a.pos_radius,
+            if a.positive_gap > 2 {
+                format!(", and frames fewer than --positive-gap {} away", a.positive_gap)
+            } else {
+                String::new()
+            }
         );
         log.queries = anchors;
         log.skipped_queries = p.len() - anchors;
         eprintln!(
-            "{} frames in {} groups, {} anchors ({} without a positive within {} m)",
+            "{} frames in {} groups, {} anchors ({} without a {} within {} m)",
             p.len(),
             groups.len(),
             anchors,
             log.skipped_queries,
+            if a.positive_gap > 2 { "revisit" } else { "positive" },
             a.pos_radius
         );
         (None, Some(p), Vec::new())

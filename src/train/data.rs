@@ -111,8 +111,9 @@ pub struct PlaceSet {
     pub position: Vec<[f64; 3]>,
     pub pos_radius: f64,
     pub neg_radius: f64,
-    /// Per frame: the frames a batch may pair it with as its positive (within `pos_radius`, not
-    /// itself or its neighbour frames).
+    /// Per frame: the frames a batch may pair it with as its positive: within `pos_radius`, and
+    /// of another sequence or at least `min_gap` frames away in its own (never itself or its
+    /// neighbour frames).
     pub positives: Vec<Vec<usize>>,
     /// Per group: the frames with at least one positive (the anchors a batch draws from).
     pub anchors: Vec<Vec<usize>>,
@@ -120,6 +121,9 @@ pub struct PlaceSet {
 
 impl PlaceSet {
     /// Indexes frames given per frame as (group, sequence, index in sequence, position).
+    /// `min_gap` above 2 pairs anchors only with revisits: another sequence's frames, or frames of
+    /// a later or earlier pass of the same one (the loss still counts every frame within
+    /// `pos_radius` as a positive).
     pub fn new(
         h: usize,
         w: usize,
@@ -127,7 +131,9 @@ impl PlaceSet {
         frames: &[(usize, usize, usize, [f64; 3])],
         pos_radius: f64,
         neg_radius: f64,
+        min_gap: usize,
     ) -> PlaceSet {
+        let min_gap = min_gap.max(2);
         let n = frames.len();
         let groups = frames.iter().map(|f| f.0 + 1).max().unwrap_or(0);
         let mut positives = vec![Vec::new(); n];
@@ -145,8 +151,8 @@ impl PlaceSet {
                 for dy in -1..=1 {
                     for &j in cells.get(&(g, cx + dx, cy + dy)).map(Vec::as_slice).unwrap_or(&[]) {
                         let o = &frames[j];
-                        let neighbour = o.1 == f.1 && o.2.abs_diff(f.2) <= 1;
-                        if !neighbour && crate::eval::dataset::distance(f.3, o.3) < pos_radius {
+                        let same_pass = o.1 == f.1 && o.2.abs_diff(f.2) < min_gap;
+                        if !same_pass && crate::eval::dataset::distance(f.3, o.3) < pos_radius {
                             positives[i].push(j);
                         }
                     }
@@ -293,7 +299,7 @@ mod tests {
         // two groups of 30 frames 1 m apart on a line (one sequence each)
         let frames: Vec<(usize, usize, usize, [f64; 3])> =
             (0..60).map(|i| (i / 30, i / 30, i % 30, [(i % 30) as f64, 0.0, 0.0])).collect();
-        let s = PlaceSet::new(1, 1, (0..60).map(|i| i as f32).collect(), &frames, 3.0, 8.0);
+        let s = PlaceSet::new(1, 1, (0..60).map(|i| i as f32).collect(), &frames, 3.0, 8.0, 0);
         assert_eq!(s.positives[10], vec![8, 12], "within 3 m, not itself or its neighbours");
         assert_eq!(s.relation(10, 12), Relation::Positive);
         assert_eq!(s.relation(10, 15), Relation::Ignore);
@@ -311,5 +317,30 @@ mod tests {
         u.sort();
         u.dedup();
         assert_eq!(u.len(), 8, "distinct frames");
+    }
+
+    #[test]
+    fn a_positive_gap_pairs_anchors_with_revisits_only() {
+        // one group: sequence 0 drives x = 0..30 and back (frames 0..30, then 30..60 at
+        // x = 29..0), sequence 1 drives x = 0..14 once
+        let mut frames: Vec<(usize, usize, usize, [f64; 3])> =
+            (0..60).map(|i| (0, 0, i, [if i < 30 { i } else { 59 - i } as f64, 0.0, 0.0])).collect();
+        frames.extend((0..15).map(|i| (0, 1, i, [i as f64, 0.5, 0.0])));
+        let s = PlaceSet::new(1, 1, vec![0.0; 75], &frames, 1.6, 8.0, 10);
+        // frame 10 (x = 10): its return pass at x = 9, 10, 11 (frames 50, 49, 48) and sequence
+        // 1's x = 9, 10, 11; never frames 9 or 11 of its own pass
+        assert_eq!(s.positives[10], vec![48, 49, 50, 69, 70, 71]);
+        // frame 29 (the turn) and 30 (x = 29) are one pass: their only revisit is none
+        assert!(s.positives[29].is_empty() && s.positives[30].is_empty());
+        assert!(!s.anchors[0].contains(&29));
+        assert_eq!(s.relation(10, 11), Relation::Positive, "the loss still counts the same pass");
+        let b = s.batch(4, 1, 0, 0);
+        for p in b.chunks(2) {
+            let (a, q) = (frames[p[0]], frames[p[1]]);
+            assert!(a.1 != q.1 || a.2.abs_diff(q.2) >= 10, "pair {a:?} {q:?} is one pass");
+        }
+        // without the gap, the same pass pairs too
+        let any = PlaceSet::new(1, 1, vec![0.0; 75], &frames, 1.6, 8.0, 0);
+        assert!(any.positives[29].contains(&31));
     }
 }
