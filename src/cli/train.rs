@@ -57,6 +57,11 @@ pub struct Args {
     /// batch-hard: frames of a group farther than this (metres) are negatives.
     #[arg(long, default_value_t = 20.0)]
     pub neg_radius: f64,
+    /// Initial NetVLAD clusters: from --init as given (none), or k-means over the NetVLAD input
+    /// features of 100 training images spread over every --train sequence, as the NetVLAD paper
+    /// does (kmeans; the other layers stay as --init has them). Not redone on --resume.
+    #[arg(long, default_value = "none", value_parser = ["none", "kmeans"])]
+    pub vlad_init: String,
     /// Linear learning-rate warm-up over this many steps (0: none).
     #[arg(long, default_value_t = 0)]
     pub warmup: usize,
@@ -184,6 +189,8 @@ struct TrainLog {
     val_recall_at_1_initial: Option<f64>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     val: Vec<ValLog>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    vlad_init: Option<train::vlad_init::VladInit>,
     epochs: Vec<EpochLog>,
     steps: Vec<StepLog>,
 }
@@ -514,6 +521,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.clip_grad > 0.0 {
         settings["clip_grad"] = (a.clip_grad as f64).into();
     }
+    if a.vlad_init != "none" {
+        settings["vlad_init"] = a.vlad_init.clone().into();
+    }
     let (mut trainer, mut pos) = match &a.resume {
         Some(p) => {
             let (t, pos) = train::load_checkpoint(p)?;
@@ -619,6 +629,31 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
         (Some(set), None, queries)
     };
+    if a.vlad_init == "kmeans" && a.resume.is_none() {
+        const IMAGES: usize = 100;
+        let n = set.as_ref().map_or_else(|| places.as_ref().map_or(0, PlaceSet::len), TrainSet::len);
+        let m = IMAGES.min(n);
+        // evenly spaced over all frames, so every sequence contributes
+        let picks: Vec<usize> = (0..m).map(|i| i * n / m).collect();
+        let imgs = match (&set, &places) {
+            (Some(s), _) => s.batch(&picks),
+            (None, Some(p)) => p.inputs(&picks),
+            (None, None) => unreachable!("one kind of training data"),
+        };
+        let t = Instant::now();
+        let (h, w) = (pre.sensor.height, pre.sensor.width);
+        let info =
+            train::vlad_init::kmeans_init(&mut trainer.net, &imgs, m, h, w, a.seed).context("--vlad-init kmeans")?;
+        eprintln!(
+            "NetVLAD clusters from k-means over {} features of {} images: {} rounds, alpha {:.1}, {:.1} s",
+            info.features,
+            info.images,
+            info.iterations,
+            info.alpha,
+            t.elapsed().as_secs_f64()
+        );
+        log.vlad_init = Some(info);
+    }
     let val = a.val.as_ref().map(|d| Validation::open(&a, d, &pre, &limits)).transpose()?;
     if let (Some(v), None) = (&val, log.val_recall_at_1_initial) {
         let r = v.recall_at_1(&trainer.net);
