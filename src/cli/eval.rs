@@ -345,11 +345,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let name = a.seq_dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     println!("{title} on {name} ({} scans)", seq.frames.len());
     print!("{}", report::table(&scored.iter().map(|s| (s.label.as_str(), &s.metrics)).collect::<Vec<_>>()));
+    // the same label column as the table
+    let width = scored.iter().map(|s| s.label.len()).max().unwrap_or(0).max(6);
     for s in scored.iter().filter(|s| s.directions.is_some()) {
         let d = s.directions.unwrap();
         let r = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.4}"));
         println!(
-            "  {:<14} Recall@1 same direction {} ({} queries), reverse {} ({} queries)",
+            "  {:<width$} Recall@1 same direction {} ({} queries), reverse {} ({} queries)",
             s.label,
             r(d.recall_at_1_same_direction),
             d.same_direction_queries,
