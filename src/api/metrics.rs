@@ -98,6 +98,11 @@ impl Metrics {
     }
 }
 
+/// The gRPC code name of the `grpc-status` in headers or trailers, if they carry one.
+fn status_of(h: &http::HeaderMap) -> Option<&'static str> {
+    h.get("grpc-status").and_then(|v| v.to_str().ok()).map(code_name)
+}
+
 /// The gRPC code name of a `grpc-status` header value.
 fn code_name(v: &str) -> &'static str {
     match v.parse::<i32>().map(tonic::Code::from_i32) {
@@ -170,9 +175,7 @@ where
         let this = &mut *self;
         let r = Pin::new(&mut this.inner).poll_frame(cx);
         let code = match &r {
-            Poll::Ready(Some(Ok(frame))) => {
-                frame.trailers_ref().map(|t| t.get("grpc-status").and_then(|v| v.to_str().ok()).map_or("ok", code_name))
-            }
+            Poll::Ready(Some(Ok(frame))) => frame.trailers_ref().map(|t| status_of(t).unwrap_or("ok")),
             Poll::Ready(Some(Err(_))) => Some("transport"),
             Poll::Ready(None) => Some("ok"),
             Poll::Pending => None,
@@ -224,7 +227,7 @@ where
         Box::pin(async move {
             match fut.await {
                 Ok(resp) => {
-                    let at_once = resp.headers().get("grpc-status").and_then(|v| v.to_str().ok()).map(code_name);
+                    let at_once = status_of(resp.headers());
                     let pending = match at_once {
                         Some(code) => {
                             pending.finish(code);

@@ -346,7 +346,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     println!("{title} on {name} ({} scans)", seq.frames.len());
     print!("{}", report::table(&scored.iter().map(|s| (s.label.as_str(), &s.metrics)).collect::<Vec<_>>()));
     // the same label column as the table
-    let width = scored.iter().map(|s| s.label.len()).max().unwrap_or(0).max(6);
+    let width = report::label_width(scored.iter().map(|s| s.label.as_str()));
     for s in scored.iter().filter(|s| s.directions.is_some()) {
         let d = s.directions.unwrap();
         let r = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.4}"));

@@ -577,6 +577,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     log.epochs.retain(|e| e.epoch < pos.epoch);
 
     // the reference tuples (overlap ground truth), or the batch-hard place set (poses)
+    // PlaceSet::new pairs only revisits above a gap of 2 (the neighbour frames are always excluded)
+    let revisits_only = a.positive_gap > 2;
     let (set, places, queries) = if batch_hard {
         let p = place_set(&a, &groups, &seqs, &pre, &limits)?;
         let anchors: usize = p.anchors.iter().map(Vec::len).sum();
@@ -586,7 +588,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
              (its neighbour frames aside{}); denser frames, revisits, or sessions of one city in one group",
             p.len(),
             a.pos_radius,
-            if a.positive_gap > 2 {
+            if revisits_only {
                 format!(", and frames fewer than --positive-gap {} away", a.positive_gap)
             } else {
                 String::new()
@@ -600,7 +602,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             groups.len(),
             anchors,
             log.skipped_queries,
-            if a.positive_gap > 2 { "revisit" } else { "positive" },
+            if revisits_only { "revisit" } else { "positive" },
             a.pos_radius
         );
         (None, Some(p), Vec::new())

@@ -5,10 +5,15 @@ use crate::error::{Error, Result};
 use plotters::prelude::*;
 use std::path::Path;
 
+/// The width of [`table`]'s method column for these labels.
+pub fn label_width<'a>(labels: impl Iterator<Item = &'a str>) -> usize {
+    labels.map(str::len).max().unwrap_or(0).max(6)
+}
+
 /// The paper's table (AUC, F1max, Recall@1, Recall@1%), a row per (label, metrics).
 pub fn table(rows: &[(&str, &LoopClosure)]) -> String {
     let n = rows.first().map_or(1, |r| r.1.recall_at_1_percent_n);
-    let width = rows.iter().map(|r| r.0.len()).max().unwrap_or(0).max(6);
+    let width = label_width(rows.iter().map(|r| r.0));
     let mut out = format!(
         "  {:<width$} {:<10} {:<10} {:<10} {:<12} {}\n",
         "method",
