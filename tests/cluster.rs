@@ -65,7 +65,12 @@ fn stored(s: &Server, map: &str) -> BTreeMap<u64, (u64, Vec<f32>)> {
             let id = p["id"].as_u64().unwrap();
             let (st, full) = s.json("GET", &format!("/v1/places/{id}?include=descriptor"), &null());
             assert_eq!(st, 200, "{full}");
-            let d = full["descriptor"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+            let d = full["descriptor"]
+                .as_array()
+                .unwrap_or_else(|| panic!("place {id}: no descriptor in {full}"))
+                .iter()
+                .map(|v| v.as_f64().unwrap() as f32)
+                .collect();
             out.insert(id, (full["sequence"].as_u64().unwrap(), d));
         }
         cursor = page["next_cursor"].as_u64().unwrap();

@@ -165,6 +165,15 @@ impl Server {
             }
             out
         } else {
+            let declared = head
+                .lines()
+                .find_map(|l| l.strip_prefix("content-length:"))
+                .map(|v| v.trim().parse::<usize>().unwrap());
+            assert!(
+                declared.is_none_or(|n| raw.len() >= n),
+                "{method} {path}: response cut short ({} of {declared:?} body bytes, read {read:?})",
+                raw.len()
+            );
             raw.to_vec()
         };
         let body = String::from_utf8(body).unwrap();
@@ -172,7 +181,10 @@ impl Server {
     }
 
     pub fn json(&self, method: &str, path: &str, body: &serde_json::Value) -> (u16, serde_json::Value) {
-        let (st, b) = self.http(method, path, "application/json", body.to_string().as_bytes());
+        // no body for `null` (a GET or DELETE, as curl sends them): a body the handler never reads can
+        // make the server's close a TCP reset that cuts the response short
+        let bytes = if body.is_null() { Vec::new() } else { body.to_string().into_bytes() };
+        let (st, b) = self.http(method, path, "application/json", &bytes);
         (st, serde_json::from_str(&b).unwrap_or(serde_json::Value::String(b)))
     }
 }
