@@ -660,16 +660,21 @@ impl Engine {
             .collect())
     }
 
-    /// Localizes a KITTI .bin scan: admitted (or refused) before it is decoded.
+    /// Localizes a scan: admitted (or refused) before it is decoded, here or, when the
+    /// transport admitted it before reading it (`pre`), there.
     pub async fn localize_scan(
         self: &Arc<Self>,
         map: &str,
         bytes: Vec<u8>,
         opts: &LocalizeOptions,
+        pre: Option<Admitted>,
     ) -> Result<Vec<Candidate>> {
         Self::validate_options(opts)?;
         self.check_scan_map(map)?;
-        let mut admitted = self.try_admit(bytes.len())?;
+        let mut admitted = match pre {
+            Some(a) => a,
+            None => self.try_admit(bytes.len())?,
+        };
         let img = self.prepare("scan".into(), bytes).await?;
         admitted.bytes = None;
         let d = self.describe(vec![img]).await?;

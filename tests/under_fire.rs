@@ -311,3 +311,144 @@ fn grpc_bad_requests_get_invalid_argument_and_streams_go_on() {
     );
     s.stop();
 }
+
+/// The first bytes of a gRPC `Localize` carrying a scan of `scan_len` bytes: the frame header,
+/// the map field and the scan field's tag and length, then 1 KiB of the scan.
+fn localize_prefix(map: &str, scan_len: usize) -> Vec<u8> {
+    fn varint(mut v: usize, out: &mut Vec<u8>) {
+        while v >= 0x80 {
+            out.push((v as u8 & 0x7f) | 0x80);
+            v >>= 7;
+        }
+        out.push(v as u8);
+    }
+    let mut msg = vec![0x0a];
+    varint(map.len(), &mut msg);
+    msg.extend_from_slice(map.as_bytes());
+    msg.push(0x12);
+    varint(scan_len, &mut msg);
+    let len = msg.len() + scan_len;
+    msg.extend(std::iter::repeat_n(0u8, 1024));
+    let mut out = vec![0u8];
+    out.extend_from_slice(&(len as u32).to_be_bytes());
+    out.extend_from_slice(&msg);
+    out
+}
+
+/// A gRPC `Localize` whose body is sent only in part: the response future (grpc-status is in its
+/// headers or, for a full answer, trailers) and the sender that keeps the stream open.
+async fn partial_localize(
+    s: &Server,
+    map: &str,
+    scan_len: usize,
+) -> (h2::client::ResponseFuture, h2::SendStream<bytes::Bytes>, h2::client::SendRequest<bytes::Bytes>) {
+    let tcp = tokio::net::TcpStream::connect(&s.grpc).await.unwrap();
+    let (client, conn) = h2::client::handshake(tcp).await.unwrap();
+    tokio::spawn(conn);
+    let mut client = client.ready().await.unwrap();
+    let req = http::Request::post(format!("http://{}/overlapd.v1.Places/Localize", s.grpc))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap();
+    let (resp, mut send) = client.send_request(req, false).unwrap();
+    send.send_data(localize_prefix(map, scan_len).into(), false).unwrap();
+    (resp, send, client)
+}
+
+/// The grpc-status of a response: in its headers (an answer at once) or its trailers.
+async fn grpc_status_of(resp: http::Response<h2::RecvStream>) -> (String, String) {
+    let pick = |h: &http::HeaderMap| {
+        h.get("grpc-status").map(|v| {
+            // grpc-message is percent-encoded
+            let raw = h.get("grpc-message").map(|m| m.as_bytes().to_vec()).unwrap_or_default();
+            let mut msg = Vec::new();
+            let mut i = 0;
+            while i < raw.len() {
+                if raw[i] == b'%' && i + 2 < raw.len() {
+                    msg.push(u8::from_str_radix(std::str::from_utf8(&raw[i + 1..i + 3]).unwrap(), 16).unwrap());
+                    i += 3;
+                } else {
+                    msg.push(raw[i]);
+                    i += 1;
+                }
+            }
+            let msg = String::from_utf8(msg).unwrap();
+            (v.to_str().unwrap().to_string(), msg)
+        })
+    };
+    if let Some(s) = pick(resp.headers()) {
+        return s;
+    }
+    let mut body = resp.into_body();
+    while let Some(d) = body.data().await {
+        d.unwrap();
+    }
+    pick(&body.trailers().await.unwrap().expect("trailers")).expect("a grpc-status")
+}
+
+/// With the scan queue full, a scan Localize is refused from its first bytes: 1 KiB of a
+/// declared 40 MB scan is enough for RESOURCE_EXHAUSTED, at once. A scan admitted that way holds
+/// its slot only while its body keeps coming (here it stops: DEADLINE_EXCEEDED after the idle
+/// time), and REST does the same from Content-Length.
+#[test]
+fn a_scan_is_refused_before_its_body_is_read_when_the_queue_is_full() {
+    let b = Backend::sled();
+    let s = Server::on(&b, &["--weights", "random:7", "--queue", "1", "--stream-idle-s", "2"]);
+    let scan = std::fs::read(scan_path("000000")).unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        create_map(&s, "a").await;
+        // the one slot: a scan whose body never finishes
+        let (held, _keep, _c1) = partial_localize(&s, "a", 40 << 20).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let t = Instant::now();
+        let (refused, _keep2, _c2) = partial_localize(&s, "a", 40 << 20).await;
+        let resp = tokio::time::timeout(Duration::from_secs(1), refused)
+            .await
+            .expect("refused without waiting for the rest of the body")
+            .unwrap();
+        let (code, msg) = grpc_status_of(resp).await;
+        assert_eq!(code, "8", "RESOURCE_EXHAUSTED: {msg}");
+        assert!(msg.contains("retry"), "{msg}");
+        assert!(t.elapsed() < Duration::from_secs(1));
+        // REST, from Content-Length, while the slot is still held
+        let http_addr = s.http.clone();
+        let rest = tokio::task::spawn_blocking(move || {
+            use std::io::{Read, Write};
+            let mut tcp = std::net::TcpStream::connect(&http_addr).unwrap();
+            tcp.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+            write!(
+                tcp,
+                "POST /v1/maps/a/localize HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n\
+                 Content-Length: {}\r\n\r\n",
+                40 << 20
+            )
+            .unwrap();
+            tcp.write_all(&[0u8; 1024]).unwrap();
+            let mut buf = vec![0u8; 4096];
+            let n = tcp.read(&mut buf).expect("an answer before the body is sent");
+            String::from_utf8_lossy(&buf[..n]).to_string()
+        })
+        .await
+        .unwrap();
+        assert!(rest.starts_with("HTTP/1.1 429"), "{rest}");
+        assert!(rest.contains("resource_exhausted"), "{rest}");
+        // the held scan's body stopped: the call ends after the idle time and frees the slot
+        let resp = tokio::time::timeout(Duration::from_secs(5), held).await.expect("the held call ends").unwrap();
+        let (code, msg) = grpc_status_of(resp).await;
+        assert_eq!(code, "4", "DEADLINE_EXCEEDED: {msg}");
+        assert!(msg.contains("did not arrive"), "{msg}");
+        let mut c = places_client(&s, false).await;
+        let r = c
+            .localize(pb::LocalizeRequest {
+                map: "a".into(),
+                query: Some(pb::localize_request::Query::Scan(scan.clone())),
+                k: Some(1),
+                ..Default::default()
+            })
+            .await;
+        assert!(r.is_ok(), "the slot is free again: {r:?}");
+    });
+    s.stop();
+}

@@ -2,7 +2,7 @@
 
 use super::grpc_status;
 use super::pb::{self, maps_server::Maps, places_server::Places};
-use crate::engine::{Candidate, Engine, LocalizeOptions};
+use crate::engine::{Admitted, Candidate, Engine, LocalizeOptions};
 use crate::error::Error;
 use crate::store::{MapRecord, PlaceMeta, PlaceRecord};
 use std::pin::Pin;
@@ -103,10 +103,14 @@ fn options(r: &pb::LocalizeRequest) -> LocalizeOptions {
     }
 }
 
-async fn localize_one(engine: &Arc<Engine>, r: pb::LocalizeRequest) -> crate::Result<pb::LocalizeResponse> {
+async fn localize_one(
+    engine: &Arc<Engine>,
+    r: pb::LocalizeRequest,
+    pre: Option<Admitted>,
+) -> crate::Result<pb::LocalizeResponse> {
     let opts = options(&r);
     let c = match r.query {
-        Some(pb::localize_request::Query::Scan(bytes)) => engine.localize_scan(&r.map, bytes, &opts).await,
+        Some(pb::localize_request::Query::Scan(bytes)) => engine.localize_scan(&r.map, bytes, &opts, pre).await,
         Some(pb::localize_request::Query::Descriptor(d)) => {
             engine.localize_descriptor(&r.map, d.values, d.fingerprint, opts.clone()).await
         }
@@ -192,7 +196,9 @@ impl Places for Service {
     }
 
     async fn localize(&self, r: Request<pb::LocalizeRequest>) -> Result<Response<pb::LocalizeResponse>, Status> {
-        Ok(Response::new(localize_one(&self.engine, r.into_inner()).await.map_err(|e| grpc_status(&e))?))
+        // a scan the admission layer let in before its body was read
+        let pre = r.extensions().get::<super::admission::PreAdmitted>().and_then(|p| p.take());
+        Ok(Response::new(localize_one(&self.engine, r.into_inner(), pre).await.map_err(|e| grpc_status(&e))?))
     }
 
     type LocalizeStreamStream = LocalizeStream;
@@ -208,7 +214,7 @@ impl Places for Service {
             // only a broken stream (transport, undecodable message) ends it
             while let Some(req) = input.next().await {
                 let reply = match req {
-                    Ok(req) => Ok(localize_one(&engine, req).await.unwrap_or_else(|e| {
+                    Ok(req) => Ok(localize_one(&engine, req, None).await.unwrap_or_else(|e| {
                         let status = grpc_status(&e);
                         pb::LocalizeResponse {
                             candidates: Vec::new(),

@@ -2,6 +2,7 @@
 //! handler validates the request's shape, calls the engine, converts the reply. The engine's one
 //! error type maps to gRPC codes and HTTP statuses in one exhaustive function each.
 
+pub mod admission;
 pub mod codec;
 pub mod grpc;
 pub mod metrics;

@@ -59,6 +59,7 @@ impl IntoResponse for ApiError {
             StatusCode::PAYLOAD_TOO_LARGE => "payload_too_large",
             StatusCode::UNSUPPORTED_MEDIA_TYPE => "unsupported_media_type",
             StatusCode::METHOD_NOT_ALLOWED => "method_not_allowed",
+            StatusCode::REQUEST_TIMEOUT => "deadline_exceeded",
             _ => "internal",
         });
         let body = ErrorOut { error: ErrorDetail { code: code.into(), message: self.1 } };
@@ -546,7 +547,8 @@ struct LocalizeJson {
         (Vec<u8> = "application/octet-stream")),
         description = "a descriptor query as JSON (options in the body), or a scan (options as query parameters)"),
     responses((status = 200, body = LocalizeOut), (status = 400, body = ErrorOut), (status = 404, body = ErrorOut),
-        (status = 409, body = ErrorOut), (status = 413, body = ErrorOut), (status = 429, body = ErrorOut)))]
+        (status = 408, body = ErrorOut), (status = 409, body = ErrorOut), (status = 413, body = ErrorOut),
+        (status = 429, body = ErrorOut)))]
 async fn localize(
     State(s): State<AppState>,
     ApiPath(map): ApiPath<String>,
@@ -556,16 +558,33 @@ async fn localize(
 ) -> ApiResult<Json<LocalizeOut>> {
     let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
     if ct.starts_with("application/octet-stream") {
-        let body = axum::body::to_bytes(req.into_body(), s.body_limit).await.map_err(|_| {
-            rejection(StatusCode::PAYLOAD_TOO_LARGE, format!("body larger than the limit of {} bytes", s.body_limit))
-        })?;
         let prior = match (q.x, q.y, q.radius_m) {
             (Some(x), Some(y), Some(r)) => Some(engine::Prior { x, y, radius_m: r }),
             (None, None, None) => None,
             _ => return Err(Error::invalid("prior", "give x, y and radius_m together").into()),
         };
+        // a scan that says its size is admitted (or refused, 429) before its body is read; it
+        // then holds its slot while the body arrives, for at most the stream idle time
+        let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok());
+        let pre = declared.filter(|n| *n <= s.body_limit).map(|n| s.engine.try_admit(n)).transpose()?;
+        let too_large = || {
+            rejection(StatusCode::PAYLOAD_TOO_LARGE, format!("body larger than the limit of {} bytes", s.body_limit))
+        };
+        let read = axum::body::to_bytes(req.into_body(), s.body_limit);
+        let body = match pre {
+            None => read.await.map_err(|_| too_large())?,
+            Some(_) => tokio::time::timeout(s.engine.stream_idle(), read)
+                .await
+                .map_err(|_| {
+                    rejection(
+                        StatusCode::REQUEST_TIMEOUT,
+                        format!("the scan body did not arrive within {} s", s.engine.stream_idle().as_secs()),
+                    )
+                })?
+                .map_err(|_| too_large())?,
+        };
         let opts = LocalizeOptions { k: q.k, prior, exclude_session: q.exclude_session, loop_exclusion: None };
-        let c = s.engine.localize_scan(&map, body.to_vec(), &opts).await?;
+        let c = s.engine.localize_scan(&map, body.to_vec(), &opts, pre).await?;
         return Ok(Json(LocalizeOut::new(c)));
     }
     if !q.is_empty() {

@@ -222,6 +222,8 @@ async fn serve(
     let grpc = tonic::transport::Server::builder()
         .layer(trace)
         .layer(overlapd::api::metrics::GrpcMetricsLayer(metrics.clone()))
+        // a scan is admitted or refused from its first bytes, before the rest is read
+        .layer(overlapd::api::admission::ScanAdmissionLayer(engine.clone()))
         .add_service(health)
         .add_service(reflection_v1)
         .add_service(reflection_v1a)

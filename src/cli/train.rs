@@ -9,7 +9,7 @@ use overlapd::eval::{metrics, report};
 use overlapd::index::Index;
 use overlapd::model::{Model, Network, Weights, WeightsSpec, Workspace, DESC_DIM};
 use overlapd::scan::{DecodeLimits, Preprocess};
-use overlapd::train::{self, Adam, PlaceSet, Position, TrainSet, Trainer};
+use overlapd::train::{self, schedule, Adam, PlaceSet, Position, TrainSet, Trainer};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -65,6 +65,12 @@ pub struct Args {
     /// Linear learning-rate warm-up over this many steps (0: none).
     #[arg(long, default_value_t = 0)]
     pub warmup: usize,
+    /// Decay the learning rate to zero by the end of the run (none, linear or cosine): the
+    /// planned steps (--epochs x batches per epoch) or, with --max-minutes, that time, whichever
+    /// comes first. Under a time budget the schedule follows the clock, so it anneals on a slow
+    /// machine and a fast one alike; a resumed run's clock starts again.
+    #[arg(long, default_value = "none", value_parser = ["none", "linear", "cosine"])]
+    pub lr_decay: String,
     /// Clip the gradient to this global L2 norm (0: no clipping).
     #[arg(long, default_value_t = 0.0)]
     pub clip_grad: f32,
@@ -521,6 +527,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.clip_grad > 0.0 {
         settings["clip_grad"] = (a.clip_grad as f64).into();
     }
+    if a.lr_decay != "none" {
+        settings["lr_decay"] = a.lr_decay.clone().into();
+    }
     if a.vlad_init != "none" {
         settings["vlad_init"] = a.vlad_init.clone().into();
     }
@@ -530,7 +539,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let mut old = pos.settings.clone();
             let mut new = settings.clone();
             // the schedule may change on resume; the data and tuple draws may not
-            for k in ["lr", "lr_step", "lr_gamma", "warmup", "clip_grad"] {
+            for k in ["lr", "lr_step", "lr_gamma", "warmup", "clip_grad", "lr_decay"] {
                 old.as_object_mut().map(|o| o.remove(k));
                 new.as_object_mut().map(|o| o.remove(k));
             }
@@ -679,6 +688,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let (h, w) = (pre.sensor.height, pre.sensor.width);
     let clip = (a.clip_grad > 0.0).then_some(a.clip_grad);
+    let decay = schedule::Decay::parse(&a.lr_decay).expect("clap checks --lr-decay");
+    let planned_steps = (a.epochs * per_epoch) as u64;
     let started = Instant::now();
     while pos.epoch < a.epochs {
         let epoch = pos.epoch;
@@ -707,11 +718,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 // the conventional status of a run stopped by SIGINT
                 std::process::exit(130);
             }
-            // linear warm-up over the first --warmup optimizer steps
-            let step_lr = match a.warmup {
-                0 => lr,
-                n => lr * ((trainer.adam.step + 1) as f64 / n as f64).min(1.0),
-            };
+            // linear warm-up over the first --warmup optimizer steps, then --lr-decay
+            let progress = schedule::progress(
+                trainer.adam.step,
+                planned_steps,
+                started.elapsed().as_secs_f64(),
+                (a.max_minutes > 0.0).then_some(a.max_minutes * 60.0),
+            );
+            let step_lr = schedule::learning_rate(lr, trainer.adam.step, a.warmup, decay, progress);
             trainer.adam.lr = step_lr;
             let (s, active) = match (&set, &places) {
                 (Some(set), _) => {
@@ -769,6 +783,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         pb.finish_and_clear();
         if out_of_time {
+            // the last weights are validated too (with --lr-decay they are the most annealed), so
+            // a recipe choosing the best validated checkpoint can choose them
+            if let Some(v) = val.as_ref().filter(|_| log.val.last().is_none_or(|l| l.step != trainer.adam.step)) {
+                let r = v.recall_at_1(&trainer.net);
+                eprintln!("step {}: validation Recall@1 {r:.4}", trainer.adam.step);
+                log.val.push(ValLog {
+                    step: trainer.adam.step,
+                    epoch,
+                    tuple: pos.tuple,
+                    recall_at_1: r,
+                    elapsed_s: started.elapsed().as_secs_f64(),
+                });
+            }
             let weights = trainer.net.to_weights("train", false);
             let path = a.out.join(format!("step-{:06}.safetensors", trainer.adam.step));
             weights.save_safetensors(&path)?;

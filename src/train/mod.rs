@@ -9,6 +9,7 @@
 pub mod adam;
 pub mod data;
 pub mod loss;
+pub mod schedule;
 pub mod vlad_init;
 
 pub use adam::Adam;
