@@ -6,7 +6,7 @@ use crate::model::{pickle, Weights};
 use crate::scan::{decode, project, DecodeLimits, Decoded, Preprocess, ScanFormat};
 
 /// The formats the fuzzers cover, by target name.
-pub const TARGETS: &[&str] = &["scan_bin", "scan_pcd", "scan_npy", "pickle", "weights"];
+pub const TARGETS: &[&str] = &["scan_bin", "scan_pcd", "scan_npy", "pickle", "weights", "grpc_peek"];
 
 /// Limits small enough that a fuzzer iterates quickly, large enough for real inputs.
 fn limits() -> DecodeLimits {
@@ -37,6 +37,19 @@ pub fn weights(data: &[u8]) {
     let _ = Weights::from_bytes("fuzz", data.to_vec());
 }
 
+/// The first bytes of a gRPC `Localize` body through the admission layer's reader, as a prefix
+/// and as the whole body; a scan it finds in a prefix it also finds with more bytes.
+pub fn grpc_peek(data: &[u8]) {
+    use crate::api::admission::{peek, Peek};
+    let whole = peek(data, true);
+    assert_ne!(whole, Peek::More, "a complete body needs no more bytes");
+    for cut in [data.len() / 2, data.len().saturating_sub(1)] {
+        if let Peek::Scan(n) = peek(&data[..cut], false) {
+            assert_eq!(whole, Peek::Scan(n), "prefix of {cut} bytes");
+        }
+    }
+}
+
 /// Runs target `name` on `data` (the smoke test's dispatch).
 pub fn run(name: &str, data: &[u8]) {
     match name {
@@ -45,6 +58,7 @@ pub fn run(name: &str, data: &[u8]) {
         "scan_npy" => scan(ScanFormat::Npy, data),
         "pickle" => unpickle(data),
         "weights" => weights(data),
+        "grpc_peek" => grpc_peek(data),
         other => panic!("no fuzz target {other}"),
     }
 }

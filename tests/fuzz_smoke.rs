@@ -92,6 +92,31 @@ fn seeds(target: &str) -> Vec<Vec<u8>> {
         }
         "pickle" => vec![golden_pickle()],
         "weights" => vec![small_checkpoint(&golden_pickle()), small_safetensors()],
+        "grpc_peek" => {
+            use overlapd::api::pb::{self, localize_request::Query};
+            use prost::Message;
+            let framed = |r: pb::LocalizeRequest| {
+                let m = r.encode_to_vec();
+                let mut out = vec![0u8];
+                out.extend_from_slice(&(m.len() as u32).to_be_bytes());
+                out.extend_from_slice(&m);
+                out.truncate(600);
+                out
+            };
+            let scan = pb::LocalizeRequest {
+                map: "city".into(),
+                query: Some(Query::Scan(scan[..4096].to_vec())),
+                k: Some(3),
+                ..Default::default()
+            };
+            let desc = pb::LocalizeRequest {
+                map: "city".into(),
+                query: Some(Query::Descriptor(pb::DescriptorQuery { values: vec![0.0625; 256], fingerprint: "f".into() })),
+                exclude_session: "s1".into(),
+                ..Default::default()
+            };
+            vec![framed(scan), framed(desc)]
+        }
         other => panic!("no seeds for {other}"),
     }
 }
