@@ -8,6 +8,8 @@
 //! `cargo bench --bench service` prints one JSON object with a `sled` and a `postgres` part. The
 //! PostgreSQL part runs on a throw-away cluster (tests/common/pg.rs), or on an empty database given
 //! with `cargo bench --bench service -- --store postgres://USER@HOST:PORT/DB`.
+//! `OVERLAPD_SERVER_BIN=PATH` runs the suites against another build of `overlapd` (to compare two
+//! builds in one session); the clients are this build's.
 
 #[path = "../tests/common/server.rs"]
 mod server;
@@ -184,6 +186,32 @@ fn suite(
     out
 }
 
+/// 200 descriptor localizes to the big map, 10 ms apart: (median, p99) ms.
+async fn descriptor_probe(url: String) -> (f64, f64) {
+    let mut c = pb::places_client::PlacesClient::connect(url).await.unwrap();
+    let mut lat = Vec::new();
+    for i in 0..200u64 {
+        let t = Instant::now();
+        c.localize(descriptor_query(unit(i * 31 % 100_000))).await.unwrap();
+        lat.push(t.elapsed().as_secs_f64() * 1e3);
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    lat.sort_by(|a, b| a.total_cmp(b));
+    (lat[lat.len() / 2], lat[lat.len() * 99 / 100])
+}
+
+/// CPU seconds (user + system) a process has used so far, from /proc.
+fn cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // the fields after the command name, which is in parentheses and may hold spaces
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of stat(5), 12 and 13 after the name and state
+    let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
+    // SAFETY: sysconf has no preconditions
+    ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64
+}
+
 /// Scans localized by 1 client, then by 2 clients back to back (inference saturated), then by 50
 /// clients that retry on RESOURCE_EXHAUSTED as fast as they can, while descriptor localizes to the
 /// big map measure their latency; and the server's
@@ -205,21 +233,18 @@ fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
         query: Some(pb::localize_request::Query::Scan(scan)),
         ..Default::default()
     };
-    let descriptor_latencies = |c: pb::places_client::PlacesClient<tonic::transport::Channel>| async move {
-        let mut c = c;
-        let mut lat = Vec::new();
-        for i in 0..200u64 {
-            let t = Instant::now();
-            c.localize(descriptor_query(unit(i * 31 % 100_000))).await.unwrap();
-            lat.push(t.elapsed().as_secs_f64() * 1e3);
-            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
-        }
-        lat.sort_by(|a, b| a.total_cmp(b));
-        (lat[lat.len() / 2], lat[lat.len() * 99 / 100])
+    // timed from a client of its own, on its own thread and runtime, so that it does not queue
+    // behind the flooding clients' tasks in this process
+    let descriptor_latencies = |url: String| async move {
+        let probe = std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            rt.block_on(descriptor_probe(url))
+        });
+        tokio::task::spawn_blocking(move || probe.join().unwrap()).await.unwrap()
     };
     rt.block_on(async {
         let c = pb::places_client::PlacesClient::connect(url.clone()).await.unwrap();
-        let quiet = descriptor_latencies(c.clone()).await;
+        let quiet = descriptor_latencies(url.clone()).await;
         // one client, back to back
         let t = Instant::now();
         let mut one = c.clone();
@@ -241,7 +266,7 @@ fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
             })
             .collect();
         tokio::time::sleep(std::time::Duration::from_millis(500)).await;
-        let saturated = descriptor_latencies(c.clone()).await;
+        let saturated = descriptor_latencies(url.clone()).await;
         stop_sat.store(true, std::sync::atomic::Ordering::Relaxed);
         for h in busy {
             h.await.unwrap();
@@ -271,9 +296,15 @@ fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
             .collect();
         tokio::time::sleep(std::time::Duration::from_secs(1)).await;
         let (d0, t0) = (done.load(std::sync::atomic::Ordering::Relaxed), Instant::now());
-        let loaded = descriptor_latencies(c.clone()).await;
-        let overloaded_per_s =
-            (done.load(std::sync::atomic::Ordering::Relaxed) - d0) as f64 / t0.elapsed().as_secs_f64();
+        let r0 = refused.load(std::sync::atomic::Ordering::Relaxed);
+        let (server_cpu0, clients_cpu0) = (cpu_s(s.child.id()), cpu_s(std::process::id()));
+        let loaded = descriptor_latencies(url.clone()).await;
+        let flood_s = t0.elapsed().as_secs_f64();
+        let overloaded_per_s = (done.load(std::sync::atomic::Ordering::Relaxed) - d0) as f64 / flood_s;
+        // who spends the two cores while the descriptor localizes are timed
+        let server_cpu = cpu_s(s.child.id()) - server_cpu0;
+        let clients_cpu = cpu_s(std::process::id()) - clients_cpu0;
+        let refused_timed = refused.load(std::sync::atomic::Ordering::Relaxed) - r0;
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         for h in clients {
             h.await.unwrap();
@@ -285,6 +316,8 @@ fn overload(rt: &tokio::runtime::Runtime, s: &Server) -> serde_json::Value {
             "scans_per_s_one_client": one_per_s,
             "scans_per_s_50_retrying_clients": overloaded_per_s,
             "refused": refused.load(std::sync::atomic::Ordering::Relaxed),
+            "timed_flood": {"seconds": flood_s, "refused": refused_timed,
+                "server_cpu_s": server_cpu, "bench_clients_cpu_s": clients_cpu},
             "descriptor_localize_ms_quiet": {"median": quiet.0, "p99": quiet.1},
             "descriptor_localize_ms_inference_saturated": {"median": saturated.0, "p99": saturated.1},
             "descriptor_localize_ms_under_scan_overload": {"median": loaded.0, "p99": loaded.1},

@@ -82,7 +82,9 @@ impl Server {
     /// Spawns `overlapd serve` with these flags (the store's among them).
     pub fn with_args(args: &[String]) -> Server {
         let t = Instant::now();
-        let mut child = Command::new(env!("CARGO_BIN_EXE_overlapd"))
+        // OVERLAPD_SERVER_BIN: another build of the server (a benchmark comparing two builds)
+        let bin = std::env::var_os("OVERLAPD_SERVER_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_overlapd").into());
+        let mut child = Command::new(bin)
             .args(["serve", "--grpc-listen", "127.0.0.1:0", "--http-listen", "127.0.0.1:0"])
             .args(args)
             .env("OVERLAPD_LOG", "warn")
