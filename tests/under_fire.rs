@@ -438,7 +438,7 @@ fn a_scan_is_refused_before_its_body_is_read_when_the_queue_is_full() {
         let resp = tokio::time::timeout(Duration::from_secs(5), held).await.expect("the held call ends").unwrap();
         let (code, msg) = grpc_status_of(resp).await;
         assert_eq!(code, "4", "DEADLINE_EXCEEDED: {msg}");
-        assert!(msg.contains("did not arrive"), "{msg}");
+        assert!(msg.contains("body stopped"), "{msg}");
         let mut c = places_client(&s, false).await;
         let r = c
             .localize(pb::LocalizeRequest {

@@ -8,8 +8,8 @@
 //! a scan, it takes an engine admission for the scan's size and hands it to the handler in the
 //! request's extensions ([`PreAdmitted`]); everything else (descriptor queries, compressed
 //! messages, fields in another order) passes through untouched and is admitted by the engine as
-//! before. A scan admitted here holds its slot while its body arrives, so the rest of the body
-//! must arrive within the stream idle time or the call fails, freeing the slot.
+//! before. A scan admitted here holds its slot while its body arrives, so a body that stops (nothing
+//! of it for the stream idle time) fails the call, freeing the slot.
 
 use crate::engine::{Admitted, Engine};
 use bytes::{Bytes, BytesMut};
@@ -211,19 +211,19 @@ where
                     Err(e) => return Ok(super::grpc_status(&e).into_http()),
                 }
             }
-            let body = Replay { held, rest: body, ended, deadline: deadline.map(|d| Box::pin(tokio::time::sleep(d))) };
+            let body = Replay { held, rest: body, ended, idle: deadline.map(|d| (d, Box::pin(tokio::time::sleep(d)))) };
             inner.call(http::Request::from_parts(parts, tonic::body::Body::new(body))).await
         })
     }
 }
 
-/// The body again: the frames read while peeking, then the rest, which must end before the
-/// deadline when there is one.
+/// The body again: the frames read while peeking, then the rest; with `idle`, the rest fails
+/// when nothing of it arrives for that long.
 struct Replay {
     held: VecDeque<Result<Frame<Bytes>, tonic::Status>>,
     rest: tonic::body::Body,
     ended: bool,
-    deadline: Option<Pin<Box<tokio::time::Sleep>>>,
+    idle: Option<(std::time::Duration, Pin<Box<tokio::time::Sleep>>)>,
 }
 
 impl Body for Replay {
@@ -241,15 +241,20 @@ impl Body for Replay {
         let r = Pin::new(&mut this.rest).poll_frame(cx);
         match &r {
             Poll::Ready(None) | Poll::Ready(Some(Err(_))) => this.ended = true,
-            Poll::Ready(Some(Ok(_))) => {}
+            Poll::Ready(Some(Ok(_))) => {
+                if let Some((idle, sleep)) = this.idle.as_mut() {
+                    sleep.as_mut().reset(tokio::time::Instant::now() + *idle);
+                }
+            }
             Poll::Pending => {
-                if let Some(d) = this.deadline.as_mut() {
-                    if d.as_mut().poll(cx).is_ready() {
+                if let Some((idle, sleep)) = this.idle.as_mut() {
+                    if sleep.as_mut().poll(cx).is_ready() {
                         this.ended = true;
-                        return Poll::Ready(Some(Err(tonic::Status::deadline_exceeded(
-                            "the scan was admitted but its body did not arrive within the stream idle time \
-                             (--stream-idle-s); send the whole message at once",
-                        )
+                        return Poll::Ready(Some(Err(tonic::Status::deadline_exceeded(format!(
+                            "the scan was admitted but its body stopped: nothing of it arrived for {} s \
+                             (--stream-idle-s)",
+                            idle.as_secs()
+                        ))
                         .into())));
                     }
                 }

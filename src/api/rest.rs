@@ -541,6 +541,43 @@ struct LocalizeJson {
     loop_exclusion: Option<LoopExclusion>,
 }
 
+/// Reads a body of at most `limit` bytes (413 beyond); with `idle`, 408 when nothing of it
+/// arrives for that long.
+async fn read_body(body: axum::body::Body, limit: usize, idle: Option<std::time::Duration>) -> ApiResult<Vec<u8>> {
+    use http_body::Body as _;
+    let too_large = || rejection(StatusCode::PAYLOAD_TOO_LARGE, format!("body larger than the limit of {limit} bytes"));
+    let mut body = std::pin::pin!(body);
+    let mut out = Vec::new();
+    loop {
+        let next = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx));
+        let frame = match idle {
+            None => next.await,
+            Some(idle) => tokio::time::timeout(idle, next).await.map_err(|_| {
+                rejection(
+                    StatusCode::REQUEST_TIMEOUT,
+                    format!(
+                        "the scan's body stopped: nothing of it arrived for {} s (--stream-idle-s)",
+                        idle.as_secs()
+                    ),
+                )
+            })?,
+        };
+        match frame {
+            None => return Ok(out),
+            // the server's body limit ends the body with an error
+            Some(Err(_)) => return Err(too_large()),
+            Some(Ok(f)) => {
+                if let Ok(d) = f.into_data() {
+                    if out.len() + d.len() > limit {
+                        return Err(too_large());
+                    }
+                    out.extend_from_slice(&d);
+                }
+            }
+        }
+    }
+}
+
 #[utoipa::path(post, path = "/v1/maps/{map}/localize", params(("map" = String, Path), LocalizeParams),
     request_body(content(
         (LocalizeJson = "application/json"),
@@ -564,27 +601,14 @@ async fn localize(
             _ => return Err(Error::invalid("prior", "give x, y and radius_m together").into()),
         };
         // a scan that says its size is admitted (or refused, 429) before its body is read; it
-        // then holds its slot while the body arrives, for at most the stream idle time
+        // then holds its slot while the body arrives, until nothing of it comes for the stream
+        // idle time
         let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<usize>().ok());
         let pre = declared.filter(|n| *n <= s.body_limit).map(|n| s.engine.try_admit(n)).transpose()?;
-        let too_large = || {
-            rejection(StatusCode::PAYLOAD_TOO_LARGE, format!("body larger than the limit of {} bytes", s.body_limit))
-        };
-        let read = axum::body::to_bytes(req.into_body(), s.body_limit);
-        let body = match pre {
-            None => read.await.map_err(|_| too_large())?,
-            Some(_) => tokio::time::timeout(s.engine.stream_idle(), read)
-                .await
-                .map_err(|_| {
-                    rejection(
-                        StatusCode::REQUEST_TIMEOUT,
-                        format!("the scan body did not arrive within {} s", s.engine.stream_idle().as_secs()),
-                    )
-                })?
-                .map_err(|_| too_large())?,
-        };
+        let idle = pre.as_ref().map(|_| s.engine.stream_idle());
+        let body = read_body(req.into_body(), s.body_limit, idle).await?;
         let opts = LocalizeOptions { k: q.k, prior, exclude_session: q.exclude_session, loop_exclusion: None };
-        let c = s.engine.localize_scan(&map, body.to_vec(), &opts, pre).await?;
+        let c = s.engine.localize_scan(&map, body, &opts, pre).await?;
         return Ok(Json(LocalizeOut::new(c)));
     }
     if !q.is_empty() {
