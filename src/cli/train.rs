@@ -175,6 +175,24 @@ struct ValLog {
     elapsed_s: f64,
 }
 
+impl ValLog {
+    /// Validates the network as it is now, at `tuple` of `epoch`.
+    fn now(v: &Validation, trainer: &Trainer, epoch: usize, tuple: usize, started: Instant) -> ValLog {
+        ValLog {
+            step: trainer.adam.step,
+            epoch,
+            tuple,
+            recall_at_1: v.recall_at_1(&trainer.net),
+            elapsed_s: started.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// The progress line.
+    fn line(&self) -> String {
+        format!("step {}: validation Recall@1 {:.4}", self.step, self.recall_at_1)
+    }
+}
+
 #[derive(serde::Serialize, serde::Deserialize, Clone)]
 struct EpochLog {
     epoch: usize,
@@ -765,15 +783,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             ));
             pb.inc(1);
             if let Some(v) = val.as_ref().filter(|_| a.val_every > 0 && trainer.adam.step % a.val_every as u64 == 0) {
-                let r = v.recall_at_1(&trainer.net);
-                pb.println(format!("step {}: validation Recall@1 {r:.4}", trainer.adam.step));
-                log.val.push(ValLog {
-                    step: trainer.adam.step,
-                    epoch,
-                    tuple: pos.tuple,
-                    recall_at_1: r,
-                    elapsed_s: started.elapsed().as_secs_f64(),
-                });
+                let row = ValLog::now(v, &trainer, epoch, pos.tuple, started);
+                pb.println(row.line());
+                log.val.push(row);
                 // a checkpoint at every validation, so the best one can be kept
                 let weights = trainer.net.to_weights("train", false);
                 weights.save_safetensors(&a.out.join(format!("step-{:06}.safetensors", trainer.adam.step)))?;
@@ -786,15 +798,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             // the last weights are validated too (with --lr-decay they are the most annealed), so
             // a recipe choosing the best validated checkpoint can choose them
             if let Some(v) = val.as_ref().filter(|_| log.val.last().is_none_or(|l| l.step != trainer.adam.step)) {
-                let r = v.recall_at_1(&trainer.net);
-                eprintln!("step {}: validation Recall@1 {r:.4}", trainer.adam.step);
-                log.val.push(ValLog {
-                    step: trainer.adam.step,
-                    epoch,
-                    tuple: pos.tuple,
-                    recall_at_1: r,
-                    elapsed_s: started.elapsed().as_secs_f64(),
-                });
+                let row = ValLog::now(v, &trainer, epoch, pos.tuple, started);
+                eprintln!("{}", row.line());
+                log.val.push(row);
             }
             let weights = trainer.net.to_weights("train", false);
             let path = a.out.join(format!("step-{:06}.safetensors", trainer.adam.step));
