@@ -356,35 +356,17 @@ async fn partial_localize(
     (resp, send, client)
 }
 
-/// The grpc-status of a response: in its headers (an answer at once) or its trailers.
-async fn grpc_status_of(resp: http::Response<h2::RecvStream>) -> (String, String) {
-    let pick = |h: &http::HeaderMap| {
-        h.get("grpc-status").map(|v| {
-            // grpc-message is percent-encoded
-            let raw = h.get("grpc-message").map(|m| m.as_bytes().to_vec()).unwrap_or_default();
-            let mut msg = Vec::new();
-            let mut i = 0;
-            while i < raw.len() {
-                if raw[i] == b'%' && i + 2 < raw.len() {
-                    msg.push(u8::from_str_radix(std::str::from_utf8(&raw[i + 1..i + 3]).unwrap(), 16).unwrap());
-                    i += 3;
-                } else {
-                    msg.push(raw[i]);
-                    i += 1;
-                }
-            }
-            let msg = String::from_utf8(msg).unwrap();
-            (v.to_str().unwrap().to_string(), msg)
-        })
-    };
-    if let Some(s) = pick(resp.headers()) {
+/// The gRPC status of a response: in its headers (an answer at once) or its trailers (tonic
+/// reads `grpc-status` and decodes the percent-encoded `grpc-message`).
+async fn grpc_status_of(resp: http::Response<h2::RecvStream>) -> tonic::Status {
+    if let Some(s) = tonic::Status::from_header_map(resp.headers()) {
         return s;
     }
     let mut body = resp.into_body();
     while let Some(d) = body.data().await {
         d.unwrap();
     }
-    pick(&body.trailers().await.unwrap().expect("trailers")).expect("a grpc-status")
+    tonic::Status::from_header_map(&body.trailers().await.unwrap().expect("trailers")).expect("a grpc-status")
 }
 
 /// With the scan queue full, a scan Localize is refused from its first bytes: 1 KiB of a
@@ -408,9 +390,9 @@ fn a_scan_is_refused_before_its_body_is_read_when_the_queue_is_full() {
             .await
             .expect("refused without waiting for the rest of the body")
             .unwrap();
-        let (code, msg) = grpc_status_of(resp).await;
-        assert_eq!(code, "8", "RESOURCE_EXHAUSTED: {msg}");
-        assert!(msg.contains("retry"), "{msg}");
+        let st = grpc_status_of(resp).await;
+        assert_eq!(st.code(), tonic::Code::ResourceExhausted, "{st:?}");
+        assert!(st.message().contains("retry"), "{st:?}");
         assert!(t.elapsed() < Duration::from_secs(1));
         // REST, from Content-Length, while the slot is still held
         let http_addr = s.http.clone();
@@ -436,9 +418,9 @@ fn a_scan_is_refused_before_its_body_is_read_when_the_queue_is_full() {
         assert!(rest.contains("resource_exhausted"), "{rest}");
         // the held scan's body stopped: the call ends after the idle time and frees the slot
         let resp = tokio::time::timeout(Duration::from_secs(5), held).await.expect("the held call ends").unwrap();
-        let (code, msg) = grpc_status_of(resp).await;
-        assert_eq!(code, "4", "DEADLINE_EXCEEDED: {msg}");
-        assert!(msg.contains("body stopped"), "{msg}");
+        let st = grpc_status_of(resp).await;
+        assert_eq!(st.code(), tonic::Code::DeadlineExceeded, "{st:?}");
+        assert!(st.message().contains("body stopped"), "{st:?}");
         let mut c = places_client(&s, false).await;
         let r = c
             .localize(pb::LocalizeRequest {
