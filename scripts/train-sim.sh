@@ -14,6 +14,7 @@
 #   POSITIVE_GAP [20]         an anchor's paired positive is a revisit: another session's scan,
 #                             or one at least this many frames away in its own (0: any)
 #   VLAD_INIT [none]          none, or kmeans: NetVLAD clusters from k-means before training
+#   LR [1e-4]                 Adam's learning rate after the 100-step warm-up
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -37,6 +38,7 @@ budget_min="${BUDGET_MIN:-75}"
 pos_radius="${POS_RADIUS:-10}"
 positive_gap="${POSITIVE_GAP:-20}"
 vlad_init="${VLAD_INIT:-none}"
+lr="${LR:-1e-4}"
 lr_decay="${LR_DECAY:-none}"
 for s in $seeds; do
   if [ "$s" -ge 1000 ]; then
@@ -66,7 +68,7 @@ minutes=$(( budget_min - elapsed / 60 - 4 ))
 echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >&2
 "$bin" train --loss batch-hard --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
-  --init random:7 --lr 1e-4 --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places 16 \
+  --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places 16 \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --vlad-init "$vlad_init" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed 1 \
   --out "$out/run"
