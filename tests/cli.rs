@@ -93,6 +93,39 @@ fn describe_matches_the_reference_in_argument_order() {
 }
 
 #[test]
+fn average_writes_the_mean_of_checkpoints_and_names_bad_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = golden();
+    let ckpt = golden_dir().join("weights").join("kitti64_seed7.pth.tar");
+    // the mean of a checkpoint with itself is that checkpoint: the golden descriptors again
+    let mean = dir.path().join("avg").join("mean.safetensors");
+    let out = overlapd().arg("average").arg("--out").arg(&mean).arg(&ckpt).arg(&ckpt).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("mean of 2 kitti64 checkpoints"));
+    let img = dir.path().join("in.npy");
+    overlapd::scan::decode::write_npy_f32(&img, &[64, 900], &g["png8_max80.000015"].1).unwrap();
+    let desc = dir.path().join("d.npy");
+    let out =
+        overlapd().arg("describe").arg("--weights").arg(&mean).arg("--out").arg(&desc).arg(&img).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(max_abs_diff(&read_npy(&desc).1, &g["desc_kitti64_seed7.000015"].1) <= 1e-5);
+
+    let junk = dir.path().join("junk.safetensors");
+    std::fs::write(&junk, b"not weights at all").unwrap();
+    for (args, want) in [
+        (vec![ckpt.clone()], "2 values"),
+        (vec![ckpt.clone(), junk.clone()], "junk.safetensors"),
+        (vec![ckpt.clone(), "random:7".into()], "random:SEED"),
+        (vec![ckpt.clone(), dir.path().join("nope.safetensors")], "nope.safetensors"),
+    ] {
+        let out =
+            overlapd().arg("average").arg("--out").arg(dir.path().join("x.safetensors")).args(&args).output().unwrap();
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && e.contains(want), "{args:?}: {e}");
+    }
+}
+
+#[test]
 fn bench_json_has_the_documented_fields() {
     let out = overlapd().args(["bench", "--json", "--threads", "2", "--reps", "1"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

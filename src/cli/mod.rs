@@ -1,5 +1,6 @@
 //! The command line: one file per subcommand; `main.rs` only dispatches.
 
+pub mod average;
 pub mod bench;
 pub mod client;
 pub mod common;
@@ -40,6 +41,8 @@ pub enum Command {
     Simulate(simulate::Args),
     /// Train (fine-tune) the network on drives with the paper's overlap-supervised triplet loss.
     Train(train::Args),
+    /// Average checkpoints of one training run into one set of weights (stochastic weight averaging).
+    Average(average::Args),
 }
 
 /// Runs the parsed command.
@@ -54,5 +57,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ingest(a) => client::ingest(a),
         Command::Localize(a) => client::localize(a),
         Command::Train(a) => train::run(a),
+        Command::Average(a) => average::run(a),
     }
 }

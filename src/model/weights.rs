@@ -150,6 +150,41 @@ impl Weights {
         Ok(Weights { variant, source: name, untrained: false, tensors })
     }
 
+    /// The elementwise mean of several checkpoints of one variant (summed in f64): stochastic
+    /// weight averaging (Izmailov et al., "Averaging Weights Leads to Wider Optima and Better
+    /// Generalization", UAI 2018) of checkpoints taken along one run. Averaging checkpoints of
+    /// different runs is allowed but meaningless; nothing here can tell them apart.
+    pub fn mean(all: &[Weights]) -> Result<Weights> {
+        let first = all.first().ok_or_else(|| Error::weights("average", "no checkpoints to average"))?;
+        if let Some(other) = all.iter().find(|w| w.variant != first.variant) {
+            return Err(Error::weights(
+                &other.source,
+                format!(
+                    "is a {} model and {} a {} one: only checkpoints of one model average",
+                    other.variant.name(),
+                    first.source,
+                    first.variant.name()
+                ),
+            ));
+        }
+        let n = all.len() as f64;
+        let tensors = first
+            .variant
+            .tensors()
+            .into_iter()
+            .map(|(name, _)| {
+                let mut acc = vec![0f64; first.get(&name).len()];
+                for w in all {
+                    acc.iter_mut().zip(w.get(&name)).for_each(|(a, &v)| *a += v as f64);
+                }
+                (name, acc.into_iter().map(|a| (a / n) as f32).collect())
+            })
+            .collect();
+        let untrained = all.iter().all(|w| w.untrained);
+        let names: Vec<&str> = all.iter().map(|w| w.source.as_str()).collect();
+        Ok(Weights { variant: first.variant, source: format!("mean of {}", names.join(", ")), untrained, tensors })
+    }
+
     /// A tensor the forward pass uses (its presence and shape were checked at load).
     pub fn get(&self, name: &str) -> &[f32] {
         self.tensors.get(name).unwrap_or_else(|| panic!("tensor {name} was not loaded"))
@@ -487,5 +522,23 @@ mod tests {
         assert!(e.contains("w.pth") && e.contains("neither"), "{e}");
         let e = Weights::from_file(&dir.path().join("nope.pth")).unwrap_err().to_string();
         assert!(e.contains("nope.pth"), "{e}");
+    }
+
+    #[test]
+    fn the_mean_of_checkpoints_is_elementwise_and_of_one_model() {
+        let (a, b) = (Weights::random(1, Variant::Kitti64), Weights::random(2, Variant::Kitti64));
+        let m = Weights::mean(&[a.clone(), b.clone(), b.clone()]).unwrap();
+        for (name, _) in Variant::Kitti64.tensors() {
+            for ((&x, &y), &z) in a.get(&name).iter().zip(b.get(&name)).zip(m.get(&name)) {
+                let want = ((x as f64 + 2.0 * y as f64) / 3.0) as f32;
+                assert!((z - want).abs() <= 1e-7 * want.abs().max(1.0), "{name}: {z} for {want}");
+            }
+        }
+        assert!(m.untrained && m.source.contains("random:1") && m.source.contains("random:2"));
+        // the mean of one checkpoint is that checkpoint, bit for bit
+        assert_eq!(Weights::mean(std::slice::from_ref(&a)).unwrap().tensors, a.tensors);
+        let e = Weights::mean(&[a, Weights::random(3, Variant::Haomo32)]).unwrap_err().to_string();
+        assert!(e.contains("random:3") && e.contains("haomo32") && e.contains("kitti64"), "{e}");
+        assert!(Weights::mean(&[]).unwrap_err().to_string().contains("no checkpoints"));
     }
 }
