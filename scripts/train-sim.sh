@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The training recipe on simulated cities: simulates its training cities and a validation city,
-# trains OverlapTransformer from random:7 with the batch-hard triplet loss, keeps the checkpoint
-# with the best validation Recall@1, and writes OUT_DIR/weights.safetensors and OUT_DIR/train.json.
+# trains OverlapTransformer from random:7 with the batch-hard triplet loss, keeps its last weights
+# (or the best-validated checkpoint, or a mean of checkpoints), and writes
+# OUT_DIR/weights.safetensors and OUT_DIR/train.json.
 # At most 75 minutes of wall time on a 2-core machine, everything included (the README has the
 # figures). Usage: scripts/train-sim.sh OUT_DIR
 #
@@ -15,6 +16,11 @@
 #                             or one at least this many frames away in its own (0: any)
 #   VLAD_INIT [none]          none, or kmeans: NetVLAD clusters from k-means before training
 #   LR [1e-4]                 Adam's learning rate after the 100-step warm-up
+#   SEED [1]                  the trainer's --seed (batches)
+#   WEIGHTS [last]            last: the run's last weights; best: the checkpoint with the best
+#                             validation Recall@1 (one every 150 steps, and the last); average:
+#                             the mean of those at or after half the last step (`overlapd
+#                             average`). The README has what each gave on held-out cities.
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -39,6 +45,8 @@ pos_radius="${POS_RADIUS:-10}"
 positive_gap="${POSITIVE_GAP:-20}"
 vlad_init="${VLAD_INIT:-none}"
 lr="${LR:-1e-4}"
+seed="${SEED:-1}"
+choose="${WEIGHTS:-last}"
 lr_decay="${LR_DECAY:-none}"
 for s in $seeds; do
   if [ "$s" -ge 1000 ]; then
@@ -46,6 +54,13 @@ for s in $seeds; do
     exit 2
   fi
 done
+case "$choose" in
+  last | best | average) ;;
+  *)
+    echo "WEIGHTS: $choose is not last, best or average" >&2
+    exit 2
+    ;;
+esac
 mkdir -p "$out/data"
 sim() { # seed session frames
   local dir="$out/data/city$1-s$2"
@@ -70,26 +85,59 @@ echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places 16 \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --vlad-init "$vlad_init" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
-  --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed 1 \
+  --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
-# the checkpoint with the best validation Recall@1 (the latest of equals)
-best="$(python3 - "$out/run" <<'PY'
+# the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the
+# second half's checkpoints; printed as one line of file names
+picked="$(python3 - "$out/run" "$choose" <<'PY'
 import json, sys, os
-run = sys.argv[1]
+run, choose = sys.argv[1], sys.argv[2]
 log = json.load(open(os.path.join(run, "train.json")))
-vals = [v for v in log.get("val", []) if os.path.exists(os.path.join(run, "step-%06d.safetensors" % v["step"]))]
+name = lambda step: "step-%06d.safetensors" % step
+vals = [v for v in log.get("val", []) if os.path.exists(os.path.join(run, name(v["step"])))]
 if not vals:
     sys.exit("no validated checkpoint in " + run)
-b = max(vals, key=lambda v: (v["recall_at_1"], v["step"]))
-print("step-%06d.safetensors" % b["step"])
-print("best validation Recall@1 %.4f at step %d" % (b["recall_at_1"], b["step"]), file=sys.stderr)
+steps = len(log["steps"])
+if choose == "last":
+    # a run stopped by its time budget validated and saved its last step; one that finished its
+    # epochs ends with its last epoch's weights
+    last = [name(steps), "epoch-%03d.safetensors" % len(log.get("epochs", []))]
+    found = [f for f in last if os.path.exists(os.path.join(run, f))]
+    if not found:
+        sys.exit("no weights of the last step (%d) in %s" % (steps, run))
+    print("the last weights, step %d" % steps, file=sys.stderr)
+    print(found[0])
+elif choose == "best":
+    b = max(vals, key=lambda v: (v["recall_at_1"], v["step"]))
+    print("best validation Recall@1 %.4f at step %d" % (b["recall_at_1"], b["step"]), file=sys.stderr)
+    print(name(b["step"]))
+else:
+    last = max(v["step"] for v in vals)
+    tail = [v["step"] for v in vals if 2 * v["step"] >= last]
+    print("averaging the checkpoints of steps %s" % ", ".join(map(str, tail)), file=sys.stderr)
+    print(" ".join(name(s) for s in tail))
 PY
 )"
-cp "$out/run/$best" "$out/weights.safetensors"
-python3 - "$out/run/train.json" "$out/train.json" "$best" "$start" <<'PY'
+read -r -a files <<<"$picked"
+if [ "${#files[@]}" -eq 1 ]; then
+  cp "$out/run/${files[0]}" "$out/weights.safetensors"
+else
+  (cd "$out/run" && "$bin" average --out ../weights.safetensors "${files[@]}") >&2
+fi
+# the chosen weights validated as the held-out checks evaluate (eval's report.json)
+"$bin" eval --weights "$out/weights.safetensors" "$val_db" --query-seq "$val_q" --distance-threshold 10 \
+  --out "$out/val-eval" >&2
+python3 - "$out/run/train.json" "$out/train.json" "$choose" "$start" "$out/val-eval/report.json" "${files[@]}" <<'PY'
 import json, sys, time
 log = json.load(open(sys.argv[1]))
-log["recipe"] = {"script": "scripts/train-sim.sh", "weights": sys.argv[3], "wall_s": round(time.time() - int(sys.argv[4]), 1)}
+val = json.load(open(sys.argv[5]))
+log["recipe"] = {
+    "script": "scripts/train-sim.sh",
+    "choice": sys.argv[3],
+    "weights": sys.argv[6:],
+    "val_recall_at_1": val["recall_at_1"],
+    "wall_s": round(time.time() - int(sys.argv[4]), 1),
+}
 json.dump(log, open(sys.argv[2], "w"), indent=1)
 PY
-echo "weights: $out/weights.safetensors ($best), log: $out/train.json, wall $(( $(date +%s) - start )) s" >&2
+echo "weights: $out/weights.safetensors ($choose: ${files[*]}), log: $out/train.json, wall $(( $(date +%s) - start )) s" >&2

@@ -1,0 +1,111 @@
+#!/usr/bin/env bash
+# Held-out place recognition: simulates cities the training recipe never sees (seeds from 1000
+# on) and evaluates weights on each with the recognition issue's protocol: database = session 1,
+# queries = every 10th scan of session 2, a query is right when its nearest reference is within
+# 10 m (planar), with Scan Context on the same queries. Prints a Markdown table: Recall@1 per
+# city and weights (in brackets: Recall@1 on reverse revisits, AUC), and the mean.
+# Usage: scripts/eval-heldout.sh OUT_DIR [LABEL=]WEIGHTS...
+#   WEIGHTS: a checkpoint file or random:SEED; LABEL names its column [the file name].
+#
+# Settings through the environment (defaults in brackets):
+#   CITIES [2001 2002 2003 2004 2005]  held-out city seeds, 1000 or more
+#   FRAMES [800]  STEP [2]             frames per session and metres between them
+#   OVERLAPD                           the overlapd binary [target/release/overlapd, built if missing]
+# Simulations and evaluations are kept in OUT_DIR and reused by a rerun with the same weights.
+set -euo pipefail
+if [ $# -lt 2 ]; then
+  echo "usage: $0 OUT_DIR [LABEL=]WEIGHTS..." >&2
+  exit 2
+fi
+out="$1"
+shift
+here="$(cd "$(dirname "$0")/.." && pwd)"
+bin="${OVERLAPD:-$here/target/release/overlapd}"
+if [ ! -x "$bin" ]; then
+  (cd "$here" && cargo build --release)
+fi
+cities="${CITIES:-2001 2002 2003 2004 2005}"
+frames="${FRAMES:-800}"
+step="${STEP:-2}"
+for c in $cities; do
+  if ! [ "$c" -ge 1000 ] 2>/dev/null; then
+    echo "CITIES: $c is not a held-out seed (seeds below 1000 are the training recipe's)" >&2
+    exit 2
+  fi
+done
+labels=()
+weights=()
+for arg in "$@"; do
+  case "$arg" in
+    *=*) label="${arg%%=*}" w="${arg#*=}" ;;
+    *) label="$(basename "$arg")" w="$arg" ;;
+  esac
+  label="${label%.safetensors}"
+  if [[ "$w" != random:* ]] && [ ! -f "$w" ]; then
+    echo "$w: no such weights file" >&2
+    exit 2
+  fi
+  for l in "${labels[@]}"; do
+    if [ "$l" = "$label" ]; then
+      echo "$arg: the label $label is given twice (name columns with LABEL=WEIGHTS)" >&2
+      exit 2
+    fi
+  done
+  labels+=("$label")
+  weights+=("$w")
+done
+mkdir -p "$out"
+for c in $cities; do
+  for s in 1 2; do
+    dir="$out/city$c-s$s"
+    if [ ! -f "$dir/simulation.json" ] || [ "$(ls "$dir/velodyne" | wc -l)" -ne "$frames" ]; then
+      rm -rf "$dir"
+      "$bin" simulate --seed "$c" --session "$s" --frames "$frames" --step "$step" --out "$dir" >&2
+    fi
+  done
+done
+for i in "${!labels[@]}"; do
+  for c in $cities; do
+    report="$out/eval/${labels[$i]}/city$c"
+    # a kept evaluation is reused only for the same weights
+    if ! python3 -c 'import json, sys; sys.exit(json.load(open(sys.argv[1]))["weights"] != sys.argv[2])' \
+      "$report/report.json" "${weights[$i]}" 2>/dev/null; then
+      echo "== ${labels[$i]} on city $c" >&2
+      "$bin" eval --weights "${weights[$i]}" "$out/city$c-s1" --query-seq "$out/city$c-s2" \
+        --distance-threshold 10 --baseline scan-context --out "$report" >&2
+    fi
+  done
+done
+python3 - "$out" "$cities" "${labels[@]}" <<'PY'
+import json, os, sys
+out, cities, labels = sys.argv[1], sys.argv[2].split(), sys.argv[3:]
+def report(label, c):
+    return json.load(open(os.path.join(out, "eval", label, "city" + c, "report.json")))
+cell = lambda r: "%.3f (%s, %.3f)" % (
+    r["recall_at_1"],
+    "-" if not r["by_direction"]["reverse_queries"] else "%.3f" % r["by_direction"]["recall_at_1_reverse"],
+    r["auc"],
+)
+print("| city (same / reverse queries) | Scan Context | " + " | ".join(labels) + " |")
+print("| --- " * (len(labels) + 2) + "|")
+sums = {l: [0.0, 0.0, 0.0, 0] for l in labels}
+sc = 0.0
+for c in cities:
+    first = report(labels[0], c)
+    d = first["by_direction"]
+    row = ["%s (%d / %d)" % (c, d["same_direction_queries"], d["reverse_queries"]), "%.3f" % first["baseline"]["recall_at_1"]]
+    sc += first["baseline"]["recall_at_1"]
+    for l in labels:
+        r = report(l, c)
+        row.append(cell(r))
+        s = sums[l]
+        s[0] += r["recall_at_1"]
+        s[1] += r["auc"]
+        if r["by_direction"]["reverse_queries"]:
+            s[2] += r["by_direction"]["recall_at_1_reverse"]
+            s[3] += 1
+    print("| " + " | ".join(row) + " |")
+n = len(cities)
+means = ["%.3f (%s, %.3f)" % (s[0] / n, "%.3f" % (s[2] / s[3]) if s[3] else "-", s[1] / n) for s in sums.values()]
+print("| mean | %.3f | " % (sc / n) + " | ".join(means) + " |")
+PY
