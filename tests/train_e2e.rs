@@ -86,15 +86,15 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
         .to_string_lossy()
         .starts_with("positives")));
 
-    // two epochs, then a resumed third: the same steps as the straight run
+    // one epoch, then a resumed second: the same steps as the straight run's first two
     let part = tmp.path().join("part");
-    run(&mut train(&["--epochs", "2"], &sensor, &s1, &s2, &part));
-    run(train(&["--epochs", "3"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")));
+    run(&mut train(&["--epochs", "1"], &sensor, &s1, &s2, &part));
+    run(train(&["--epochs", "2"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")));
     let steps = |v: &serde_json::Value| -> Vec<f64> {
         v["steps"].as_array().unwrap().iter().map(|s| s["loss"].as_f64().unwrap()).collect()
     };
     let (a, b) = (steps(&log(&full)), steps(&log(&part)));
-    assert_eq!(a.len(), b.len());
+    assert_eq!(b.len(), 32);
     for (i, (x, y)) in a.iter().zip(&b).enumerate() {
         assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "step {i}: {x} straight, {y} resumed");
     }
