@@ -19,11 +19,8 @@ if [ $# -lt 2 ]; then
 fi
 out="$1"
 shift
-here="$(cd "$(dirname "$0")/.." && pwd)"
-bin="${OVERLAPD:-$here/target/release/overlapd}"
-if [ ! -x "$bin" ]; then
-  (cd "$here" && cargo build --release)
-fi
+. "$(dirname "$0")/lib.sh"
+bin="$(overlapd_bin)"
 cities="${CITIES:-2001 2002 2003 2004 2005}"
 frames="${FRAMES:-800}"
 step="${STEP:-2}"
@@ -57,11 +54,7 @@ done
 mkdir -p "$out"
 for c in $cities; do
   for s in 1 2; do
-    dir="$out/city$c-s$s"
-    if [ ! -f "$dir/simulation.json" ] || [ "$(ls "$dir/velodyne" | wc -l)" -ne "$frames" ]; then
-      rm -rf "$dir"
-      "$bin" simulate --seed "$c" --session "$s" --frames "$frames" --step "$step" --out "$dir" >&2
-    fi
+    simulate_cached "$bin" "$c" "$s" "$frames" "$step" "$out/city$c-s$s" >/dev/null
   done
 done
 for i in "${!labels[@]}"; do

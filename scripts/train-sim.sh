@@ -30,12 +30,9 @@ if [ $# -ne 1 ]; then
   exit 2
 fi
 out="$1"
-here="$(cd "$(dirname "$0")/.." && pwd)"
 start=$(date +%s)
-bin="${OVERLAPD:-$here/target/release/overlapd}"
-if [ ! -x "$bin" ]; then
-  (cd "$here" && cargo build --release)
-fi
+. "$(dirname "$0")/lib.sh"
+bin="$(overlapd_bin)"
 seeds="${TRAIN_SEEDS:-101 102 103 104 105 106 107 108 109 110}"
 val_seed="${VAL_SEED:-900}"
 frames="${FRAMES:-600}"
@@ -63,12 +60,7 @@ case "$choose" in
 esac
 mkdir -p "$out/data"
 sim() { # seed session frames
-  local dir="$out/data/city$1-s$2"
-  if [ ! -f "$dir/simulation.json" ] || [ "$(ls "$dir/velodyne" | wc -l)" -ne "$3" ]; then
-    rm -rf "$dir"
-    "$bin" simulate --seed "$1" --session "$2" --frames "$3" --step "$step" --out "$dir" >&2
-  fi
-  echo "$dir"
+  simulate_cached "$bin" "$1" "$2" "$3" "$step" "$out/data/city$1-s$2"
 }
 echo "== simulating: training cities $seeds (sessions 1 and 2, $frames frames), validation city $val_seed" >&2
 groups=()
@@ -88,7 +80,8 @@ echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the
-# second half's checkpoints; printed as one line of file names
+# second half's checkpoints; printed as one line: the trainer's validation Recall@1 of the file
+# when it has one ("-" when not), then the file names
 picked="$(python3 - "$out/run" "$choose" <<'PY'
 import json, sys, os
 run, choose = sys.argv[1], sys.argv[2]
@@ -97,6 +90,7 @@ name = lambda step: "step-%06d.safetensors" % step
 vals = [v for v in log.get("val", []) if os.path.exists(os.path.join(run, name(v["step"])))]
 if not vals:
     sys.exit("no validated checkpoint in " + run)
+recall = {name(v["step"]): "%r" % v["recall_at_1"] for v in vals}
 steps = len(log["steps"])
 if choose == "last":
     # a run stopped by its time budget validated and saved its last step; one that finished its
@@ -106,36 +100,40 @@ if choose == "last":
     if not found:
         sys.exit("no weights of the last step (%d) in %s" % (steps, run))
     print("the last weights, step %d" % steps, file=sys.stderr)
-    print(found[0])
+    print(recall.get(found[0], "-"), found[0])
 elif choose == "best":
     b = max(vals, key=lambda v: (v["recall_at_1"], v["step"]))
     print("best validation Recall@1 %.4f at step %d" % (b["recall_at_1"], b["step"]), file=sys.stderr)
-    print(name(b["step"]))
+    print(recall[name(b["step"])], name(b["step"]))
 else:
     last = max(v["step"] for v in vals)
     tail = [v["step"] for v in vals if 2 * v["step"] >= last]
     print("averaging the checkpoints of steps %s" % ", ".join(map(str, tail)), file=sys.stderr)
-    print(" ".join(name(s) for s in tail))
+    print("-", " ".join(name(s) for s in tail))
 PY
 )"
-read -r -a files <<<"$picked"
+read -r val_r1 files <<<"$picked"
+read -r -a files <<<"$files"
 if [ "${#files[@]}" -eq 1 ]; then
   cp "$out/run/${files[0]}" "$out/weights.safetensors"
 else
   (cd "$out/run" && "$bin" average --out ../weights.safetensors "${files[@]}") >&2
 fi
-# the chosen weights validated as the held-out checks evaluate (eval's report.json)
-"$bin" eval --weights "$out/weights.safetensors" "$val_db" --query-seq "$val_q" --distance-threshold 10 \
-  --out "$out/val-eval" >&2
-python3 - "$out/run/train.json" "$out/train.json" "$choose" "$start" "$out/val-eval/report.json" "${files[@]}" <<'PY'
+# weights the trainer did not validate (a mean, or a finished run's last epoch) are validated
+# here, with the trainer's protocol (eval's place recognition on the same city and queries)
+if [ "$val_r1" = "-" ]; then
+  "$bin" eval --weights "$out/weights.safetensors" "$val_db" --query-seq "$val_q" --distance-threshold 10 \
+    --out "$out/val-eval" >&2
+  val_r1="$(python3 -c 'import json, sys; print(repr(json.load(open(sys.argv[1]))["recall_at_1"]))' "$out/val-eval/report.json")"
+fi
+python3 - "$out/run/train.json" "$out/train.json" "$choose" "$start" "$val_r1" "${files[@]}" <<'PY'
 import json, sys, time
 log = json.load(open(sys.argv[1]))
-val = json.load(open(sys.argv[5]))
 log["recipe"] = {
     "script": "scripts/train-sim.sh",
     "choice": sys.argv[3],
     "weights": sys.argv[6:],
-    "val_recall_at_1": val["recall_at_1"],
+    "val_recall_at_1": float(sys.argv[5]),
     "wall_s": round(time.time() - int(sys.argv[4]), 1),
 }
 json.dump(log, open(sys.argv[2], "w"), indent=1)
