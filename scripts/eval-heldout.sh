@@ -11,7 +11,8 @@
 #   CITIES [2001 2002 2003 2004 2005]  held-out city seeds, 1000 or more
 #   FRAMES [800]  STEP [2]             frames per session and metres between them
 #   OVERLAPD                           the overlapd binary [target/release/overlapd, built if missing]
-# Simulations and evaluations are kept in OUT_DIR and reused by a rerun with the same weights.
+# Simulations and evaluations are kept in OUT_DIR and reused by a rerun with the same weights
+# (a weights file changed since its evaluation is evaluated again).
 set -euo pipefail
 if [ $# -lt 2 ]; then
   echo "usage: $0 OUT_DIR [LABEL=]WEIGHTS..." >&2
@@ -60,9 +61,10 @@ done
 for i in "${!labels[@]}"; do
   for c in $cities; do
     report="$out/eval/${labels[$i]}/city$c"
-    # a kept evaluation is reused only for the same weights
+    # a kept evaluation is reused only for the same weights, and not if the file changed since
+    w="${weights[$i]}"
     if ! python3 -c 'import json, sys; sys.exit(json.load(open(sys.argv[1]))["weights"] != sys.argv[2])' \
-      "$report/report.json" "${weights[$i]}" 2>/dev/null; then
+      "$report/report.json" "$w" 2>/dev/null || { [[ "$w" != random:* ]] && [ "$w" -nt "$report/report.json" ]; }; then
       echo "== ${labels[$i]} on city $c" >&2
       "$bin" eval --weights "${weights[$i]}" "$out/city$c-s1" --query-seq "$out/city$c-s2" \
         --distance-threshold 10 --baseline scan-context --out "$report" >&2

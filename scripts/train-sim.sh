@@ -21,6 +21,11 @@
 #                             validation Recall@1 (one every 150 steps, and the last); average:
 #                             the mean of those at or after half the last step (`overlapd
 #                             average`). The README has what each gave on held-out cities.
+#   KEEP_COLUMNS [1]          each training image keeps a random subset of this fraction of its
+#                             columns (the trainer's --keep-columns; whole images are validated)
+#   BATCH_PLACES [16]         places per batch (the trainer's --batch-places)
+#   PLACE_VIEWS [2]           images per place in a batch, an anchor and its positives (the
+#                             trainer's --place-views; a batch holds BATCH_PLACES x this many)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -45,6 +50,9 @@ lr="${LR:-1e-4}"
 seed="${SEED:-1}"
 choose="${WEIGHTS:-last}"
 lr_decay="${LR_DECAY:-none}"
+keep_columns="${KEEP_COLUMNS:-1}"
+batch_places="${BATCH_PLACES:-16}"
+place_views="${PLACE_VIEWS:-2}"
 for s in $seeds; do
   if [ "$s" -ge 1000 ]; then
     echo "TRAIN_SEEDS: $s is not below 1000 (the seeds from 1000 on are for held-out checks)" >&2
@@ -75,8 +83,8 @@ minutes=$(( budget_min - elapsed / 60 - 4 ))
 echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >&2
 "$bin" train --loss batch-hard --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
-  --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places 16 \
-  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --vlad-init "$vlad_init" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
+  --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
+  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the

@@ -154,6 +154,25 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
         assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "step {i}: {x} straight, {y} resumed");
     }
 
+    // P x K batches on column subsamples: recorded in the settings, and kept by a resume
+    let pk = tmp.path().join("pk");
+    let out = train("1", &pk).args(["--place-views", "3", "--keep-columns", "0.5"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    // no terminal, so no progress bar: the validation every 3 steps is a line of the log
+    assert!(err.contains("step 3: validation Recall@1"), "{err}");
+    let l = json(&pk.join("train.json"));
+    assert_eq!(l["settings"]["place_views"], 3);
+    assert_eq!(l["settings"]["keep_columns"], 225, "half of the narrow sensor's 450 columns");
+    let active = l["steps"][0]["active"].as_array().unwrap();
+    assert_eq!(active[1], 12, "4 places x 3 views, every image an anchor");
+    let e = fails(train("2", &pk).args(["--place-views", "3"]).arg("--resume").arg(pk.join("last")));
+    assert!(e.contains("other settings") && e.contains("keep_columns"), "{e}");
+    for (flag, v) in [("--keep-columns", "0"), ("--keep-columns", "1.5"), ("--place-views", "1")] {
+        let e = fails(train("1", &tmp.path().join("x")).args([flag, v]));
+        assert!(e.contains(flag), "{flag} {v}: {e}");
+    }
+
     // groups are for the batch-hard loss
     let e = fails(
         overlapd().args(["train", "--train", &group, "--sensor"]).arg(&sensor).arg("--out").arg(tmp.path().join("x")),

@@ -25,8 +25,9 @@ pub struct Args {
     pub train: bool,
 }
 
-/// Median ms of one training step on 13 copies of `img`, and the step's phases (ms).
-fn bench_train(img: &[f32], h: usize, w: usize, reps: usize) -> (f64, Vec<(&'static str, f64)>) {
+/// Median ms of one training step on 13 copies of `img`, the step's phases (ms), and the median
+/// of a step on half of each image's columns (`train --keep-columns 0.5`).
+fn bench_train(img: &[f32], h: usize, w: usize, reps: usize) -> (f64, Vec<(&'static str, f64)>, f64) {
     use overlapd::model::{Network, Variant, Weights};
     use overlapd::train::{Adam, Trainer};
     let net = Network::new(&Weights::random(7, Variant::Kitti64));
@@ -38,7 +39,12 @@ fn bench_train(img: &[f32], h: usize, w: usize, reps: usize) -> (f64, Vec<(&'sta
     });
     // the phases of one more (warm) step, for the table
     let (_, phases) = overlapd::profile::span_times(overlapd::profile::PHASE, || trainer.step(&batch, h, w, 6, 6, 0.5));
-    (step, phases)
+    let mut rng = overlapd::sim::rng::Rng::new(1, &[]);
+    let half = overlapd::train::data::keep_columns(&batch, 13, h, w, w / 2, &mut rng);
+    let half_ms = median_ms(reps.clamp(2, 5), || {
+        std::hint::black_box(trainer.step(&half, h, w / 2, 6, 6, 0.5));
+    });
+    (step, phases, half_ms)
 }
 
 /// `n` random unit descriptors (row-major), deterministic in `seed`.
@@ -188,8 +194,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         obj["search_resident_mb"] = f.resident_mb.into();
     }
     let train = a.train.then(|| bench_train(&img.data, img.h, img.w, a.reps));
-    if let Some((ms, _)) = &train {
+    if let Some((ms, _, half_ms)) = &train {
         obj["train_step_ms"] = (*ms).into();
+        obj["train_step_half_columns_ms"] = (*half_ms).into();
     }
     if a.json {
         println!("{obj}");
@@ -210,11 +217,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             println!("  one query, f32 scan {:8.2} ms", f.f32_single_ms);
             println!("  index resident      {:8.1} MB", f.resident_mb);
         }
-        if let Some((ms, phases)) = &train {
+        if let Some((ms, phases, half_ms)) = &train {
             println!("training step (13)    {ms:8.1} ms");
             for (name, t) in phases {
                 println!("  {name:<19} {t:8.1} ms");
             }
+            println!("  half the columns    {half_ms:8.1} ms (train --keep-columns 0.5)");
         }
     }
     Ok(())

@@ -9,6 +9,7 @@ use overlapd::eval::{metrics, report};
 use overlapd::index::Index;
 use overlapd::model::{Model, Network, Weights, WeightsSpec, Workspace, DESC_DIM};
 use overlapd::scan::{DecodeLimits, Preprocess};
+use overlapd::sim::rng::Rng;
 use overlapd::train::{self, schedule, Adam, PlaceSet, Position, TrainSet, Trainer};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -37,14 +38,20 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub val_every: usize,
     /// triplet: the reference trainer (a query, --positives by overlap, --negatives, its
-    /// triplet loss). batch-hard: batches of --batch-places anchors with one positive each,
-    /// every image an anchor, the hardest positive (within --pos-radius) against the hardest
-    /// negative (beyond --neg-radius, or another group) in the batch; poses, no overlap.
+    /// triplet loss). batch-hard: batches of --batch-places anchors with one positive each (or
+    /// more: --place-views), every image an anchor, the hardest positive (within --pos-radius)
+    /// against the hardest negative (beyond --neg-radius, or another group) in the batch;
+    /// poses, no overlap.
     #[arg(long, default_value = "triplet", value_parser = ["triplet", "batch-hard"])]
     pub loss: String,
-    /// batch-hard: anchors per batch (a batch holds twice as many images).
+    /// batch-hard: places per batch (a batch holds --place-views images of each).
     #[arg(long, default_value_t = 16)]
     pub batch_places: usize,
+    /// batch-hard: images per place in a batch: its anchor and this many less one of its
+    /// positives, distinct (P x K sampling, Hermans et al. 2017; anchors with fewer are passed
+    /// over). A batch holds --batch-places x this many images.
+    #[arg(long, default_value_t = 2)]
+    pub place_views: usize,
     /// batch-hard: frames of a group closer than this (metres) are positives.
     #[arg(long, default_value_t = 7.0)]
     pub pos_radius: f64,
@@ -74,6 +81,13 @@ pub struct Args {
     /// Clip the gradient to this global L2 norm (0: no clipping).
     #[arg(long, default_value_t = 0.0)]
     pub clip_grad: f32,
+    /// Train on a random subset of this fraction of each image's columns, drawn afresh for every
+    /// image of every step (1: whole images). The network is a function of the set of its
+    /// columns (per-column encoder, attention without positions, NetVLAD's normalized sums), so
+    /// a subsample is a smaller view of the same scan, and a step costs about this fraction of a
+    /// whole one (the attention, its square). Validation, eval and serve always see whole images.
+    #[arg(long, default_value_t = 1.0)]
+    pub keep_columns: f64,
     /// Output directory: epoch-NNN.safetensors, last, train.json, loss.png (and val.png).
     #[arg(long)]
     pub out: PathBuf,
@@ -480,6 +494,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if batch_hard {
         anyhow::ensure!(a.batch_places >= 2, "--batch-places must be at least 2, got {}", a.batch_places);
         anyhow::ensure!(
+            a.place_views >= 2,
+            "--place-views must be at least 2 (an anchor and a positive), got {}",
+            a.place_views
+        );
+        anyhow::ensure!(
             a.pos_radius > 0.0 && a.neg_radius >= a.pos_radius,
             "--pos-radius ({}) must be positive and at most --neg-radius ({})",
             a.pos_radius,
@@ -487,6 +506,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     anyhow::ensure!(a.clip_grad >= 0.0 && a.clip_grad.is_finite(), "--clip-grad must be 0 or a positive norm");
+    anyhow::ensure!(
+        a.keep_columns > 0.0 && a.keep_columns <= 1.0,
+        "--keep-columns must be a fraction of the columns in (0, 1], got {}",
+        a.keep_columns
+    );
+    let keep = ((a.keep_columns * pre.sensor.width as f64).round() as usize).clamp(1, pre.sensor.width);
     // everything that can be checked before any work
     let groups = train_groups(&a)?;
     let seqs: Vec<Sequence> = groups
@@ -537,6 +562,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if a.positive_gap > 0 {
             o.insert("positive_gap".into(), a.positive_gap.into());
         }
+        if a.place_views != 2 {
+            o.insert("place_views".into(), a.place_views.into());
+        }
     }
     // schedule settings, recorded only when used (older checkpoints resume unchanged)
     if a.warmup > 0 {
@@ -550,6 +578,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     if a.vlad_init != "none" {
         settings["vlad_init"] = a.vlad_init.clone().into();
+    }
+    // the columns a step sees are part of the draws: a resumed run keeps them
+    if keep < pre.sensor.width {
+        settings["keep_columns"] = keep.into();
     }
     let (mut trainer, mut pos) = match &a.resume {
         Some(p) => {
@@ -698,7 +730,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let last = a.out.join("last");
     let per_epoch = match &places {
         Some(p) => match a.max_tuples {
-            0 => p.len().div_ceil(2 * a.batch_places),
+            0 => p.len().div_ceil(a.place_views * a.batch_places),
             n => n,
         },
         None if a.max_tuples > 0 => a.max_tuples.min(queries.len()),
@@ -745,17 +777,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             );
             let step_lr = schedule::learning_rate(lr, trainer.adam.step, a.warmup, decay, progress);
             trainer.adam.lr = step_lr;
+            // whole images, or each reduced to `keep` random columns (deterministic per step)
+            let inputs = |images: Vec<f32>, b: usize| -> (Vec<f32>, usize) {
+                if keep == w {
+                    return (images, w);
+                }
+                let mut rng = Rng::new(a.seed, &[0x636f_6c75_6d6e, epoch as u64, pos.tuple as u64]);
+                (train::data::keep_columns(&images, b, h, w, keep, &mut rng), keep)
+            };
             let (s, active) = match (&set, &places) {
                 (Some(set), _) => {
                     let tuple = set.tuple(order[pos.tuple], a.positives, a.negatives, a.seed, epoch, pos.tuple);
                     let b = 1 + a.positives + a.negatives;
                     let (kp, kn, m) = (a.positives, a.negatives, a.margin);
-                    (trainer.step_with(&set.batch(&tuple), b, h, w, clip, |d| train::triplet_loss(d, kp, kn, m)), None)
+                    let (images, w) = inputs(set.batch(&tuple), b);
+                    (trainer.step_with(&images, b, h, w, clip, |d| train::triplet_loss(d, kp, kn, m)), None)
                 }
                 (None, Some(p)) => {
-                    let frames = p.batch(a.batch_places, a.seed, epoch, pos.tuple);
+                    let frames = p.batch_views(a.batch_places, a.place_views, a.seed, epoch, pos.tuple);
                     let mut stats = None;
-                    let s = trainer.step_with(&p.inputs(&frames), frames.len(), h, w, clip, |d| {
+                    let (images, w) = inputs(p.inputs(&frames), frames.len());
+                    let s = trainer.step_with(&images, frames.len(), h, w, clip, |d| {
                         let (bh, g) =
                             train::batch_hard_loss(d, frames.len(), |i, j| p.relation(frames[i], frames[j]), a.margin);
                         stats = Some(bh);
@@ -784,7 +826,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             pb.inc(1);
             if let Some(v) = val.as_ref().filter(|_| a.val_every > 0 && trainer.adam.step % a.val_every as u64 == 0) {
                 let row = ValLog::now(v, &trainer, epoch, pos.tuple, started);
-                pb.println(row.line());
+                // above the bar on a terminal; in a log (no terminal, so no bar) as a line of its own
+                if pb.is_hidden() {
+                    eprintln!("{}", row.line());
+                } else {
+                    pb.println(row.line());
+                }
                 log.val.push(row);
                 // a checkpoint at every validation, so the best one can be kept
                 let weights = trainer.net.to_weights("train", false);

@@ -206,6 +206,15 @@ impl PlaceSet {
     /// proportion to their anchors), each followed by one of its positives; distinct frames,
     /// deterministic in (seed, epoch, batch).
     pub fn batch(&self, places: usize, seed: u64, epoch: usize, batch: usize) -> Vec<usize> {
+        self.batch_views(places, 2, seed, epoch, batch)
+    }
+
+    /// [`PlaceSet::batch`] with `views` frames per place: each anchor followed by `views - 1`
+    /// distinct positives (P x K sampling, Hermans et al. 2017), so that the hardest positive
+    /// of an anchor is chosen among several revisits; anchors with fewer positives are passed
+    /// over. `views` 2 draws exactly the batches of [`PlaceSet::batch`].
+    pub fn batch_views(&self, places: usize, views: usize, seed: u64, epoch: usize, batch: usize) -> Vec<usize> {
+        assert!(views >= 2, "a place needs an anchor and a positive");
         let mut rng = Rng::new(seed, &[0x0062_6174_6368, epoch as u64, batch as u64]);
         let total: usize = self.anchors.iter().map(Vec::len).sum();
         assert!(total > 0, "a place set without anchors");
@@ -218,17 +227,23 @@ impl PlaceSet {
             false
         });
         let pool = &self.anchors[g.expect("r < total")];
-        let mut out: Vec<usize> = Vec::with_capacity(2 * places);
+        let mut out: Vec<usize> = Vec::with_capacity(views * places);
         let mut tries = 0;
-        while out.len() < 2 * places && tries < 50 * places {
+        while out.len() < views * places && tries < 50 * places {
             tries += 1;
             let a = pool[(rng.next_u64() % pool.len() as u64) as usize];
-            let ps: Vec<usize> = self.positives[a].iter().copied().filter(|p| !out.contains(p)).collect();
-            if out.contains(&a) || ps.is_empty() {
+            let mut ps: Vec<usize> = self.positives[a].iter().copied().filter(|p| !out.contains(p)).collect();
+            if out.contains(&a) || ps.len() < views - 1 {
                 continue;
             }
             out.push(a);
-            out.push(ps[(rng.next_u64() % ps.len() as u64) as usize]);
+            // views - 1 distinct positives: a partial Fisher-Yates shuffle (one draw for views 2,
+            // the draw PlaceSet::batch always made)
+            for i in 0..views - 1 {
+                let j = i + (rng.next_u64() % (ps.len() - i) as u64) as usize;
+                ps.swap(i, j);
+                out.push(ps[i]);
+            }
         }
         out
     }
@@ -238,6 +253,40 @@ impl PlaceSet {
         let s = self.h * self.w;
         frames.iter().flat_map(|&f| self.images[f * s..(f + 1) * s].iter().copied()).collect()
     }
+}
+
+/// The columns of a random subsample: `keep` of `0..w`, distinct, in increasing order.
+pub fn column_subsample(w: usize, keep: usize, rng: &mut Rng) -> Vec<usize> {
+    assert!(keep >= 1 && keep <= w, "keep {keep} of {w} columns");
+    let mut cols: Vec<usize> = (0..w).collect();
+    for i in 0..keep {
+        let j = i + (rng.next_u64() % (w - i) as u64) as usize;
+        cols.swap(i, j);
+    }
+    cols.truncate(keep);
+    cols.sort_unstable();
+    cols
+}
+
+/// Each of the `b` images of `images` (`h x w`, back to back) reduced to `keep` of its columns,
+/// a subsample drawn for each image from `rng`: `b x h x keep`.
+///
+/// The network is a function of the set of its columns: the encoder convolves every column on
+/// its own, the transformer has no positional encoding, and NetVLAD sums over columns before it
+/// normalizes (`tests/invariance.rs` checks that permuting or repeating columns leaves the
+/// descriptor unchanged). A subsample is therefore a smaller look at the same scan, and a step
+/// on it costs about `keep / w` of a whole image's (the attention, the square of it): the idea
+/// of FLIP's patch masking (Li et al., CVPR 2023), with nothing to mask.
+pub fn keep_columns(images: &[f32], b: usize, h: usize, w: usize, keep: usize, rng: &mut Rng) -> Vec<f32> {
+    assert_eq!(images.len(), b * h * w, "batch buffer size");
+    let mut out = Vec::with_capacity(b * h * keep);
+    for img in images.chunks_exact(h * w) {
+        let cols = column_subsample(w, keep, rng);
+        for row in img.chunks_exact(w) {
+            out.extend(cols.iter().map(|&c| row[c]));
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -317,6 +366,46 @@ mod tests {
         u.sort();
         u.dedup();
         assert_eq!(u.len(), 8, "distinct frames");
+        // two views draw what the batches were before there were views: the old loop, verbatim
+        let old = {
+            let mut rng = Rng::new(1, &[0x0062_6174_6368, 0, 0]);
+            let total: usize = s.anchors.iter().map(Vec::len).sum();
+            let mut r = (rng.next_u64() % total as u64) as usize;
+            let g = s.anchors.iter().position(|a| {
+                if r < a.len() {
+                    return true;
+                }
+                r -= a.len();
+                false
+            });
+            let pool = &s.anchors[g.unwrap()];
+            let mut out: Vec<usize> = Vec::new();
+            let mut tries = 0;
+            while out.len() < 8 && tries < 200 {
+                tries += 1;
+                let a = pool[(rng.next_u64() % pool.len() as u64) as usize];
+                let ps: Vec<usize> = s.positives[a].iter().copied().filter(|p| !out.contains(p)).collect();
+                if out.contains(&a) || ps.is_empty() {
+                    continue;
+                }
+                out.push(a);
+                out.push(ps[(rng.next_u64() % ps.len() as u64) as usize]);
+            }
+            out
+        };
+        assert_eq!(b, old, "two views are the batches of before");
+        // four views: each anchor and three of its positives, all distinct
+        let s = PlaceSet::new(1, 1, vec![0.0; 60], &frames, 4.5, 8.0, 0);
+        let b = s.batch_views(3, 4, 1, 0, 0);
+        assert_eq!(b.len(), 12);
+        assert_eq!(b, s.batch_views(3, 4, 1, 0, 0));
+        for p in b.chunks(4) {
+            assert!(p[1..].iter().all(|&q| s.positives[p[0]].contains(&q)), "views of one place: {p:?}");
+        }
+        let mut u = b.clone();
+        u.sort();
+        u.dedup();
+        assert_eq!(u.len(), 12, "distinct frames: {b:?}");
     }
 
     #[test]
@@ -342,5 +431,30 @@ mod tests {
         // without the gap, the same pass pairs too
         let any = PlaceSet::new(1, 1, vec![0.0; 75], &frames, 1.6, 8.0, 0);
         assert!(any.positives[29].contains(&31));
+    }
+
+    #[test]
+    fn column_subsamples_keep_whole_columns_of_each_image() {
+        // two 3 x 10 images; pixel value = 1000 * image + 100 * row + column
+        let (b, h, w) = (2, 3, 10);
+        let imgs: Vec<f32> = (0..b * h * w).map(|i| (1000 * (i / 30) + 100 * (i / 10 % 3) + i % 10) as f32).collect();
+        let mut rng = Rng::new(5, &[1]);
+        let out = keep_columns(&imgs, b, h, w, 4, &mut rng);
+        assert_eq!(out.len(), b * h * 4);
+        let again = keep_columns(&imgs, b, h, w, 4, &mut Rng::new(5, &[1]));
+        assert_eq!(out, again, "deterministic in the generator");
+        let mut picks = Vec::new();
+        for (i, img) in out.chunks_exact(h * 4).enumerate() {
+            let cols: Vec<usize> = img[..4].iter().map(|v| *v as usize % 100).collect();
+            assert!(cols.windows(2).all(|c| c[0] < c[1]), "distinct, in order: {cols:?}");
+            for (r, row) in img.chunks_exact(4).enumerate() {
+                let want: Vec<f32> = cols.iter().map(|&c| (1000 * i + 100 * r + c) as f32).collect();
+                assert_eq!(row, want.as_slice(), "image {i} row {r}: the same columns in every row");
+            }
+            picks.push(cols);
+        }
+        assert_ne!(picks[0], picks[1], "each image draws its own columns");
+        let all = keep_columns(&imgs, b, h, w, w, &mut rng);
+        assert_eq!(all, imgs, "keeping every column is the identity");
     }
 }
