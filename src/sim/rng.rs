@@ -23,6 +23,16 @@ impl Rng {
         z ^ (z >> 31)
     }
 
+    /// Moves a uniform draw of `k` distinct elements of `v` to `v[..k]`, in draw order (a
+    /// partial Fisher-Yates shuffle: for each `i < k`, swaps `v[i]` with a random `v[i..]`).
+    pub fn draw_prefix<T>(&mut self, v: &mut [T], k: usize) {
+        assert!(k <= v.len(), "a draw of {k} from {} elements", v.len());
+        for i in 0..k {
+            let j = i + (self.next_u64() % (v.len() - i) as u64) as usize;
+            v.swap(i, j);
+        }
+    }
+
     /// Uniform in [0, 1).
     pub fn f64(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64

@@ -75,18 +75,11 @@ impl TrainSet {
         let mut rng = Rng::new(seed, &[0x0074_7570_6c65, epoch as u64, position as u64]);
         let mut t = vec![q];
         let mut pos = self.positives[q].clone();
-        for i in 0..kp {
-            let j = i + (rng.next_u64() % (pos.len() - i) as u64) as usize;
-            pos.swap(i, j);
-            t.push(pos[i]);
-        }
+        rng.draw_prefix(&mut pos, kp);
+        t.extend_from_slice(&pos[..kp]);
         let mut cands: Vec<usize> = self.sequence[q].clone().filter(|&f| self.is_negative(q, f)).collect();
-        for i in 0..kn {
-            let j = i + (rng.next_u64() % (cands.len() - i) as u64) as usize;
-            cands.swap(i, j);
-        }
-        let negs = &cands[..kn];
-        t.extend_from_slice(negs);
+        rng.draw_prefix(&mut cands, kn);
+        t.extend_from_slice(&cands[..kn]);
         t
     }
 
@@ -237,13 +230,9 @@ impl PlaceSet {
                 continue;
             }
             out.push(a);
-            // views - 1 distinct positives: a partial Fisher-Yates shuffle (one draw for views 2,
-            // the draw PlaceSet::batch always made)
-            for i in 0..views - 1 {
-                let j = i + (rng.next_u64() % (ps.len() - i) as u64) as usize;
-                ps.swap(i, j);
-                out.push(ps[i]);
-            }
+            // views - 1 distinct positives (for views 2 one draw, the draw PlaceSet::batch made)
+            rng.draw_prefix(&mut ps, views - 1);
+            out.extend_from_slice(&ps[..views - 1]);
         }
         out
     }
@@ -259,10 +248,7 @@ impl PlaceSet {
 pub fn column_subsample(w: usize, keep: usize, rng: &mut Rng) -> Vec<usize> {
     assert!(keep >= 1 && keep <= w, "keep {keep} of {w} columns");
     let mut cols: Vec<usize> = (0..w).collect();
-    for i in 0..keep {
-        let j = i + (rng.next_u64() % (w - i) as u64) as usize;
-        cols.swap(i, j);
-    }
+    rng.draw_prefix(&mut cols, keep);
     cols.truncate(keep);
     cols.sort_unstable();
     cols

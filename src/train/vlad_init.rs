@@ -50,12 +50,11 @@ pub fn sample_features(
         let mut desc = vec![0f32; b * DESC_DIM];
         net.forward_train(&images[start * h * w..(start + b) * h * w], b, h, w, &mut desc, &mut ws, &mut tape);
         for s in 0..b {
-            // a partial Fisher-Yates draw of distinct columns
+            // distinct columns
             let mut cols: Vec<usize> = (0..w).collect();
-            for i in 0..per_image {
-                let j = i + (rng.next_u64() % (w - i) as u64) as usize;
-                cols.swap(i, j);
-                let t = s * w + cols[i];
+            rng.draw_prefix(&mut cols, per_image);
+            for &c in &cols[..per_image] {
+                let t = s * w + c;
                 out.extend_from_slice(&tape.gn[t * VLAD_FEATURES..(t + 1) * VLAD_FEATURES]);
             }
         }
