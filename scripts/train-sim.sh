@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The training recipe on simulated cities: simulates its training cities and a validation city,
-# trains OverlapTransformer from random:7 with the batch-hard triplet loss, keeps its last weights
+# trains OverlapTransformer from random:7 with a batch loss (batch-hard triplet or multi-similarity), keeps its last weights
 # (or the best-validated checkpoint, or a mean of checkpoints), and writes
 # OUT_DIR/weights.safetensors and OUT_DIR/train.json.
 # At most 75 minutes of wall time on a 2-core machine, everything included (the README has the
@@ -26,6 +26,11 @@
 #   BATCH_PLACES [16]         places per batch (the trainer's --batch-places)
 #   PLACE_VIEWS [2]           images per place in a batch, an anchor and its positives (the
 #                             trainer's --place-views; a batch holds BATCH_PLACES x this many)
+#   POSITIVE_MIN_DISTANCE [0] pair each anchor with a positive at least this far (metres) when it
+#                             has one (the trainer's --positive-min-distance; 0: any)
+#   LOSS [batch-hard]         batch-hard (the triplet over each anchor's hardest pair, margin 0.5)
+#                             or multi-similarity (every mined pair of the batch; the trainer's
+#                             defaults for its constants)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -53,6 +58,15 @@ lr_decay="${LR_DECAY:-none}"
 keep_columns="${KEEP_COLUMNS:-1}"
 batch_places="${BATCH_PLACES:-16}"
 place_views="${PLACE_VIEWS:-2}"
+loss="${LOSS:-batch-hard}"
+positive_min_distance="${POSITIVE_MIN_DISTANCE:-0}"
+case "$loss" in
+  batch-hard | multi-similarity) ;;
+  *)
+    echo "LOSS: $loss is not batch-hard or multi-similarity" >&2
+    exit 2
+    ;;
+esac
 for s in $seeds; do
   if [ "$s" -ge 1000 ]; then
     echo "TRAIN_SEEDS: $s is not below 1000 (the seeds from 1000 on are for held-out checks)" >&2
@@ -81,10 +95,10 @@ elapsed=$(( $(date +%s) - start ))
 # the training gets what is left of the budget, less 4 minutes for loading and the last steps
 minutes=$(( budget_min - elapsed / 60 - 4 ))
 echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >&2
-"$bin" train --loss batch-hard --train "${groups[@]}" \
+"$bin" train --loss "$loss" --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
-  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
+  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the

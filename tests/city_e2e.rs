@@ -120,14 +120,15 @@ fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
 fn batch_hard_training_on_a_city_group_resumes_exactly() {
     let (tmp, sensor, s1, s2) = two_sessions("4", "150");
     let group = format!("{},{}", s1.display(), s2.display());
-    let train = |epochs: &str, out: &Path| {
+    let train_with = |loss: &str, epochs: &str, out: &Path| {
         let mut c = overlapd();
-        c.args(["train", "--loss", "batch-hard", "--train", &group, "--sensor"]).arg(&sensor);
+        c.args(["train", "--loss", loss, "--train", &group, "--sensor"]).arg(&sensor);
         c.args(["--batch-places", "4", "--max-tuples", "3", "--lr", "1e-4", "--warmup", "2", "--clip-grad", "10"]);
         c.args(["--epochs", epochs, "--val-every", "3", "--val-query"]).arg(&s2).arg("--val").arg(&s1);
         c.arg("--out").arg(out);
         c
     };
+    let train = |epochs: &str, out: &Path| train_with("batch-hard", epochs, out);
     let full = tmp.path().join("full");
     run(&mut train("2", &full));
     let l = json(&full.join("train.json"));
@@ -156,7 +157,10 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
 
     // P x K batches on column subsamples: recorded in the settings, and kept by a resume
     let pk = tmp.path().join("pk");
-    let out = train("1", &pk).args(["--place-views", "3", "--keep-columns", "0.5"]).output().unwrap();
+    let out = train("1", &pk)
+        .args(["--place-views", "3", "--keep-columns", "0.5", "--positive-min-distance", "3"])
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     // no terminal, so no progress bar: the validation every 3 steps is a line of the log
@@ -164,16 +168,39 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     let l = json(&pk.join("train.json"));
     assert_eq!(l["settings"]["place_views"], 3);
     assert_eq!(l["settings"]["keep_columns"], 225, "half of the narrow sensor's 450 columns");
+    assert_eq!(l["settings"]["positive_min_distance"], 3.0);
+    assert!(err.contains("have a positive at least 3 m away"), "{err}");
     let active = l["steps"][0]["active"].as_array().unwrap();
     assert_eq!(active[1], 12, "4 places x 3 views, every image an anchor");
     let e = fails(train("2", &pk).args(["--place-views", "3"]).arg("--resume").arg(pk.join("last")));
     assert!(e.contains("other settings") && e.contains("keep_columns"), "{e}");
-    for (flag, v) in [("--keep-columns", "0"), ("--keep-columns", "1.5"), ("--place-views", "1")] {
+    for (flag, v) in
+        [("--keep-columns", "0"), ("--keep-columns", "1.5"), ("--place-views", "1"), ("--positive-min-distance", "7")]
+    {
         let e = fails(train("1", &tmp.path().join("x")).args([flag, v]));
         assert!(e.contains(flag), "{flag} {v}: {e}");
     }
 
-    // groups are for the batch-hard loss
+    // the multi-similarity loss on the same batches: its constants in the settings, not the margin
+    let ms = tmp.path().join("ms");
+    run(&mut train_with("multi-similarity", "1", &ms));
+    let l = json(&ms.join("train.json"));
+    assert_eq!(l["settings"]["loss"], "multi-similarity");
+    assert_eq!(l["settings"]["multi_similarity"]["beta"], 50.0);
+    assert!(l["settings"].get("margin").is_none());
+    for s in l["steps"].as_array().unwrap() {
+        let loss = s["loss"].as_f64().unwrap();
+        assert!(loss.is_finite() && loss > 0.0, "{s}");
+        assert_eq!(s["active"][1], 8, "every image of a batch of 4 places is an anchor");
+    }
+    let e = fails(train_with("multi-similarity", "2", &ms).args(["--ms-beta", "20", "--resume"]).arg(ms.join("last")));
+    assert!(e.contains("other settings") && e.contains("multi_similarity"), "{e}");
+    for (flag, v) in [("--ms-beta", "0"), ("--ms-alpha", "-1"), ("--ms-epsilon", "-0.1")] {
+        let e = fails(train_with("multi-similarity", "1", &tmp.path().join("x")).arg(format!("{flag}={v}")));
+        assert!(e.contains(flag), "{flag} {v}: {e}");
+    }
+
+    // groups are for the batch losses
     let e = fails(
         overlapd().args(["train", "--train", &group, "--sensor"]).arg(&sensor).arg("--out").arg(tmp.path().join("x")),
     );

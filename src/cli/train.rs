@@ -41,9 +41,25 @@ pub struct Args {
     /// triplet loss). batch-hard: batches of --batch-places anchors with one positive each (or
     /// more: --place-views), every image an anchor, the hardest positive (within --pos-radius)
     /// against the hardest negative (beyond --neg-radius, or another group) in the batch;
-    /// poses, no overlap.
-    #[arg(long, default_value = "triplet", value_parser = ["triplet", "batch-hard"])]
+    /// poses, no overlap. multi-similarity: the same batches, every mined pair of the batch
+    /// weighed by the multi-similarity loss (Wang et al. 2019; --ms-alpha, --ms-beta, --ms-base,
+    /// --ms-epsilon). The options marked batch-hard apply to both batch losses.
+    #[arg(long, default_value = "triplet", value_parser = ["triplet", "batch-hard", "multi-similarity"])]
     pub loss: String,
+    /// multi-similarity: weight of the positive pairs (alpha). The defaults are GSV-Cities' (Ali-bey
+    /// et al. 2022), the constants it found best for place recognition.
+    #[arg(long, default_value_t = 1.0)]
+    pub ms_alpha: f32,
+    /// multi-similarity: weight of the negative pairs (beta).
+    #[arg(long, default_value_t = 50.0)]
+    pub ms_beta: f32,
+    /// multi-similarity: the cosine similarity both terms are measured from (lambda).
+    #[arg(long, default_value_t = 0.0)]
+    pub ms_base: f32,
+    /// multi-similarity: pair mining; a negative counts when its similarity is above the least
+    /// similar positive less this, a positive when below the most similar negative plus this.
+    #[arg(long, default_value_t = 0.1)]
+    pub ms_epsilon: f32,
     /// batch-hard: places per batch (a batch holds --place-views images of each).
     #[arg(long, default_value_t = 16)]
     pub batch_places: usize,
@@ -61,6 +77,10 @@ pub struct Args {
     /// a positive.
     #[arg(long, default_value_t = 0)]
     pub positive_gap: usize,
+    /// batch-hard: pair each anchor with a positive at least this many metres away when it has
+    /// one (hard positives: the other lane of a street, the far end of --pos-radius); 0: any.
+    #[arg(long, default_value_t = 0.0)]
+    pub positive_min_distance: f64,
     /// batch-hard: frames of a group farther than this (metres) are negatives.
     #[arg(long, default_value_t = 20.0)]
     pub neg_radius: f64,
@@ -174,7 +194,8 @@ struct StepLog {
     /// Seconds since the run (or the resumed part of it) started.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     elapsed_s: Option<f64>,
-    /// batch-hard: anchors with a loss above zero, of those with a positive and a negative.
+    /// batch losses: anchors with a loss above zero (batch-hard) or a pair kept by mining
+    /// (multi-similarity), of those with a positive and a negative.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     active: Option<(usize, usize)>,
 }
@@ -440,9 +461,10 @@ fn train_groups(a: &Args) -> anyhow::Result<Vec<Vec<PathBuf>>> {
         .iter()
         .map(|v| v.to_string_lossy().split(',').filter(|p| !p.is_empty()).map(PathBuf::from).collect())
         .collect();
-    if a.loss != "batch-hard" && groups.iter().any(|g| g.len() > 1) {
+    if a.loss == "triplet" && groups.iter().any(|g| g.len() > 1) {
         anyhow::bail!(
-            "--train {}: comma-separated groups are for --loss batch-hard; the triplet loss takes              sequences one per value (with --shared-frame when their poses share a frame)",
+            "--train {}: comma-separated groups are for --loss batch-hard or multi-similarity; the triplet loss \
+             takes sequences one per value (with --shared-frame when their poses share a frame)",
             a.train.iter().find(|v| v.to_string_lossy().contains(',')).unwrap().display()
         );
     }
@@ -480,7 +502,17 @@ fn place_set(
             k += 1;
         }
     }
-    Ok(PlaceSet::new(pre.sensor.height, pre.sensor.width, imgs, &frames, a.pos_radius, a.neg_radius, a.positive_gap))
+    let mut set =
+        PlaceSet::new(pre.sensor.height, pre.sensor.width, imgs, &frames, a.pos_radius, a.neg_radius, a.positive_gap);
+    if a.positive_min_distance > 0.0 {
+        let far = set.prefer_far_positives(a.positive_min_distance);
+        eprintln!(
+            "{far} of {} anchors have a positive at least {} m away (--positive-min-distance): paired only with those",
+            set.anchors.iter().map(Vec::len).sum::<usize>(),
+            a.positive_min_distance
+        );
+    }
+    Ok(set)
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -490,8 +522,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.positives >= 1 && a.negatives >= 1, "--positives and --negatives must be at least 1");
     anyhow::ensure!(a.lr > 0.0 && a.lr.is_finite(), "--lr must be a positive number, got {}", a.lr);
     anyhow::ensure!(a.lr_step >= 1, "--lr-step must be at least 1");
-    let batch_hard = a.loss == "batch-hard";
+    // batch-hard and multi-similarity: batches of places from poses (no overlap ground truth)
+    let batch_hard = a.loss != "triplet";
+    if a.loss == "multi-similarity" {
+        anyhow::ensure!(
+            a.ms_alpha > 0.0 && a.ms_beta > 0.0 && a.ms_epsilon >= 0.0 && a.ms_base.is_finite(),
+            "--ms-alpha ({}) and --ms-beta ({}) must be positive, --ms-epsilon ({}) at least 0",
+            a.ms_alpha,
+            a.ms_beta,
+            a.ms_epsilon
+        );
+    }
     if batch_hard {
+        anyhow::ensure!(
+            a.positive_min_distance >= 0.0 && a.positive_min_distance < a.pos_radius,
+            "--positive-min-distance ({}) must be at least 0 and below --pos-radius ({})",
+            a.positive_min_distance,
+            a.pos_radius
+        );
         anyhow::ensure!(a.batch_places >= 2, "--batch-places must be at least 2, got {}", a.batch_places);
         anyhow::ensure!(
             a.place_views >= 2,
@@ -555,12 +603,22 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         for k in ["positives", "negatives", "overlap_threshold", "tau", "gt_radius", "negative_distance"] {
             o.remove(k);
         }
-        o.insert("loss".into(), "batch-hard".into());
+        o.insert("loss".into(), a.loss.clone().into());
+        if a.loss == "multi-similarity" {
+            o.remove("margin");
+            o.insert(
+                "multi_similarity".into(),
+                serde_json::json!({"alpha": a.ms_alpha, "beta": a.ms_beta, "base": a.ms_base, "epsilon": a.ms_epsilon}),
+            );
+        }
         o.insert("batch_places".into(), a.batch_places.into());
         o.insert("pos_radius".into(), a.pos_radius.into());
         o.insert("neg_radius".into(), a.neg_radius.into());
         if a.positive_gap > 0 {
             o.insert("positive_gap".into(), a.positive_gap.into());
+        }
+        if a.positive_min_distance > 0.0 {
+            o.insert("positive_min_distance".into(), a.positive_min_distance.into());
         }
         if a.place_views != 2 {
             o.insert("place_views".into(), a.place_views.into());
@@ -738,6 +796,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let (h, w) = (pre.sensor.height, pre.sensor.width);
     let clip = (a.clip_grad > 0.0).then_some(a.clip_grad);
+    let ms = (a.loss == "multi-similarity").then_some(train::MultiSimilarity {
+        alpha: a.ms_alpha,
+        beta: a.ms_beta,
+        base: a.ms_base,
+        epsilon: a.ms_epsilon,
+    });
     let decay = schedule::Decay::parse(&a.lr_decay).expect("clap checks --lr-decay");
     let planned_steps = (a.epochs * per_epoch) as u64;
     let started = Instant::now();
@@ -797,9 +861,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     let frames = p.batch_views(a.batch_places, a.place_views, a.seed, epoch, pos.tuple);
                     let mut stats = None;
                     let (images, w) = inputs(p.inputs(&frames), frames.len());
+                    let rel = |i: usize, j: usize| p.relation(frames[i], frames[j]);
                     let s = trainer.step_with(&images, frames.len(), h, w, clip, |d| {
-                        let (bh, g) =
-                            train::batch_hard_loss(d, frames.len(), |i, j| p.relation(frames[i], frames[j]), a.margin);
+                        let (bh, g) = match ms {
+                            Some(ms) => train::multi_similarity_loss(d, frames.len(), rel, ms),
+                            None => train::batch_hard_loss(d, frames.len(), rel, a.margin),
+                        };
                         stats = Some(bh);
                         (bh.loss, g)
                     });

@@ -172,6 +172,26 @@ impl PlaceSet {
         }
     }
 
+    /// Pairs each anchor only with its positives at least `min_distance` metres away, when it has
+    /// any (hard positives: the other lane of a street, the far end of the radius); anchors
+    /// without one keep all theirs. The loss's relations are unchanged. 0 changes nothing.
+    /// Returns how many frames have a far positive.
+    pub fn prefer_far_positives(&mut self, min_distance: f64) -> usize {
+        let mut with_far = 0;
+        for (i, ps) in self.positives.iter_mut().enumerate() {
+            let far: Vec<usize> = ps
+                .iter()
+                .copied()
+                .filter(|&j| crate::eval::dataset::distance(self.position[i], self.position[j]) >= min_distance)
+                .collect();
+            if !far.is_empty() {
+                *ps = far;
+                with_far += 1;
+            }
+        }
+        with_far
+    }
+
     pub fn len(&self) -> usize {
         self.group.len()
     }
@@ -442,5 +462,29 @@ mod tests {
         assert_ne!(picks[0], picks[1], "each image draws its own columns");
         let all = keep_columns(&imgs, b, h, w, w, &mut rng);
         assert_eq!(all, imgs, "keeping every column is the identity");
+    }
+
+    #[test]
+    fn far_positives_are_preferred_where_there_are_any() {
+        // one group, a line of frames 1 m apart: x = 0..9 in sequence 0, again in sequence 1
+        let frames: Vec<(usize, usize, usize, [f64; 3])> =
+            (0..20).map(|i| (0, i / 10, i % 10, [(i % 10) as f64, 0.0, 0.0])).collect();
+        let mut s = PlaceSet::new(1, 1, vec![0.0; 20], &frames, 3.5, 8.0, 3);
+        let before = s.positives.clone();
+        assert_eq!(s.prefer_far_positives(0.0), 20);
+        assert_eq!(s.positives, before, "0 changes nothing");
+        s.prefer_far_positives(2.5);
+        for (i, ps) in s.positives.iter().enumerate() {
+            assert!(!ps.is_empty() && ps.iter().all(|j| before[i].contains(j)));
+            let far = |j: &usize| (frames[i].3[0] - frames[*j].3[0]).abs() >= 2.5;
+            if before[i].iter().any(far) {
+                assert!(ps.iter().all(far), "frame {i}: {ps:?}");
+            } else {
+                assert_eq!(ps, &before[i]);
+            }
+        }
+        // frame 0 (x = 0): of its revisits x = 0..3 (frames 10..13) and x = 3 in its own pass
+        // (frame 3, 3 frames away), only those 3 m away are kept
+        assert_eq!(s.positives[0], vec![3, 13]);
     }
 }

@@ -1,6 +1,7 @@
 //! The reference `triplet_loss(q, pos, neg, margin, lazy=False)`: the sum over negatives of
 //! `max(0, margin + max_p |q - p|^2 - |q - n|^2)`, with its gradient; and the batch-hard triplet
-//! (Hermans et al. 2017) over a batch in which every image is an anchor.
+//! (Hermans et al. 2017) and the multi-similarity loss (Wang et al. 2019) over a batch in which
+//! every image is an anchor.
 
 use crate::model::DESC_DIM;
 
@@ -57,14 +58,15 @@ pub enum Relation {
     Ignore,
 }
 
-/// What a batch-hard loss reports besides the gradient.
+/// What a batch loss reports besides the gradient.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct BatchHard {
+pub struct BatchLoss {
     /// Mean over the anchors that have a positive and a negative in the batch.
     pub loss: f32,
     /// Anchors with a positive and a negative.
     pub anchors: usize,
-    /// Of those, anchors whose loss is above zero.
+    /// Of those, anchors whose loss is above zero (batch-hard) or that kept a pair after mining
+    /// (multi-similarity).
     pub active: usize,
 }
 
@@ -76,7 +78,7 @@ pub fn batch_hard_loss(
     n: usize,
     relation: impl Fn(usize, usize) -> Relation,
     margin: f32,
-) -> (BatchHard, Vec<f32>) {
+) -> (BatchLoss, Vec<f32>) {
     assert_eq!(desc.len(), n * DESC_DIM, "batch layout");
     let row = |i: usize| &desc[i * DESC_DIM..(i + 1) * DESC_DIM];
     let d2 = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
@@ -123,7 +125,102 @@ pub fn batch_hard_loss(
             grad[q * DESC_DIM + k] += scale * 2.0 * (xi - xn);
         }
     }
-    (BatchHard { loss: loss * scale, anchors: terms.len(), active }, grad)
+    (BatchLoss { loss: loss * scale, anchors: terms.len(), active }, grad)
+}
+
+/// The multi-similarity loss's constants (Wang et al., "Multi-Similarity Loss with General Pair
+/// Weighting for Deep Metric Learning", CVPR 2019).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MultiSimilarity {
+    /// Weight of the positive pairs' log-sum-exp.
+    pub alpha: f32,
+    /// Weight of the negative pairs' log-sum-exp.
+    pub beta: f32,
+    /// The similarity the two terms pull towards and push from (lambda).
+    pub base: f32,
+    /// Pair mining: a negative is kept when its similarity is above the anchor's least similar
+    /// positive less this, a positive when its similarity is below the most similar negative
+    /// plus this.
+    pub epsilon: f32,
+}
+
+impl Default for MultiSimilarity {
+    /// The constants GSV-Cities (Ali-bey et al. 2022) found best for place recognition:
+    /// alpha 1, beta 50, base 0, epsilon 0.1.
+    fn default() -> Self {
+        MultiSimilarity { alpha: 1.0, beta: 50.0, base: 0.0, epsilon: 0.1 }
+    }
+}
+
+/// Multi-similarity loss over `n` L2-normalized descriptors (`n x 256`, row-major), on cosine
+/// similarities `S_ij = x_i . x_j`: for each anchor `i` with a positive and a negative, its pairs
+/// are mined (see [`MultiSimilarity::epsilon`]) and its loss is
+/// `1/alpha log(1 + sum_p exp(-alpha (S_ip - base))) + 1/beta log(1 + sum_n exp(beta (S_in - base)))`
+/// over the kept positives `p` and negatives `n`; the mean over those anchors, and its gradient.
+/// Unlike the batch-hard triplet, every kept pair of the batch weighs in (by its softmax weight
+/// within its term), not only the hardest positive and negative.
+pub fn multi_similarity_loss(
+    desc: &[f32],
+    n: usize,
+    relation: impl Fn(usize, usize) -> Relation,
+    ms: MultiSimilarity,
+) -> (BatchLoss, Vec<f32>) {
+    assert_eq!(desc.len(), n * DESC_DIM, "batch layout");
+    let row = |i: usize| &desc[i * DESC_DIM..(i + 1) * DESC_DIM];
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum::<f64>();
+    let (alpha, beta, base, eps) = (ms.alpha as f64, ms.beta as f64, ms.base as f64, ms.epsilon as f64);
+    // dL/dS for every (anchor, other) pair that weighs in, before the mean over anchors
+    let mut pairs: Vec<(usize, usize, f64)> = Vec::new();
+    let (mut loss, mut anchors, mut active) = (0f64, 0usize, 0usize);
+    for i in 0..n {
+        let (mut pos, mut neg) = (Vec::new(), Vec::new());
+        for j in (0..n).filter(|&j| j != i) {
+            match relation(i, j) {
+                Relation::Positive => pos.push((j, dot(row(i), row(j)))),
+                Relation::Negative => neg.push((j, dot(row(i), row(j)))),
+                Relation::Ignore => {}
+            }
+        }
+        if pos.is_empty() || neg.is_empty() {
+            continue;
+        }
+        anchors += 1;
+        let least_pos = pos.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
+        let most_neg = neg.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
+        pos.retain(|p| p.1 - eps < most_neg);
+        neg.retain(|p| p.1 + eps > least_pos);
+        if pos.is_empty() && neg.is_empty() {
+            continue;
+        }
+        active += 1;
+        // log(1 + sum exp(z)), stably, with the softmax weights (including the 1) of each term
+        let term = |zs: &[f64]| -> (f64, Vec<f64>) {
+            let m = zs.iter().copied().fold(0f64, f64::max);
+            let e: Vec<f64> = zs.iter().map(|z| (z - m).exp()).collect();
+            let total = (-m).exp() + e.iter().sum::<f64>();
+            (m + total.ln(), e.iter().map(|v| v / total).collect())
+        };
+        let zp: Vec<f64> = pos.iter().map(|p| -alpha * (p.1 - base)).collect();
+        let (lp, wp) = term(&zp);
+        let zn: Vec<f64> = neg.iter().map(|p| beta * (p.1 - base)).collect();
+        let (ln, wn) = term(&zn);
+        loss += lp / alpha + ln / beta;
+        // d/dS_ip (1/alpha lse) = -w_p; d/dS_in (1/beta lse) = w_n
+        pairs.extend(pos.iter().zip(&wp).map(|(p, w)| (i, p.0, -w)));
+        pairs.extend(neg.iter().zip(&wn).map(|(q, w)| (i, q.0, *w)));
+    }
+    let scale = 1.0 / anchors.max(1) as f64;
+    let mut grad = vec![0f32; desc.len()];
+    for &(i, j, g) in &pairs {
+        let g = (g * scale) as f32;
+        // dS_ij/dx_i = x_j, dS_ij/dx_j = x_i
+        for k in 0..DESC_DIM {
+            let (xi, xj) = (desc[i * DESC_DIM + k], desc[j * DESC_DIM + k]);
+            grad[i * DESC_DIM + k] += g * xj;
+            grad[j * DESC_DIM + k] += g * xi;
+        }
+    }
+    (BatchLoss { loss: (loss * scale) as f32, anchors, active }, grad)
 }
 
 #[cfg(test)]
@@ -199,5 +296,70 @@ mod tests {
         let (s, g) = batch_hard_loss(&e, 3, rel2, 0.5);
         assert_eq!((s.loss, s.active), (0.0, 0));
         assert!(g.iter().all(|v| *v == 0.0));
+    }
+
+    fn batch(n: usize, seed: usize) -> Vec<f32> {
+        let mut d: Vec<f32> = (0..n * DESC_DIM).map(|i| ((i * seed) % 997) as f32 / 997.0 - 0.5).collect();
+        for r in d.chunks_exact_mut(DESC_DIM) {
+            let s = r.iter().map(|v| v * v).sum::<f32>().sqrt();
+            r.iter_mut().for_each(|v| *v /= s);
+        }
+        d
+    }
+
+    #[test]
+    fn multi_similarity_gradient_matches_finite_differences() {
+        let n = 6;
+        let place = [0, 0, 0, 1, 1, 2];
+        let rel = |i: usize, j: usize| match (place[i], place[j]) {
+            (a, b) if a == b => Relation::Positive,
+            (2, 0) | (0, 2) => Relation::Ignore,
+            _ => Relation::Negative,
+        };
+        // no mining (epsilon large), then the default mining; beta small enough for f32 differences
+        for epsilon in [10.0, 0.1] {
+            let ms = MultiSimilarity { alpha: 2.0, beta: 10.0, base: 0.3, epsilon };
+            let d = batch(n, 6151);
+            let (s, g) = multi_similarity_loss(&d, n, rel, ms);
+            assert_eq!(s.anchors, 5, "image 5 has no positive");
+            assert!(s.active > 0 && s.loss > 0.0);
+            let entries = [0usize, 7, DESC_DIM + 1, 3 * DESC_DIM + 50, 4 * DESC_DIM + 255, 5 * DESC_DIM + 3];
+            assert_matches_finite_differences(&d, &g, &entries, |d| multi_similarity_loss(d, n, rel, ms).0.loss);
+        }
+    }
+
+    #[test]
+    fn multi_similarity_matches_its_formula_and_mines_pairs() {
+        // anchor 0: positive 1 at S = 0.8, negatives 2 at S = 0.75 and 3 at S = 0
+        let mut d = vec![0f32; 4 * DESC_DIM];
+        d[0] = 1.0;
+        let (s1, s2) = (0.8f32, 0.75f32);
+        d[DESC_DIM] = s1;
+        d[DESC_DIM + 1] = (1.0 - s1 * s1).sqrt();
+        d[2 * DESC_DIM] = s2;
+        d[2 * DESC_DIM + 2] = (1.0 - s2 * s2).sqrt();
+        d[3 * DESC_DIM + 3] = 1.0;
+        let rel = |i: usize, j: usize| match (i.min(j), i.max(j)) {
+            (0, 1) => Relation::Positive,
+            (0, _) => Relation::Negative,
+            _ => Relation::Ignore,
+        };
+        let ms = MultiSimilarity::default();
+        let (s, g) = multi_similarity_loss(&d, 4, rel, ms);
+        // only image 0 has both a positive and a negative
+        assert_eq!((s.anchors, s.active), (1, 1));
+        // negative 3 (S = 0) is not within epsilon of the positive (0.8): mined away
+        let (a, b) = (ms.alpha as f64, ms.beta as f64);
+        let want = (1.0 + (-a * s1 as f64).exp()).ln() / a + (1.0 + (b * s2 as f64).exp()).ln() / b;
+        assert!((s.loss as f64 - want).abs() < 1e-5, "loss {} want {want}", s.loss);
+        assert!(g[3 * DESC_DIM..].iter().all(|v| *v == 0.0), "a mined-away negative has no gradient");
+        // with a wider epsilon both negatives are kept and both are pushed; batch-hard pushes
+        // only the hardest (image 2)
+        let wide = MultiSimilarity { epsilon: 1.0, ..ms };
+        let (s, g) = multi_similarity_loss(&d, 4, rel, wide);
+        assert_eq!(s.active, 1);
+        assert!(g[3 * DESC_DIM..].iter().any(|v| *v != 0.0) && g[2 * DESC_DIM..3 * DESC_DIM].iter().any(|v| *v != 0.0));
+        let (_, g) = batch_hard_loss(&d, 4, rel, 0.5);
+        assert!(g[3 * DESC_DIM..].iter().all(|v| *v == 0.0));
     }
 }

@@ -14,7 +14,7 @@ pub mod vlad_init;
 
 pub use adam::Adam;
 pub use data::{PlaceSet, TrainSet};
-pub use loss::{batch_hard_loss, triplet_loss, BatchHard, Relation};
+pub use loss::{batch_hard_loss, multi_similarity_loss, triplet_loss, BatchLoss, MultiSimilarity, Relation};
 
 use crate::error::{Error, Result};
 use crate::model::tape::Tape;
