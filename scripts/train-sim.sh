@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The training recipe on simulated cities: simulates its training cities and a validation city,
-# trains OverlapTransformer from random:7 with a batch loss (batch-hard triplet or multi-similarity), keeps its last weights
-# (or the best-validated checkpoint, or a mean of checkpoints), and writes
-# OUT_DIR/weights.safetensors and OUT_DIR/train.json.
+# trains OverlapTransformer from random:7 with a batch loss (batch-hard triplet or
+# multi-similarity), keeps its last weights (or the best-validated checkpoint, or a mean of
+# checkpoints), and writes OUT_DIR/weights.safetensors and OUT_DIR/train.json.
 # At most 75 minutes of wall time on a 2-core machine, everything included (the README has the
 # figures). Usage: scripts/train-sim.sh OUT_DIR
 #

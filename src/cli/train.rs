@@ -524,13 +524,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.lr_step >= 1, "--lr-step must be at least 1");
     // batch-hard and multi-similarity: batches of places from poses (no overlap ground truth)
     let batch_hard = a.loss != "triplet";
-    if a.loss == "multi-similarity" {
+    let ms = (a.loss == "multi-similarity").then_some(train::MultiSimilarity {
+        alpha: a.ms_alpha,
+        beta: a.ms_beta,
+        base: a.ms_base,
+        epsilon: a.ms_epsilon,
+    });
+    if let Some(m) = ms {
         anyhow::ensure!(
-            a.ms_alpha > 0.0 && a.ms_beta > 0.0 && a.ms_epsilon >= 0.0 && a.ms_base.is_finite(),
+            m.alpha > 0.0 && m.beta > 0.0 && m.epsilon >= 0.0 && m.base.is_finite(),
             "--ms-alpha ({}) and --ms-beta ({}) must be positive, --ms-epsilon ({}) at least 0",
-            a.ms_alpha,
-            a.ms_beta,
-            a.ms_epsilon
+            m.alpha,
+            m.beta,
+            m.epsilon
         );
     }
     if batch_hard {
@@ -604,11 +610,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             o.remove(k);
         }
         o.insert("loss".into(), a.loss.clone().into());
-        if a.loss == "multi-similarity" {
+        if let Some(m) = ms {
             o.remove("margin");
             o.insert(
                 "multi_similarity".into(),
-                serde_json::json!({"alpha": a.ms_alpha, "beta": a.ms_beta, "base": a.ms_base, "epsilon": a.ms_epsilon}),
+                serde_json::json!({"alpha": m.alpha, "beta": m.beta, "base": m.base, "epsilon": m.epsilon}),
             );
         }
         o.insert("batch_places".into(), a.batch_places.into());
@@ -796,12 +802,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let (h, w) = (pre.sensor.height, pre.sensor.width);
     let clip = (a.clip_grad > 0.0).then_some(a.clip_grad);
-    let ms = (a.loss == "multi-similarity").then_some(train::MultiSimilarity {
-        alpha: a.ms_alpha,
-        beta: a.ms_beta,
-        base: a.ms_base,
-        epsilon: a.ms_epsilon,
-    });
     let decay = schedule::Decay::parse(&a.lr_decay).expect("clap checks --lr-decay");
     let planned_steps = (a.epochs * per_epoch) as u64;
     let started = Instant::now();
