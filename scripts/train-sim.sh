@@ -31,6 +31,9 @@
 #   LOSS [batch-hard]         batch-hard (the triplet over each anchor's hardest pair, margin 0.5)
 #                             or multi-similarity (every mined pair of the batch; the trainer's
 #                             defaults for its constants)
+#   LATERAL_SHIFT [0]         train on views from beside the scans: this share of the images
+#   LATERAL_SHIFT_PROBABILITY [0.5]  is its cloud seen from up to LATERAL_SHIFT metres to the
+#                             left or right (the trainer's --lateral-shift; 0: scans as taken)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -60,6 +63,8 @@ batch_places="${BATCH_PLACES:-16}"
 place_views="${PLACE_VIEWS:-2}"
 loss="${LOSS:-batch-hard}"
 positive_min_distance="${POSITIVE_MIN_DISTANCE:-0}"
+lateral_shift="${LATERAL_SHIFT:-0}"
+lateral_shift_probability="${LATERAL_SHIFT_PROBABILITY:-0.5}"
 case "$loss" in
   batch-hard | multi-similarity) ;;
   *)
@@ -98,7 +103,8 @@ echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >
 "$bin" train --loss "$loss" --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
-  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
+  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" \
+  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the

@@ -31,6 +31,66 @@ fn json(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
+/// `train --lateral-shift`'s views: a scan whose sensor is moved sideways by the offset to a scan
+/// of a later pass in the next lane (within 1 m along the street), heading the same way or the
+/// opposite (that scan's image rolled by their yaw difference), looks like that scan (mean range
+/// difference over the pixels both see) more than unmoved or moved the other way.
+fn moved_views_look_like_the_next_lane(sensor: &Path, a: &Sequence, b: &Sequence) {
+    use overlapd::scan::{decode_file, DecodeLimits, Decoded, Preprocess, SensorProfile};
+    let pre = Preprocess { sensor: SensorProfile::from_toml_file(sensor).unwrap(), ..Preprocess::default() };
+    let image = |path: &Path, dy: f64| {
+        let Decoded::Cloud(mut c) = decode_file(path, &DecodeLimits::default()).unwrap() else {
+            panic!("{} is not a point cloud", path.display())
+        };
+        overlapd::train::augment::move_sensor_sideways(&mut c, dy as f32);
+        pre.image("moved", Decoded::Cloud(c)).unwrap()
+    };
+    let difference = |x: &[f32], y: &[f32]| {
+        let both: Vec<f64> =
+            x.iter().zip(y).filter(|(p, q)| **p > 0.0 && **q > 0.0).map(|(p, q)| (p - q).abs() as f64).collect();
+        both.iter().sum::<f64>() / both.len() as f64
+    };
+    let dot = |u: [f64; 3], v: [f64; 3]| (0..3).map(|k| u[k] * v[k]).sum::<f64>();
+    let x_axis = |f: &overlapd::eval::dataset::Frame| [f.pose[0][0], f.pose[1][0], f.pose[2][0]];
+    let mut pairs = 0;
+    for fa in &a.frames {
+        // a later pass of session 1 (a U-turn, a loop) or session 2
+        let others = a.frames.iter().filter(|f| f.index > fa.index + 10).chain(&b.frames);
+        let next_lane = others.into_iter().find_map(|fb| {
+            let d: Vec<f64> = (0..3).map(|k| fb.position()[k] - fa.position()[k]).collect();
+            let d = [d[0], d[1], d[2]];
+            let (lateral, along) = (dot(d, fa.y_axis()), dot(d, x_axis(fa)));
+            let heading = dot(x_axis(fa), x_axis(fb));
+            (lateral.abs() > 2.5 && lateral.abs() < 5.0 && along.abs() < 1.0 && heading.abs() > 0.98).then_some((
+                fb,
+                lateral,
+                heading < 0.0,
+            ))
+        });
+        let Some((fb, lateral, reverse)) = next_lane else { continue };
+        // the other scan in this one's heading: rolled by their yaw difference
+        let target = image(&fb.path, 0.0);
+        let yaw = dot(x_axis(fb), fa.y_axis()).atan2(dot(x_axis(fb), x_axis(fa)));
+        let roll = (-yaw / std::f64::consts::TAU * target.w as f64).round() as i64;
+        let target = target.rolled(roll.rem_euclid(target.w as i64) as usize).data;
+        let moved = difference(&image(&fa.path, lateral).data, &target);
+        let unmoved = difference(&image(&fa.path, 0.0).data, &target);
+        let wrong_way = difference(&image(&fa.path, -lateral).data, &target);
+        assert!(
+            moved < 0.7 * unmoved && moved < 0.7 * wrong_way,
+            "frame {} moved {lateral:.2} m to {} (reverse: {reverse}): {moved:.3} m per pixel, \
+             unmoved {unmoved:.3}, the other way {wrong_way:.3}",
+            fa.index,
+            fb.path.display()
+        );
+        pairs += 1;
+        if pairs == 5 {
+            break;
+        }
+    }
+    assert!(pairs > 0, "no scans of the two sessions in neighbouring lanes");
+}
+
 #[test]
 fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
     let (tmp, sensor, s1, s2) = two_sessions("3", "400");
@@ -56,6 +116,7 @@ fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
         .step_by(10)
         .filter(|q| a.frames.iter().any(|f| planar_distance(f.position(), q.position()) < 10.0));
     assert!(shared.count() >= 5, "session 2 drives streets of session 1");
+    moved_views_look_like_the_next_lane(&sensor, &a, &b);
 
     // place recognition: the model and Scan Context on the same queries and ground truth
     let out = tmp.path().join("pr");
@@ -199,6 +260,44 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
         let e = fails(train_with("multi-similarity", "1", &tmp.path().join("x")).arg(format!("{flag}={v}")));
         assert!(e.contains(flag), "{flag} {v}: {e}");
     }
+
+    // views from beside the scans: recorded in the settings, the same views on every run, and
+    // not the scans as taken
+    let side = |out: &Path| {
+        let mut c = train("1", out);
+        c.args(["--lateral-shift", "3.5", "--lateral-shift-probability", "1"]);
+        c
+    };
+    let (sa, sb) = (tmp.path().join("side-a"), tmp.path().join("side-b"));
+    run(&mut side(&sa));
+    run(&mut side(&sb));
+    let l = json(&sa.join("train.json"));
+    assert_eq!(l["settings"]["lateral_shift"], serde_json::json!({"max": 3.5, "probability": 1.0}));
+    let (x, y) = (losses(&l), losses(&json(&sb.join("train.json"))));
+    assert_eq!(x.len(), 3);
+    for (i, (x, y)) in x.iter().zip(&y).enumerate() {
+        assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "step {i}: {x}, then {y}");
+    }
+    assert!((x[0] - a[0]).abs() > 1e-3, "moved views give another first loss than the scans: {} and {}", x[0], a[0]);
+    let bad: [(&[&str], &str); 3] = [
+        (&["--lateral-shift=-1"], "--lateral-shift"),
+        (&["--lateral-shift=2", "--lateral-shift-probability=0"], "--lateral-shift-probability"),
+        (&["--lateral-shift=2", "--lateral-shift-probability=1.5"], "--lateral-shift-probability"),
+    ];
+    for (args, flag) in bad {
+        let e = fails(train("1", &tmp.path().join("x")).args(args));
+        assert!(e.contains(&format!("{flag} must be")), "{args:?}: {e}");
+    }
+    let e = fails(
+        overlapd()
+            .args(["train", "--train"])
+            .arg(&s1)
+            .args(["--lateral-shift", "2", "--sensor"])
+            .arg(&sensor)
+            .arg("--out")
+            .arg(tmp.path().join("x")),
+    );
+    assert!(e.contains("--lateral-shift") && e.contains("batch-hard"), "{e}");
 
     // groups are for the batch losses
     let e = fails(

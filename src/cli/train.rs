@@ -8,7 +8,7 @@ use overlapd::eval::overlap::{self, Normalization, OverlapParams};
 use overlapd::eval::{metrics, report};
 use overlapd::index::Index;
 use overlapd::model::{Model, Network, Weights, WeightsSpec, Workspace, DESC_DIM};
-use overlapd::scan::{DecodeLimits, Preprocess};
+use overlapd::scan::{DecodeLimits, Decoded, Preprocess};
 use overlapd::sim::rng::Rng;
 use overlapd::train::{self, schedule, Adam, PlaceSet, Position, TrainSet, Trainer};
 use rayon::prelude::*;
@@ -108,6 +108,17 @@ pub struct Args {
     /// whole one (the attention, its square). Validation, eval and serve always see whole images.
     #[arg(long, default_value_t = 1.0)]
     pub keep_columns: f64,
+    /// batch-hard: train on views of scans from beside where they were taken: each image of a
+    /// batch is, with probability --lateral-shift-probability, its point cloud as a sensor moved
+    /// sideways by a uniform offset of up to this many metres (left or right, along its own y
+    /// axis) sees it, projected again; its position for the loss moves with it (0: scans as
+    /// taken). Revisits from another lane are what trained weights miss. Each moved view reads
+    /// its scan file again.
+    #[arg(long, default_value_t = 0.0)]
+    pub lateral_shift: f64,
+    /// The share of images --lateral-shift moves.
+    #[arg(long, default_value_t = 0.5)]
+    pub lateral_shift_probability: f64,
     /// Output directory: epoch-NNN.safetensors, last, train.json, loss.png (and val.png).
     #[arg(long)]
     pub out: PathBuf,
@@ -482,6 +493,67 @@ fn train_groups(a: &Args) -> anyhow::Result<Vec<Vec<PathBuf>>> {
     Ok(groups)
 }
 
+/// --lateral-shift: each place-set frame's scan file and its sensor's left in the map frame.
+struct SideViews {
+    shift: train::LateralShift,
+    paths: Vec<PathBuf>,
+    y_axis: Vec<[f64; 3]>,
+}
+
+impl SideViews {
+    /// For the frames of `seqs`, in the place set's order.
+    fn new(shift: train::LateralShift, seqs: &[Sequence]) -> SideViews {
+        let frames = || seqs.iter().flat_map(|s| s.frames.iter());
+        SideViews {
+            shift,
+            paths: frames().map(|f| f.path.clone()).collect(),
+            y_axis: frames().map(|f| f.y_axis()).collect(),
+        }
+    }
+
+    /// The network inputs of `frames`, each as seen from its drawn offset (a scan read and
+    /// projected again, or the cached image for offset 0), and the positions they are seen from.
+    fn views(
+        &self,
+        p: &PlaceSet,
+        frames: &[usize],
+        pre: &Preprocess,
+        limits: &DecodeLimits,
+        rng: &mut Rng,
+    ) -> anyhow::Result<(Vec<f32>, Vec<[f64; 3]>)> {
+        let offsets = self.shift.offsets(frames.len(), rng);
+        let images = frames
+            .par_iter()
+            .zip(&offsets)
+            .map(|(&f, &dy)| {
+                if dy == 0.0 {
+                    return Ok(p.inputs(&[f]));
+                }
+                let path = &self.paths[f];
+                let input = path.display().to_string();
+                match overlapd::scan::decode_file(path, limits)? {
+                    Decoded::Cloud(mut c) => {
+                        train::augment::move_sensor_sideways(&mut c, dy as f32);
+                        Ok(pre.image(&input, Decoded::Cloud(c))?.data)
+                    }
+                    // sequences hold velodyne/*.bin, which decode to clouds
+                    Decoded::Image(_) => Err(overlapd::Error::invalid(
+                        &input,
+                        "a range image: --lateral-shift makes its views from point clouds".to_string(),
+                    )),
+                }
+            })
+            .collect::<overlapd::Result<Vec<Vec<f32>>>>()?
+            .concat();
+        let at = frames
+            .iter()
+            .zip(&offsets)
+            .map(|(&f, &dy)| train::augment::moved_position(p.position[f], self.y_axis[f], dy))
+            .collect();
+        Ok((images, at))
+    }
+}
+
 /// The batch-hard place set: images and poses of every sequence, grouped as given.
 fn place_set(
     a: &Args,
@@ -566,6 +638,25 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.keep_columns
     );
     let keep = ((a.keep_columns * pre.sensor.width as f64).round() as usize).clamp(1, pre.sensor.width);
+    anyhow::ensure!(
+        a.lateral_shift >= 0.0 && a.lateral_shift.is_finite(),
+        "--lateral-shift must be 0 or a distance in metres, got {}",
+        a.lateral_shift
+    );
+    let lateral = (a.lateral_shift > 0.0)
+        .then_some(train::LateralShift { max: a.lateral_shift, probability: a.lateral_shift_probability });
+    if let Some(l) = lateral {
+        anyhow::ensure!(
+            batch_hard,
+            "--lateral-shift is for --loss batch-hard or multi-similarity (the triplet loss's overlap ground truth \
+             is of the scans as taken)"
+        );
+        anyhow::ensure!(
+            l.probability > 0.0 && l.probability <= 1.0,
+            "--lateral-shift-probability must be in (0, 1], got {}",
+            l.probability
+        );
+    }
     // everything that can be checked before any work
     let groups = train_groups(&a)?;
     let seqs: Vec<Sequence> = groups
@@ -628,6 +719,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         if a.place_views != 2 {
             o.insert("place_views".into(), a.place_views.into());
+        }
+        if let Some(l) = lateral {
+            o.insert("lateral_shift".into(), serde_json::json!({"max": l.max, "probability": l.probability}));
         }
     }
     // schedule settings, recorded only when used (older checkpoints resume unchanged)
@@ -779,6 +873,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
         log.vlad_init = Some(info);
     }
+    let side = lateral.map(|l| SideViews::new(l, &seqs));
     let val = a.val.as_ref().map(|d| Validation::open(&a, d, &pre, &limits)).transpose()?;
     if let (Some(v), None) = (&val, log.val_recall_at_1_initial) {
         let r = v.recall_at_1(&trainer.net);
@@ -860,8 +955,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 (None, Some(p)) => {
                     let frames = p.batch_views(a.batch_places, a.place_views, a.seed, epoch, pos.tuple);
                     let mut stats = None;
-                    let (images, w) = inputs(p.inputs(&frames), frames.len());
-                    let rel = |i: usize, j: usize| p.relation(frames[i], frames[j]);
+                    // --lateral-shift: views from beside the scans, related where they are seen from
+                    let (raw, at) = match &side {
+                        Some(sv) => {
+                            let mut rng = Rng::new(a.seed, &[0x006c_6174_6572_616c, epoch as u64, pos.tuple as u64]);
+                            let (images, at) = sv.views(p, &frames, &pre, &limits, &mut rng)?;
+                            (images, Some(at))
+                        }
+                        None => (p.inputs(&frames), None),
+                    };
+                    let (images, w) = inputs(raw, frames.len());
+                    let rel = |i: usize, j: usize| match &at {
+                        Some(at) => p.relation_at(frames[i], at[i], frames[j], at[j]),
+                        None => p.relation(frames[i], frames[j]),
+                    };
                     let s = trainer.step_with(&images, frames.len(), h, w, clip, |d| {
                         let (bh, g) = match ms {
                             Some(ms) => train::multi_similarity_loss(d, frames.len(), rel, ms),

@@ -154,6 +154,11 @@ impl Frame {
     pub fn position(&self) -> [f64; 3] {
         [self.pose[0][3], self.pose[1][3], self.pose[2][3]]
     }
+
+    /// The LiDAR's y axis (its left) in the poses' frame: the second column of the rotation.
+    pub fn y_axis(&self) -> [f64; 3] {
+        [self.pose[0][1], self.pose[1][1], self.pose[2][1]]
+    }
 }
 
 /// Euclidean distance between two positions, metres.

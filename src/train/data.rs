@@ -202,10 +202,16 @@ impl PlaceSet {
 
     /// How frames `i` and `j` relate.
     pub fn relation(&self, i: usize, j: usize) -> Relation {
+        self.relation_at(i, self.position[i], j, self.position[j])
+    }
+
+    /// How frames `i` and `j` relate when seen from positions `pi` and `pj` (views made from
+    /// elsewhere than where their scans were taken, [`crate::train::augment`]).
+    pub fn relation_at(&self, i: usize, pi: [f64; 3], j: usize, pj: [f64; 3]) -> Relation {
         if self.group[i] != self.group[j] {
             return Relation::Negative;
         }
-        let d = crate::eval::dataset::distance(self.position[i], self.position[j]);
+        let d = crate::eval::dataset::distance(pi, pj);
         if d < self.pos_radius {
             Relation::Positive
         } else if d > self.neg_radius {

@@ -7,12 +7,14 @@
 //! `adam.v.<name>`, and the position in training (epoch, tuple, step) in its metadata.
 
 pub mod adam;
+pub mod augment;
 pub mod data;
 pub mod loss;
 pub mod schedule;
 pub mod vlad_init;
 
 pub use adam::Adam;
+pub use augment::LateralShift;
 pub use data::{PlaceSet, TrainSet};
 pub use loss::{batch_hard_loss, multi_similarity_loss, triplet_loss, BatchLoss, MultiSimilarity, Relation};
 
