@@ -643,20 +643,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "--lateral-shift must be 0 or a distance in metres, got {}",
         a.lateral_shift
     );
+    anyhow::ensure!(
+        a.lateral_shift_probability > 0.0 && a.lateral_shift_probability <= 1.0,
+        "--lateral-shift-probability must be in (0, 1], got {}",
+        a.lateral_shift_probability
+    );
     let lateral = (a.lateral_shift > 0.0)
         .then_some(train::LateralShift { max: a.lateral_shift, probability: a.lateral_shift_probability });
-    if let Some(l) = lateral {
-        anyhow::ensure!(
-            batch_hard,
-            "--lateral-shift is for --loss batch-hard or multi-similarity (the triplet loss's overlap ground truth \
-             is of the scans as taken)"
-        );
-        anyhow::ensure!(
-            l.probability > 0.0 && l.probability <= 1.0,
-            "--lateral-shift-probability must be in (0, 1], got {}",
-            l.probability
-        );
-    }
+    anyhow::ensure!(
+        lateral.is_none() || batch_hard,
+        "--lateral-shift is for --loss batch-hard or multi-similarity (the triplet loss's overlap ground truth \
+         is of the scans as taken)"
+    );
     // everything that can be checked before any work
     let groups = train_groups(&a)?;
     let seqs: Vec<Sequence> = groups

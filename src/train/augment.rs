@@ -1,7 +1,7 @@
 //! Training views of a scan from beside where it was taken: the point cloud as a sensor moved
 //! sideways (into the next lane) would see it, projected again. Revisits from the other lane or
 //! the other direction of a street are where trained weights miss; these views show the network
-//! every scan from across the street.
+//! its training scans from the next lane.
 
 use crate::scan::PointCloud;
 use crate::sim::rng::Rng;
