@@ -55,10 +55,8 @@ fn moved_views_look_like_the_next_lane(sensor: &Path, a: &Sequence, b: &Sequence
     let mut pairs = 0;
     for fa in &a.frames {
         // a later pass of session 1 (a U-turn, a loop) or session 2
-        let others = a.frames.iter().filter(|f| f.index > fa.index + 10).chain(&b.frames);
-        let next_lane = others.into_iter().find_map(|fb| {
-            let d: Vec<f64> = (0..3).map(|k| fb.position()[k] - fa.position()[k]).collect();
-            let d = [d[0], d[1], d[2]];
+        let next_lane = a.frames.iter().filter(|f| f.index > fa.index + 10).chain(&b.frames).find_map(|fb| {
+            let d = [0, 1, 2].map(|k| fb.position()[k] - fa.position()[k]);
             let (lateral, along) = (dot(d, fa.y_axis()), dot(d, x_axis(fa)));
             let heading = dot(x_axis(fa), x_axis(fb));
             (lateral.abs() > 2.5 && lateral.abs() < 5.0 && along.abs() < 1.0 && heading.abs() > 0.98).then_some((

@@ -953,20 +953,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 (None, Some(p)) => {
                     let frames = p.batch_views(a.batch_places, a.place_views, a.seed, epoch, pos.tuple);
                     let mut stats = None;
-                    // --lateral-shift: views from beside the scans, related where they are seen from
+                    // the images and where they are seen from: the scans as taken, or with
+                    // --lateral-shift views from beside them
                     let (raw, at) = match &side {
                         Some(sv) => {
                             let mut rng = Rng::new(a.seed, &[0x006c_6174_6572_616c, epoch as u64, pos.tuple as u64]);
-                            let (images, at) = sv.views(p, &frames, &pre, &limits, &mut rng)?;
-                            (images, Some(at))
+                            sv.views(p, &frames, &pre, &limits, &mut rng)?
                         }
-                        None => (p.inputs(&frames), None),
+                        None => (p.inputs(&frames), frames.iter().map(|&f| p.position[f]).collect()),
                     };
                     let (images, w) = inputs(raw, frames.len());
-                    let rel = |i: usize, j: usize| match &at {
-                        Some(at) => p.relation_at(frames[i], at[i], frames[j], at[j]),
-                        None => p.relation(frames[i], frames[j]),
-                    };
+                    let rel = |i: usize, j: usize| p.relation_at(frames[i], at[i], frames[j], at[j]);
                     let s = trainer.step_with(&images, frames.len(), h, w, clip, |d| {
                         let (bh, g) = match ms {
                             Some(ms) => train::multi_similarity_loss(d, frames.len(), rel, ms),
