@@ -11,13 +11,15 @@ overlapd_bin() {
   echo "$bin"
 }
 
-# simulate_cached BIN SEED SESSION FRAMES STEP DIR: `overlapd simulate` into DIR, unless DIR
-# already holds a finished simulation of FRAMES scans; prints DIR.
+# simulate_cached BIN SEED SESSION FRAMES STEP DIR [SIMULATE ARGS...]: `overlapd simulate` into
+# DIR (with any further arguments), unless DIR already holds a finished simulation of FRAMES
+# scans (so DIR's name should say what the further arguments are); prints DIR.
 simulate_cached() {
   local bin="$1" seed="$2" session="$3" frames="$4" step="$5" dir="$6"
+  shift 6
   if [ ! -f "$dir/simulation.json" ] || [ "$(ls "$dir/velodyne" | wc -l)" -ne "$frames" ]; then
     rm -rf "$dir"
-    "$bin" simulate --seed "$seed" --session "$session" --frames "$frames" --step "$step" --out "$dir" >&2
+    "$bin" simulate --seed "$seed" --session "$session" --frames "$frames" --step "$step" --out "$dir" "$@" >&2
   fi
   echo "$dir"
 }

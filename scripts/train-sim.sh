@@ -34,6 +34,12 @@
 #   LATERAL_SHIFT [0]         train on views from beside the scans: this share of the images
 #   LATERAL_SHIFT_PROBABILITY [0.5]  is its cloud seen from up to LATERAL_SHIFT metres to the
 #                             left or right (the trainer's --lateral-shift; 0: scans as taken)
+#   LANE_OFFSET [0]           metres: each training city gets a third sequence, session 1's
+#                             route driven this far to its left (one lane over, or the other
+#                             direction's near lane at 3.5) in session 3's world (its own
+#                             parked and moving cars; `overlapd simulate --route-session 1
+#                             --lane-offset`): every frame of session 1 then has a revisit from
+#                             the next lane (0: sessions 1 and 2 only)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -65,6 +71,7 @@ loss="${LOSS:-batch-hard}"
 positive_min_distance="${POSITIVE_MIN_DISTANCE:-0}"
 lateral_shift="${LATERAL_SHIFT:-0}"
 lateral_shift_probability="${LATERAL_SHIFT_PROBABILITY:-0.5}"
+lane_offset="${LANE_OFFSET:-0}"
 case "$loss" in
   batch-hard | multi-similarity) ;;
   *)
@@ -89,10 +96,23 @@ mkdir -p "$out/data"
 sim() { # seed session frames
   simulate_cached "$bin" "$1" "$2" "$3" "$step" "$out/data/city$1-s$2"
 }
-echo "== simulating: training cities $seeds (sessions 1 and 2, $frames frames), validation city $val_seed" >&2
+next_lane() { # seed: session 1's route, LANE_OFFSET m to its left, in session 3's world
+  simulate_cached "$bin" "$1" 3 "$frames" "$step" "$out/data/city$1-s3-route1-left$lane_offset" \
+    --route-session 1 --lane-offset "$lane_offset"
+}
+if [ "$lane_offset" = 0 ]; then
+  what="sessions 1 and 2"
+else
+  what="sessions 1 and 2, and session 1's route $lane_offset m to its left in session 3's world"
+fi
+echo "== simulating: training cities $seeds ($what, $frames frames), validation city $val_seed" >&2
 groups=()
 for s in $seeds; do
-  groups+=("$(sim "$s" 1 "$frames"),$(sim "$s" 2 "$frames")")
+  group="$(sim "$s" 1 "$frames"),$(sim "$s" 2 "$frames")"
+  if [ "$lane_offset" != 0 ]; then
+    group="$group,$(next_lane "$s")"
+  fi
+  groups+=("$group")
 done
 val_db="$(sim "$val_seed" 1 800)"
 val_q="$(sim "$val_seed" 2 800)"

@@ -1,5 +1,5 @@
 //! End to end on simulated cities: two sessions of one city (deterministic, exactly spaced,
-//! sharing streets), place recognition with the Scan Context baseline beside the model, and
+//! sharing streets) and a third driving the first's route in the next lane, place recognition with the Scan Context baseline beside the model, and
 //! batch-hard training on the two sessions as one group, resumed exactly.
 
 mod common;
@@ -89,6 +89,74 @@ fn moved_views_look_like_the_next_lane(sensor: &Path, a: &Sequence, b: &Sequence
     assert!(pairs > 0, "no scans of the two sessions in neighbouring lanes");
 }
 
+/// `simulate --route-session 1 --lane-offset 3.5` in session 3's world: session 1's drive one lane
+/// to its left, pose for pose (3.5 m along each pose's left axis, the same heading), another
+/// session's cars and noise, and scans that look like session 1's moved by the offset; the
+/// option's bad values named.
+fn the_next_lane_is_the_same_drive_moved_left(sensor: &Path, s1: &Path, a: &Sequence, dir: &Path) {
+    use overlapd::scan::{decode_file, DecodeLimits, Decoded, Preprocess, SensorProfile};
+    let lane = dir.join("s3-route1-left3.5");
+    let next_lane = |out: &Path| {
+        let mut c = overlapd();
+        c.args(["simulate", "--seed", "3", "--session", "3", "--route-session", "1", "--lane-offset", "3.5"]);
+        c.args(["--frames", "30", "--step", "2", "--sensor"]).arg(sensor).arg("--out").arg(out);
+        c
+    };
+    run(&mut next_lane(&lane));
+    let meta = json(&lane.join("simulation.json"));
+    assert_eq!((meta["session"].as_u64(), meta["route_session"].as_u64()), (Some(3), Some(1)));
+    assert_eq!(meta["lane_offset_m"], 3.5);
+    let again = dir.join("s3-again");
+    run(&mut next_lane(&again));
+    assert_eq!(
+        std::fs::read(lane.join("velodyne/000007.bin")).unwrap(),
+        std::fs::read(again.join("velodyne/000007.bin")).unwrap(),
+        "deterministic"
+    );
+    let c = Sequence::open(&lane, PoseFrame::Absolute, None).unwrap();
+    assert_eq!(c.frames.len(), 30);
+    let dot = |u: [f64; 3], v: [f64; 3]| (0..3).map(|k| u[k] * v[k]).sum::<f64>();
+    let pre = Preprocess { sensor: SensorProfile::from_toml_file(sensor).unwrap(), ..Preprocess::default() };
+    let image = |path: &Path, dy: f32| {
+        let Decoded::Cloud(mut cloud) = decode_file(path, &DecodeLimits::default()).unwrap() else {
+            panic!("{} is not a point cloud", path.display())
+        };
+        overlapd::train::augment::move_sensor_sideways(&mut cloud, dy);
+        pre.image("view", Decoded::Cloud(cloud)).unwrap().data
+    };
+    let difference = |x: &[f32], y: &[f32]| {
+        let both: Vec<f64> =
+            x.iter().zip(y).filter(|(p, q)| **p > 0.0 && **q > 0.0).map(|(p, q)| (p - q).abs() as f64).collect();
+        both.iter().sum::<f64>() / both.len() as f64
+    };
+    for (fa, fc) in a.frames.iter().zip(&c.frames) {
+        let d = [0, 1, 2].map(|k| fc.position()[k] - fa.position()[k]);
+        assert!((dot(d, fa.y_axis()) - 3.5).abs() < 1e-3, "frame {}: {d:?} is not 3.5 m to the left", fa.index);
+        assert!((planar_distance(fc.position(), fa.position()) - 3.5).abs() < 1e-3, "frame {}", fa.index);
+        assert!(dot(fa.y_axis(), fc.y_axis()) > 1.0 - 1e-9, "frame {}: the heading is kept", fa.index);
+    }
+    assert_ne!(
+        std::fs::read(lane.join("velodyne/000007.bin")).unwrap(),
+        std::fs::read(s1.join("velodyne/000007.bin")).unwrap()
+    );
+    for k in [3, 12, 21] {
+        let rendered = image(&c.frames[k].path, 0.0);
+        let moved = difference(&image(&a.frames[k].path, 3.5), &rendered);
+        let unmoved = difference(&image(&a.frames[k].path, 0.0), &rendered);
+        assert!(moved < 0.7 * unmoved, "frame {k}: moved {moved:.3} m per pixel, unmoved {unmoved:.3}");
+    }
+    for (flag, value, want) in [
+        ("--lane-offset", "11", "at most 10.4 m"),
+        ("--lane-offset", "NaN", "--lane-offset"),
+        ("--route-session", "0", "numbered from 1"),
+    ] {
+        let e = fails(
+            overlapd().args(["simulate", "--frames", "2", &format!("{flag}={value}"), "--out"]).arg(dir.join("bad")),
+        );
+        assert!(e.contains(flag) && e.contains(want), "{flag} {value}: {e}");
+    }
+}
+
 #[test]
 fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
     let (tmp, sensor, s1, s2) = two_sessions("3", "400");
@@ -115,6 +183,7 @@ fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
         .filter(|q| a.frames.iter().any(|f| planar_distance(f.position(), q.position()) < 10.0));
     assert!(shared.count() >= 5, "session 2 drives streets of session 1");
     moved_views_look_like_the_next_lane(&sensor, &a, &b);
+    the_next_lane_is_the_same_drive_moved_left(&sensor, &s1, &a, tmp.path());
 
     // place recognition: the model and Scan Context on the same queries and ground truth
     let out = tmp.path().join("pr");

@@ -35,6 +35,16 @@ pub struct Args {
     /// Write poses.txt, calib.txt and times.txt only (no scans): to look at a route quickly.
     #[arg(long)]
     pub poses_only: bool,
+    /// Drive another session's route (through the same streets) in this session's world: its
+    /// parked and moving cars and its own sensor noise. Default: this session's own route.
+    #[arg(long, value_name = "SESSION")]
+    pub route_session: Option<u64>,
+    /// Move every pose of the drive this many metres to the left of its heading (negative:
+    /// right), at most 10.4 either way: the same drive in the next lane (3.4-3.6 m is one lane
+    /// over, or the other direction's near lane). Frames stay `--step` apart on straights;
+    /// on curves the offset path is longer or shorter by the offset times the turn.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_name = "METRES")]
+    pub lane_offset: f64,
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -52,6 +62,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         step: a.step,
         lidar,
         poses_only: a.poses_only,
+        route_session: a.route_session,
+        lane_offset: a.lane_offset,
     };
     let pb = super::common::progress(a.frames as u64, "simulate");
     let t = Instant::now();

@@ -213,15 +213,7 @@ mod tests {
     use crate::sim::{lidar::Lidar, write_sequence, SimConfig, World};
 
     fn drive(dir: &std::path::Path, session: u64, frames: usize) -> Sequence {
-        let cfg = SimConfig {
-            world: World::Town,
-            seed: 4,
-            session,
-            frames,
-            step: 3.0,
-            lidar: Lidar::new(SensorProfile::haomo32()),
-            poses_only: false,
-        };
+        let cfg = SimConfig::new(World::Town, 4, session, frames, 3.0, Lidar::new(SensorProfile::haomo32()));
         write_sequence(dir, &cfg, &|| ()).unwrap();
         Sequence::open(dir, PoseFrame::Absolute, None).unwrap()
     }

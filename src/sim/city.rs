@@ -60,7 +60,8 @@ pub struct City {
     pub graph: StreetGraph,
     pub scene: Scene,
     seed: u64,
-    session: u64,
+    /// The session whose cars (and, by [`City::route`], drive) these are.
+    pub session: u64,
     /// Moving cars: street, lane offset (signed, metres left of the centreline), start, speed.
     traffic: Vec<(usize, f64, f64, f64)>,
 }

@@ -29,6 +29,10 @@ pub const KITTI_TR: Pose = [
     [0.0, 0.0, 0.0, 1.0],
 ];
 
+/// The largest `--lane-offset`: from a city's outer lane to the other direction's outer lane
+/// (further, the sensor would stand among the parked cars or on the sidewalk).
+pub const LANE_OFFSET_MAX: f64 = 2.0 * city::LANES[1];
+
 /// Which world to simulate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum World {
@@ -68,6 +72,52 @@ pub struct SimConfig {
     pub lidar: Lidar,
     /// Write the poses (and calibration and times) only, no scans: plans a drive in milliseconds.
     pub poses_only: bool,
+    /// Whose drive to take: this session's (`None`), or another session's route through the
+    /// same streets, in this session's world (its parked and moving cars, its sensor noise).
+    pub route_session: Option<u64>,
+    /// Metres to the left of travel (negative: right) that every pose of the drive is moved,
+    /// heading kept: the same drive in the next lane. 0: the drive as planned.
+    pub lane_offset: f64,
+}
+
+impl SimConfig {
+    /// A session's own drive, as planned.
+    pub fn new(world: World, seed: u64, session: u64, frames: usize, step: f64, lidar: Lidar) -> SimConfig {
+        SimConfig {
+            world,
+            seed,
+            session,
+            frames,
+            step,
+            lidar,
+            poses_only: false,
+            route_session: None,
+            lane_offset: 0.0,
+        }
+    }
+
+    /// The drive's poses: the route's (this session's or `route_session`'s), moved by
+    /// `lane_offset` to the left of each pose's heading.
+    pub fn poses(&self, city: Option<&City>) -> Vec<DrivePose> {
+        let session = self.route_session.unwrap_or(self.session);
+        let planned = match city {
+            Some(c) if session == c.session => c.route(self.frames, self.step),
+            Some(_) => City::generate(self.seed, session).route(self.frames, self.step),
+            None => Drive::plan(self.seed, session, self.frames, self.step).poses,
+        };
+        planned.into_iter().map(|p| beside(&p, self.lane_offset)).collect()
+    }
+
+    /// Whether this is a session's own drive as planned (the scans' noise is then keyed as it
+    /// always was, so that such sequences stay what they were).
+    fn as_planned(&self) -> bool {
+        self.route_session.is_none_or(|s| s == self.session) && self.lane_offset == 0.0
+    }
+}
+
+/// `p` moved `offset` metres to its left (negative: right), heading kept.
+pub fn beside(p: &DrivePose, offset: f64) -> DrivePose {
+    DrivePose { x: p.x - p.heading.sin() * offset, y: p.y + p.heading.cos() * offset, heading: p.heading }
 }
 
 /// The LiDAR's world pose for a drive pose.
@@ -105,12 +155,23 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
     let city = (cfg.world == World::City).then(|| City::generate(cfg.seed, cfg.session));
     let town = (cfg.world == World::Town).then(|| town::generate(cfg.seed, cfg.session));
     let scene = city.as_ref().map(|c| &c.scene).or(town.as_ref()).expect("one world");
-    let poses = match &city {
-        Some(c) => c.route(cfg.frames, cfg.step),
-        None => Drive::plan(cfg.seed, cfg.session, cfg.frames, cfg.step).poses,
+    if !cfg.lane_offset.is_finite() || cfg.lane_offset.abs() > LANE_OFFSET_MAX {
+        return Err(Error::invalid(
+            "--lane-offset",
+            format!("must be a distance of at most {LANE_OFFSET_MAX} m either way, got {}", cfg.lane_offset),
+        ));
+    }
+    if cfg.route_session == Some(0) {
+        return Err(Error::invalid("--route-session", "sessions are numbered from 1"));
+    }
+    let poses = cfg.poses(city.as_ref());
+    // a drive other than the session's own has its own noise: another pass, not a copy
+    let noise_key = |k: usize| match cfg.as_planned() {
+        true => vec![4, cfg.session, k as u64],
+        false => vec![4, cfg.session, k as u64, cfg.route_session.unwrap_or(cfg.session), cfg.lane_offset.to_bits()],
     };
     (0..if cfg.poses_only { 0 } else { cfg.frames }).into_par_iter().try_for_each(|k| -> Result<()> {
-        let mut rng = rng::Rng::new(cfg.seed, &[4, cfg.session, k as u64]);
+        let mut rng = rng::Rng::new(cfg.seed, &noise_key(k));
         let p = &poses[k];
         let moving = city.as_ref().map(|c| c.moving_objects(k as f64 * 0.1, [p.x, p.y])).unwrap_or_default();
         let pts = cfg.lidar.scan(scene, p, &moving, &mut rng);
@@ -148,8 +209,51 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
         "step_m": cfg.step,
         "sensor": cfg.lidar.profile,
         "azimuth_steps": cfg.lidar.azimuth_steps,
+        "route_session": cfg.route_session.unwrap_or(cfg.session),
+        "lane_offset_m": cfg.lane_offset,
         "poses": "KITTI camera poses; LiDAR poses are inv(Tr) * P_k * Tr in the world frame (shared by the sessions of a seed)",
     });
     write("simulation.json", &serde_json::to_string_pretty(&meta).unwrap())?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scan::SensorProfile;
+    use std::f64::consts::FRAC_PI_2;
+
+    #[test]
+    fn beside_moves_a_pose_to_its_left_and_keeps_its_heading() {
+        let east = DrivePose { x: 10.0, y: 5.0, heading: 0.0 };
+        let p = beside(&east, 3.5);
+        assert!((p.x - 10.0).abs() < 1e-12 && (p.y - 8.5).abs() < 1e-12 && p.heading == 0.0, "{p:?}");
+        let north = DrivePose { x: 10.0, y: 5.0, heading: FRAC_PI_2 };
+        let p = beside(&north, -2.0);
+        assert!((p.x - 12.0).abs() < 1e-12 && (p.y - 5.0).abs() < 1e-12, "right of north is east: {p:?}");
+        assert_eq!(beside(&north, 0.0), north);
+    }
+
+    #[test]
+    fn another_sessions_route_is_that_sessions_drive() {
+        let lidar = Lidar::new(SensorProfile::haomo32());
+        let own = SimConfig::new(World::City, 5, 2, 40, 2.0, lidar.clone());
+        let city = City::generate(5, 3);
+        let borrowed = SimConfig {
+            route_session: Some(2),
+            lane_offset: 3.0,
+            ..SimConfig::new(World::City, 5, 3, 40, 2.0, lidar.clone())
+        };
+        let (a, b) = (own.poses(Some(&City::generate(5, 2))), borrowed.poses(Some(&city)));
+        assert_eq!(b, a.iter().map(|p| beside(p, 3.0)).collect::<Vec<_>>());
+        assert_ne!(
+            SimConfig::new(World::City, 5, 3, 40, 2.0, lidar.clone()).poses(Some(&city)),
+            a,
+            "session 3 drives elsewhere"
+        );
+        // the town's laps too
+        let town = SimConfig { route_session: Some(1), ..SimConfig::new(World::Town, 5, 2, 40, 2.0, lidar) };
+        assert_eq!(town.poses(None), Drive::plan(5, 1, 40, 2.0).poses);
+        assert!(!town.as_planned() && own.as_planned());
+    }
 }
