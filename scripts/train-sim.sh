@@ -12,6 +12,8 @@
 #   FRAMES [600]  STEP [2]    frames per training session and metres between them
 #   BUDGET_MIN [75]           the whole recipe's wall-time budget, minutes
 #   POS_RADIUS [10]           metres within which another scan is a positive
+#   NEG_RADIUS [20]           metres beyond which another scan of the city is a negative (the
+#                             trainer's --neg-radius; between POS_RADIUS and this, neither)
 #   POSITIVE_GAP [20]         an anchor's paired positive is a revisit: another session's scan,
 #                             or one at least this many frames away in its own (0: any)
 #   VLAD_INIT [none]          none, or kmeans: NetVLAD clusters from k-means before training
@@ -58,6 +60,7 @@ frames="${FRAMES:-600}"
 step="${STEP:-2}"
 budget_min="${BUDGET_MIN:-75}"
 pos_radius="${POS_RADIUS:-10}"
+neg_radius="${NEG_RADIUS:-20}"
 positive_gap="${POSITIVE_GAP:-20}"
 vlad_init="${VLAD_INIT:-none}"
 lr="${LR:-1e-4}"
@@ -124,7 +127,7 @@ echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" \
-  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius 20 --margin 0.5 --lr-gamma 1 \
+  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the
