@@ -42,6 +42,9 @@
 #                             parked and moving cars; `overlapd simulate --route-session 1
 #                             --lane-offset`): every frame of session 1 then has a revisit from
 #                             the next lane (0: sessions 1 and 2 only)
+#   MEMORY [0]                batch-hard: a cross-batch memory of this many recent descriptors
+#   MEMORY_FROM [200]         (the trainer's --memory), whose rows are also candidates for each
+#                             anchor's hardest negative from step MEMORY_FROM on (0: none)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -75,6 +78,8 @@ positive_min_distance="${POSITIVE_MIN_DISTANCE:-0}"
 lateral_shift="${LATERAL_SHIFT:-0}"
 lateral_shift_probability="${LATERAL_SHIFT_PROBABILITY:-0.5}"
 lane_offset="${LANE_OFFSET:-0}"
+memory="${MEMORY:-0}"
+memory_from="${MEMORY_FROM:-200}"
 case "$loss" in
   batch-hard | multi-similarity) ;;
   *)
@@ -127,7 +132,7 @@ echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" \
-  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" --margin 0.5 --lr-gamma 1 \
+  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" --memory "$memory" --memory-from "$memory_from" --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the

@@ -283,6 +283,23 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
         assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "step {i}: {x} straight, {y} resumed");
     }
 
+    // a cross-batch memory: the same first step (the memory is empty), then negatives at least
+    // as hard as the batch's alone, some of them from the memory; refused for multi-similarity
+    let mem = tmp.path().join("mem");
+    run(train("1", &mem).args(["--memory", "16", "--memory-from", "1"]));
+    let m = json(&mem.join("train.json"));
+    assert_eq!(m["settings"]["memory"], serde_json::json!({"size": 16, "from_step": 1}));
+    let ml = losses(&m);
+    assert!((ml[0] - a[0]).abs() <= 1e-6 * a[0].abs().max(1.0), "step 0: {} with memory, {} without", ml[0], a[0]);
+    assert!(ml[1] >= a[1] - 1e-6, "step 1: the memory's negatives only add candidates: {} < {}", ml[1], a[1]);
+    let from_memory: Vec<u64> =
+        m["steps"].as_array().unwrap().iter().map(|s| s["memory_negatives"].as_u64().unwrap()).collect();
+    assert_eq!(from_memory[0], 0, "nothing in memory at step 0");
+    assert!(from_memory[1..].iter().sum::<u64>() > 0, "no hardest negative from the memory: {from_memory:?}");
+    assert!(json(&full.join("train.json"))["steps"][0].get("memory_negatives").is_none());
+    let e = fails(train_with("multi-similarity", "1", &tmp.path().join("x")).args(["--memory", "16"]));
+    assert!(e.contains("--memory") && e.contains("batch-hard"), "{e}");
+
     // P x K batches on column subsamples: recorded in the settings, and kept by a resume
     let pk = tmp.path().join("pk");
     let out = train("1", &pk)

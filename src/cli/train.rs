@@ -84,6 +84,17 @@ pub struct Args {
     /// batch-hard: frames of a group farther than this (metres) are negatives.
     #[arg(long, default_value_t = 20.0)]
     pub neg_radius: f64,
+    /// batch-hard: a cross-batch memory (Wang et al. 2020) of the last this many descriptors
+    /// (about this / (--batch-places x --place-views) steps): each anchor's hardest negative is
+    /// taken from its batch and the memory, whose rows are constants of earlier steps (no
+    /// forward pass, no gradient); the same positive and negative radii relate them (0: none).
+    /// Not kept in checkpoints: a resumed run fills it again.
+    #[arg(long, default_value_t = 0)]
+    pub memory: usize,
+    /// --memory: the optimizer step from which memory rows are negatives (it fills from the
+    /// start); early descriptors change too fast to stand in for fresh ones.
+    #[arg(long, default_value_t = 200)]
+    pub memory_from: u64,
     /// Initial NetVLAD clusters: from --init as given (none), or k-means over the NetVLAD input
     /// features of 100 training images spread over every --train sequence, as the NetVLAD paper
     /// does (kmeans; the other layers stay as --init has them). Not redone on --resume.
@@ -209,6 +220,9 @@ struct StepLog {
     /// (multi-similarity), of those with a positive and a negative.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     active: Option<(usize, usize)>,
+    /// --memory: active anchors whose hardest negative came from the memory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    memory_negatives: Option<usize>,
 }
 
 /// A validation during an epoch (--val-every).
@@ -625,6 +639,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.place_views
         );
         anyhow::ensure!(
+            a.memory == 0 || ms.is_none(),
+            "--memory is for --loss batch-hard (its hardest negatives); multi-similarity weighs every pair of the batch"
+        );
+        anyhow::ensure!(
             a.pos_radius > 0.0 && a.neg_radius >= a.pos_radius,
             "--pos-radius ({}) must be positive and at most --neg-radius ({})",
             a.pos_radius,
@@ -720,6 +738,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         if let Some(l) = lateral {
             o.insert("lateral_shift".into(), serde_json::json!({"max": l.max, "probability": l.probability}));
+        }
+        if a.memory > 0 {
+            o.insert("memory".into(), serde_json::json!({"size": a.memory, "from_step": a.memory_from}));
         }
     }
     // schedule settings, recorded only when used (older checkpoints resume unchanged)
@@ -872,6 +893,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         log.vlad_init = Some(info);
     }
     let side = lateral.map(|l| SideViews::new(l, &seqs));
+    // --memory: descriptors of earlier batches, each with its frame and where it was seen from
+    let mut memory = train::Memory::<(usize, [f64; 3])>::new(if batch_hard { a.memory } else { 0 });
     let val = a.val.as_ref().map(|d| Validation::open(&a, d, &pre, &limits)).transpose()?;
     if let (Some(v), None) = (&val, log.val_recall_at_1_initial) {
         let r = v.recall_at_1(&trainer.net);
@@ -942,7 +965,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 let mut rng = Rng::new(a.seed, &[0x636f_6c75_6d6e, epoch as u64, pos.tuple as u64]);
                 (train::data::keep_columns(&images, b, h, w, keep, &mut rng), keep)
             };
-            let (s, active) = match (&set, &places) {
+            let (s, batch) = match (&set, &places) {
                 (Some(set), _) => {
                     let tuple = set.tuple(order[pos.tuple], a.positives, a.negatives, a.seed, epoch, pos.tuple);
                     let b = 1 + a.positives + a.negatives;
@@ -964,15 +987,25 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     };
                     let (images, w) = inputs(raw, frames.len());
                     let rel = |i: usize, j: usize| p.relation_at(frames[i], at[i], frames[j], at[j]);
+                    // the memory's rows are negatives from --memory-from on
+                    let rows: &[f32] = if trainer.adam.step >= a.memory_from { memory.descriptors() } else { &[] };
+                    let mrel = |i: usize, k: usize| {
+                        let (f, pos) = *memory.key(k);
+                        p.relation_at(frames[i], at[i], f, pos)
+                    };
                     let s = trainer.step_with(&images, frames.len(), h, w, clip, |d| {
                         let (bh, g) = match ms {
                             Some(ms) => train::multi_similarity_loss(d, frames.len(), rel, ms),
-                            None => train::batch_hard_loss(d, frames.len(), rel, a.margin),
+                            None => train::batch_hard_loss_with_memory(d, frames.len(), rel, rows, mrel, a.margin),
                         };
                         stats = Some(bh);
                         (bh.loss, g)
                     });
-                    (s, stats.map(|b| (b.active, b.anchors)))
+                    if a.memory > 0 {
+                        let keys: Vec<(usize, [f64; 3])> = frames.iter().copied().zip(at.iter().copied()).collect();
+                        memory.push(trainer.descriptors(), &keys);
+                    }
+                    (s, stats.map(|b| ((b.active, b.anchors), b.memory_negatives)))
                 }
                 (None, None) => unreachable!("one kind of training data"),
             };
@@ -983,7 +1016,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 grad_norm: s.grad_norm as f64,
                 lr: step_lr,
                 elapsed_s: Some(started.elapsed().as_secs_f64()),
-                active,
+                active: batch.map(|b| b.0),
+                memory_negatives: batch.filter(|_| a.memory > 0).map(|b| b.1),
             });
             pos.tuple += 1;
             let recent = &log.steps[log.steps.len().saturating_sub(50)..];

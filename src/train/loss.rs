@@ -68,6 +68,9 @@ pub struct BatchLoss {
     /// Of those, anchors whose loss is above zero (batch-hard) or that kept a pair after mining
     /// (multi-similarity).
     pub active: usize,
+    /// Of the active anchors, those whose hardest negative came from a cross-batch memory
+    /// ([`batch_hard_loss_with_memory`]; 0 otherwise).
+    pub memory_negatives: usize,
 }
 
 /// Batch-hard triplet loss over `n` descriptors (`n x 256`, row-major): for each anchor `i` with a
@@ -79,12 +82,37 @@ pub fn batch_hard_loss(
     relation: impl Fn(usize, usize) -> Relation,
     margin: f32,
 ) -> (BatchLoss, Vec<f32>) {
+    batch_hard_loss_with_memory(desc, n, relation, &[], |_, _| Relation::Ignore, margin)
+}
+
+/// [`batch_hard_loss`] whose negatives are also drawn from `memory` (`m x 256` descriptors of
+/// earlier batches, constants: no gradient flows into them; see [`super::memory`]):
+/// `memory_relation(i, k)` relates image `i` of the batch to memory row `k`, and only its
+/// negatives are used (a memory row's positives are stale views of a place the batch holds
+/// fresh). An anchor still needs a positive and a negative in the batch itself, so a memory
+/// changes which negative is the hardest, never which anchors count. `memory_negatives` counts
+/// the active anchors whose hardest negative came from the memory.
+pub fn batch_hard_loss_with_memory(
+    desc: &[f32],
+    n: usize,
+    relation: impl Fn(usize, usize) -> Relation,
+    memory: &[f32],
+    memory_relation: impl Fn(usize, usize) -> Relation,
+    margin: f32,
+) -> (BatchLoss, Vec<f32>) {
     assert_eq!(desc.len(), n * DESC_DIM, "batch layout");
+    assert_eq!(memory.len() % DESC_DIM, 0, "memory layout");
     let row = |i: usize| &desc[i * DESC_DIM..(i + 1) * DESC_DIM];
     let d2 = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
+    // the hardest negative: a batch image (gets a gradient) or a memory row (a constant)
+    #[derive(Clone, Copy)]
+    enum Neg {
+        Batch(usize),
+        Memory(usize),
+    }
     let mut terms = Vec::new();
     for i in 0..n {
-        let (mut hp, mut hn) = (None::<(usize, f32)>, None::<(usize, f32)>);
+        let (mut hp, mut hn) = (None::<(usize, f32)>, None::<(Neg, f32)>);
         for j in (0..n).filter(|&j| j != i) {
             match relation(i, j) {
                 Relation::Positive => {
@@ -96,19 +124,25 @@ pub fn batch_hard_loss(
                 Relation::Negative => {
                     let d = d2(row(i), row(j));
                     if hn.is_none_or(|(_, b)| d < b) {
-                        hn = Some((j, d));
+                        hn = Some((Neg::Batch(j), d));
                     }
                 }
                 Relation::Ignore => {}
             }
         }
-        if let (Some(p), Some(q)) = (hp, hn) {
-            terms.push((i, p, q));
+        let (Some(p), Some(mut q)) = (hp, hn) else { continue };
+        for (k, m) in memory.chunks_exact(DESC_DIM).enumerate() {
+            if memory_relation(i, k) == Relation::Negative {
+                let d = d2(row(i), m);
+                if d < q.1 {
+                    q = (Neg::Memory(k), d);
+                }
+            }
         }
+        terms.push((i, p, q));
     }
     let mut grad = vec![0f32; desc.len()];
-    let mut loss = 0f32;
-    let mut active = 0;
+    let (mut loss, mut active, mut from_memory) = (0f32, 0, 0);
     let scale = 1.0 / terms.len().max(1) as f32;
     for &(i, (p, dp), (q, dn)) in &terms {
         let l = margin + dp - dn;
@@ -117,15 +151,24 @@ pub fn batch_hard_loss(
         }
         loss += l;
         active += 1;
+        let xn = match q {
+            Neg::Batch(j) => row(j),
+            Neg::Memory(k) => {
+                from_memory += 1;
+                &memory[k * DESC_DIM..(k + 1) * DESC_DIM]
+            }
+        };
         for k in 0..DESC_DIM {
-            let (xi, xp, xn) = (desc[i * DESC_DIM + k], desc[p * DESC_DIM + k], desc[q * DESC_DIM + k]);
+            let (xi, xp) = (desc[i * DESC_DIM + k], desc[p * DESC_DIM + k]);
             // d/dx_i (|x_i - x_p|^2 - |x_i - x_n|^2) = 2 (x_n - x_p)
-            grad[i * DESC_DIM + k] += scale * 2.0 * (xn - xp);
+            grad[i * DESC_DIM + k] += scale * 2.0 * (xn[k] - xp);
             grad[p * DESC_DIM + k] -= scale * 2.0 * (xi - xp);
-            grad[q * DESC_DIM + k] += scale * 2.0 * (xi - xn);
+            if let Neg::Batch(j) = q {
+                grad[j * DESC_DIM + k] += scale * 2.0 * (xi - xn[k]);
+            }
         }
     }
-    (BatchLoss { loss: loss * scale, anchors: terms.len(), active }, grad)
+    (BatchLoss { loss: loss * scale, anchors: terms.len(), active, memory_negatives: from_memory }, grad)
 }
 
 /// The multi-similarity loss's constants (Wang et al., "Multi-Similarity Loss with General Pair
@@ -220,7 +263,7 @@ pub fn multi_similarity_loss(
             grad[j * DESC_DIM + k] += g * xi;
         }
     }
-    (BatchLoss { loss: (loss * scale) as f32, anchors, active }, grad)
+    (BatchLoss { loss: (loss * scale) as f32, anchors, active, memory_negatives: 0 }, grad)
 }
 
 #[cfg(test)]
@@ -296,6 +339,39 @@ mod tests {
         let (s, g) = batch_hard_loss(&e, 3, rel2, 0.5);
         assert_eq!((s.loss, s.active), (0.0, 0));
         assert!(g.iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn memory_negatives_are_constants_that_can_be_the_hardest() {
+        let n = 6;
+        let d = batch(n, 6151);
+        let place = [0, 0, 0, 1, 1, 2];
+        let rel = |i: usize, j: usize| match (place[i], place[j]) {
+            (a, b) if a == b => Relation::Positive,
+            (2, 0) | (0, 2) => Relation::Ignore,
+            _ => Relation::Negative,
+        };
+        // a memory of rows that relate to nothing changes nothing
+        let memory = batch(4, 7919);
+        let (plain, g0) = batch_hard_loss(&d, n, rel, 2.0);
+        let (same, g1) = batch_hard_loss_with_memory(&d, n, rel, &memory, |_, _| Relation::Ignore, 2.0);
+        assert_eq!((plain, &g0), (same, &g1));
+        assert_eq!(same.memory_negatives, 0);
+        // memory rows 0 and 1 are stale copies of images 3 and 4, negatives of theirs (as if
+        // another city's): at distance 0, the hardest negative of each
+        let mut memory = memory;
+        memory[..2 * DESC_DIM].copy_from_slice(&d[3 * DESC_DIM..5 * DESC_DIM]);
+        let mrel = |i: usize, k: usize| if place[i] == 1 && k == i - 3 { Relation::Negative } else { Relation::Ignore };
+        let (s, g) = batch_hard_loss_with_memory(&d, n, rel, &memory, mrel, 2.0);
+        assert_eq!(s.anchors, plain.anchors, "a memory never adds anchors");
+        assert_eq!(s.memory_negatives, 2, "anchors 3 and 4");
+        assert!(s.loss > plain.loss);
+        // anchor 3's term is margin + |x3 - x4|^2 - |x3 - m0|^2 with m0 a constant, which the
+        // finite differences hold fixed as they move x3
+        let entries = [0usize, 7, DESC_DIM + 1, 3 * DESC_DIM + 50, 4 * DESC_DIM + 255, 5 * DESC_DIM + 3];
+        assert_matches_finite_differences(&d, &g, &entries, |x| {
+            batch_hard_loss_with_memory(x, n, rel, &memory, mrel, 2.0).0.loss
+        });
     }
 
     fn batch(n: usize, seed: usize) -> Vec<f32> {

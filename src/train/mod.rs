@@ -10,13 +10,18 @@ pub mod adam;
 pub mod augment;
 pub mod data;
 pub mod loss;
+pub mod memory;
 pub mod schedule;
 pub mod vlad_init;
 
 pub use adam::Adam;
 pub use augment::LateralShift;
 pub use data::{PlaceSet, TrainSet};
-pub use loss::{batch_hard_loss, multi_similarity_loss, triplet_loss, BatchLoss, MultiSimilarity, Relation};
+pub use loss::{
+    batch_hard_loss, batch_hard_loss_with_memory, multi_similarity_loss, triplet_loss, BatchLoss, MultiSimilarity,
+    Relation,
+};
+pub use memory::Memory;
 
 use crate::error::{Error, Result};
 use crate::model::tape::Tape;
@@ -45,6 +50,11 @@ impl Trainer {
     pub fn new(net: Network, adam: Adam) -> Trainer {
         let grads = net.zeros_like();
         Trainer { net, adam, ws: Workspace::default(), tape: Tape::default(), grads, desc: Vec::new() }
+    }
+
+    /// The descriptors of the last step's images (before its update), back to back.
+    pub fn descriptors(&self) -> &[f32] {
+        &self.desc
     }
 
     /// Forward, triplet loss, backward and one Adam update on a tuple's `1 + kp + kn` images
