@@ -44,7 +44,8 @@
 #                             the next lane (0: sessions 1 and 2 only)
 #   MEMORY [0]                batch-hard: a cross-batch memory of this many recent descriptors
 #   MEMORY_FROM [200]         (the trainer's --memory), whose rows are also candidates for each
-#                             anchor's hardest negative from step MEMORY_FROM on (0: none)
+#   MEMORY_MINING [semi-hard] anchor's hardest negative from step MEMORY_FROM on: those farther
+#                             than its positive (semi-hard) or any (hardest) (0: none)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -80,6 +81,7 @@ lateral_shift_probability="${LATERAL_SHIFT_PROBABILITY:-0.5}"
 lane_offset="${LANE_OFFSET:-0}"
 memory="${MEMORY:-0}"
 memory_from="${MEMORY_FROM:-200}"
+memory_mining="${MEMORY_MINING:-semi-hard}"
 case "$loss" in
   batch-hard | multi-similarity) ;;
   *)
@@ -132,7 +134,7 @@ echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" \
-  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" --memory "$memory" --memory-from "$memory_from" --margin 0.5 --lr-gamma 1 \
+  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" --memory "$memory" --memory-from "$memory_from" --memory-mining "$memory_mining" --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the

@@ -286,9 +286,9 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     // a cross-batch memory: the same first step (the memory is empty), then negatives at least
     // as hard as the batch's alone, some of them from the memory; refused for multi-similarity
     let mem = tmp.path().join("mem");
-    run(train("1", &mem).args(["--memory", "16", "--memory-from", "1"]));
+    run(train("1", &mem).args(["--memory", "16", "--memory-from", "1", "--memory-mining", "hardest"]));
     let m = json(&mem.join("train.json"));
-    assert_eq!(m["settings"]["memory"], serde_json::json!({"size": 16, "from_step": 1}));
+    assert_eq!(m["settings"]["memory"], serde_json::json!({"size": 16, "from_step": 1, "mining": "hardest"}));
     let ml = losses(&m);
     assert!((ml[0] - a[0]).abs() <= 1e-6 * a[0].abs().max(1.0), "step 0: {} with memory, {} without", ml[0], a[0]);
     assert!(ml[1] >= a[1] - 1e-6, "step 1: the memory's negatives only add candidates: {} < {}", ml[1], a[1]);

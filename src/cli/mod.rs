@@ -40,7 +40,7 @@ pub enum Command {
     /// Simulate a drive through a procedural town, in the KITTI layout.
     Simulate(simulate::Args),
     /// Train (fine-tune) the network on drives with the paper's overlap-supervised triplet loss.
-    Train(train::Args),
+    Train(Box<train::Args>),
     /// Average checkpoints of one training run into one set of weights (stochastic weight averaging).
     Average(average::Args),
 }
@@ -56,7 +56,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(a) => serve::run(a),
         Command::Ingest(a) => client::ingest(a),
         Command::Localize(a) => client::localize(a),
-        Command::Train(a) => train::run(a),
+        Command::Train(a) => train::run(*a),
         Command::Average(a) => average::run(a),
     }
 }

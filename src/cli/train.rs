@@ -95,6 +95,10 @@ pub struct Args {
     /// start); early descriptors change too fast to stand in for fresh ones.
     #[arg(long, default_value_t = 200)]
     pub memory_from: u64,
+    /// --memory: which rows may be an anchor's hardest negative: those farther than its hardest
+    /// positive (semi-hard), or any (hardest: measured to collapse the recipe at once).
+    #[arg(long, default_value = "semi-hard", value_parser = ["semi-hard", "hardest"])]
+    pub memory_mining: String,
     /// Initial NetVLAD clusters: from --init as given (none), or k-means over the NetVLAD input
     /// features of 100 training images spread over every --train sequence, as the NetVLAD paper
     /// does (kmeans; the other layers stay as --init has them). Not redone on --resume.
@@ -740,7 +744,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             o.insert("lateral_shift".into(), serde_json::json!({"max": l.max, "probability": l.probability}));
         }
         if a.memory > 0 {
-            o.insert("memory".into(), serde_json::json!({"size": a.memory, "from_step": a.memory_from}));
+            o.insert(
+                "memory".into(),
+                serde_json::json!({"size": a.memory, "from_step": a.memory_from, "mining": a.memory_mining}),
+            );
         }
     }
     // schedule settings, recorded only when used (older checkpoints resume unchanged)
@@ -895,6 +902,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let side = lateral.map(|l| SideViews::new(l, &seqs));
     // --memory: descriptors of earlier batches, each with its frame and where it was seen from
     let mut memory = train::Memory::<(usize, [f64; 3])>::new(if batch_hard { a.memory } else { 0 });
+    let mining =
+        if a.memory_mining == "hardest" { train::MemoryMining::Hardest } else { train::MemoryMining::SemiHard };
     let val = a.val.as_ref().map(|d| Validation::open(&a, d, &pre, &limits)).transpose()?;
     if let (Some(v), None) = (&val, log.val_recall_at_1_initial) {
         let r = v.recall_at_1(&trainer.net);
@@ -996,7 +1005,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     let s = trainer.step_with(&images, frames.len(), h, w, clip, |d| {
                         let (bh, g) = match ms {
                             Some(ms) => train::multi_similarity_loss(d, frames.len(), rel, ms),
-                            None => train::batch_hard_loss_with_memory(d, frames.len(), rel, rows, mrel, a.margin),
+                            None => {
+                                train::batch_hard_loss_with_memory(d, frames.len(), rel, rows, mrel, mining, a.margin)
+                            }
                         };
                         stats = Some(bh);
                         (bh.loss, g)

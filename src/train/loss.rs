@@ -82,22 +82,36 @@ pub fn batch_hard_loss(
     relation: impl Fn(usize, usize) -> Relation,
     margin: f32,
 ) -> (BatchLoss, Vec<f32>) {
-    batch_hard_loss_with_memory(desc, n, relation, &[], |_, _| Relation::Ignore, margin)
+    batch_hard_loss_with_memory(desc, n, relation, &[], |_, _| Relation::Ignore, MemoryMining::Hardest, margin)
+}
+
+/// Which memory rows may be an anchor's hardest negative ([`batch_hard_loss_with_memory`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MemoryMining {
+    /// Any negative row: the nearest of about a thousand is nearly always nearer than the
+    /// anchor's positive, and the loss sits at the margin (measured: the recipe collapsed within
+    /// 10 steps of the memory's first use).
+    Hardest,
+    /// Only rows farther than the anchor's hardest positive (the semi-hard negatives of Schroff
+    /// et al., "FaceNet", CVPR 2015, the remedy for that collapse): the memory makes more anchors
+    /// active, never an anchor's loss larger than the margin.
+    SemiHard,
 }
 
 /// [`batch_hard_loss`] whose negatives are also drawn from `memory` (`m x 256` descriptors of
 /// earlier batches, constants: no gradient flows into them; see [`super::memory`]):
 /// `memory_relation(i, k)` relates image `i` of the batch to memory row `k`, and only its
 /// negatives are used (a memory row's positives are stale views of a place the batch holds
-/// fresh). An anchor still needs a positive and a negative in the batch itself, so a memory
-/// changes which negative is the hardest, never which anchors count. `memory_negatives` counts
-/// the active anchors whose hardest negative came from the memory.
+/// fresh), as `mining` allows. An anchor still needs a positive and a negative in the batch
+/// itself, so a memory changes which negative is the hardest, never which anchors count.
+/// `memory_negatives` counts the active anchors whose hardest negative came from the memory.
 pub fn batch_hard_loss_with_memory(
     desc: &[f32],
     n: usize,
     relation: impl Fn(usize, usize) -> Relation,
     memory: &[f32],
     memory_relation: impl Fn(usize, usize) -> Relation,
+    mining: MemoryMining,
     margin: f32,
 ) -> (BatchLoss, Vec<f32>) {
     assert_eq!(desc.len(), n * DESC_DIM, "batch layout");
@@ -134,7 +148,7 @@ pub fn batch_hard_loss_with_memory(
         for (k, m) in memory.chunks_exact(DESC_DIM).enumerate() {
             if memory_relation(i, k) == Relation::Negative {
                 let d = d2(row(i), m);
-                if d < q.1 {
+                if d < q.1 && (mining == MemoryMining::Hardest || d > p.1) {
                     q = (Neg::Memory(k), d);
                 }
             }
@@ -354,7 +368,8 @@ mod tests {
         // a memory of rows that relate to nothing changes nothing
         let memory = batch(4, 7919);
         let (plain, g0) = batch_hard_loss(&d, n, rel, 2.0);
-        let (same, g1) = batch_hard_loss_with_memory(&d, n, rel, &memory, |_, _| Relation::Ignore, 2.0);
+        let (same, g1) =
+            batch_hard_loss_with_memory(&d, n, rel, &memory, |_, _| Relation::Ignore, MemoryMining::Hardest, 2.0);
         assert_eq!((plain, &g0), (same, &g1));
         assert_eq!(same.memory_negatives, 0);
         // memory rows 0 and 1 are stale copies of images 3 and 4, negatives of theirs (as if
@@ -362,7 +377,7 @@ mod tests {
         let mut memory = memory;
         memory[..2 * DESC_DIM].copy_from_slice(&d[3 * DESC_DIM..5 * DESC_DIM]);
         let mrel = |i: usize, k: usize| if place[i] == 1 && k == i - 3 { Relation::Negative } else { Relation::Ignore };
-        let (s, g) = batch_hard_loss_with_memory(&d, n, rel, &memory, mrel, 2.0);
+        let (s, g) = batch_hard_loss_with_memory(&d, n, rel, &memory, mrel, MemoryMining::Hardest, 2.0);
         assert_eq!(s.anchors, plain.anchors, "a memory never adds anchors");
         assert_eq!(s.memory_negatives, 2, "anchors 3 and 4");
         assert!(s.loss > plain.loss);
@@ -370,7 +385,38 @@ mod tests {
         // finite differences hold fixed as they move x3
         let entries = [0usize, 7, DESC_DIM + 1, 3 * DESC_DIM + 50, 4 * DESC_DIM + 255, 5 * DESC_DIM + 3];
         assert_matches_finite_differences(&d, &g, &entries, |x| {
-            batch_hard_loss_with_memory(x, n, rel, &memory, mrel, 2.0).0.loss
+            batch_hard_loss_with_memory(x, n, rel, &memory, mrel, MemoryMining::Hardest, 2.0).0.loss
+        });
+        // semi-hard: a row nearer than the anchor's positive is passed over; one farther and
+        // nearer than the batch's negatives is taken, and the loss stays below the margin
+        let (semi, _) = batch_hard_loss_with_memory(&d, n, rel, &memory, mrel, MemoryMining::SemiHard, 2.0);
+        assert_eq!((semi.loss, semi.memory_negatives), (plain.loss, 0), "copies at distance 0 are not semi-hard");
+        // a batch in which anchor 3's positive (image 4) is nearer than its batch negatives, and
+        // memory row 0 halfway between the two: a semi-hard negative, the hardest
+        let mut d = d;
+        let moved: Vec<f32> = (0..DESC_DIM).map(|k| d[3 * DESC_DIM + k] + 0.5 * d[4 * DESC_DIM + k]).collect();
+        let norm = moved.iter().map(|v| v * v).sum::<f32>().sqrt();
+        d[4 * DESC_DIM..5 * DESC_DIM].iter_mut().zip(&moved).for_each(|(x, m)| *x = m / norm);
+        let d2 = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
+        let r = |i: usize| &d[i * DESC_DIM..(i + 1) * DESC_DIM];
+        let p3 = d2(r(3), r(4));
+        let nearest_batch_negative = [0, 1, 2, 5].map(|j| d2(r(3), r(j))).into_iter().fold(f32::MAX, f32::min);
+        assert!(p3 < nearest_batch_negative, "the case needs room between them: {p3} {nearest_batch_negative}");
+        let target = (p3 + nearest_batch_negative) / 2.0;
+        let dir: Vec<f32> = r(4).iter().zip(r(3)).map(|(a, b)| a - b).collect();
+        let len = dir.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let mut far = memory.clone();
+        for k in 0..DESC_DIM {
+            far[k] = r(3)[k] + dir[k] / len * target.sqrt();
+        }
+        assert!((d2(r(3), &far[..DESC_DIM]) - target).abs() < 1e-4);
+        let only3 = |i: usize, k: usize| if i == 3 && k == 0 { Relation::Negative } else { Relation::Ignore };
+        let (plain, _) = batch_hard_loss(&d, n, rel, 2.0);
+        let (semi, g) = batch_hard_loss_with_memory(&d, n, rel, &far, only3, MemoryMining::SemiHard, 2.0);
+        assert_eq!(semi.memory_negatives, 1, "row 0 is anchor 3's hardest negative");
+        assert!(semi.loss > plain.loss);
+        assert_matches_finite_differences(&d, &g, &entries, |x| {
+            batch_hard_loss_with_memory(x, n, rel, &far, only3, MemoryMining::SemiHard, 2.0).0.loss
         });
     }
 
