@@ -284,7 +284,7 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     }
 
     // a cross-batch memory: the same first step (the memory is empty), then negatives at least
-    // as hard as the batch's alone, some of them from the memory; refused for multi-similarity
+    // as hard as the batch's alone, some of them from the memory
     let mem = tmp.path().join("mem");
     run(train("1", &mem).args(["--memory", "16", "--memory-from", "1", "--memory-mining", "hardest"]));
     let m = json(&mem.join("train.json"));
@@ -297,8 +297,6 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     assert_eq!(from_memory[0], 0, "nothing in memory at step 0");
     assert!(from_memory[1..].iter().sum::<u64>() > 0, "no hardest negative from the memory: {from_memory:?}");
     assert!(json(&full.join("train.json"))["steps"][0].get("memory_negatives").is_none());
-    let e = fails(train_with("multi-similarity", "1", &tmp.path().join("x")).args(["--memory", "16"]));
-    assert!(e.contains("--memory") && e.contains("batch-hard"), "{e}");
 
     // P x K batches on column subsamples: recorded in the settings, and kept by a resume
     let pk = tmp.path().join("pk");
@@ -338,6 +336,15 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
         assert!(loss.is_finite() && loss > 0.0, "{s}");
         assert_eq!(s["active"][1], 8, "every image of a batch of 4 places is an anchor");
     }
+    // with a memory: the same first step, then its rows weigh in as negatives
+    let msm = tmp.path().join("ms-memory");
+    run(train_with("multi-similarity", "1", &msm).args(["--memory", "16", "--memory-from", "1"]));
+    let m = json(&msm.join("train.json"));
+    assert_eq!(m["settings"]["memory"], serde_json::json!({"size": 16, "from_step": 1}));
+    let (x, y) = (losses(&l), losses(&m));
+    assert!((x[0] - y[0]).abs() <= 1e-6 * x[0].abs().max(1.0), "step 0: {} without, {} with", x[0], y[0]);
+    assert!(y[1] > x[1], "step 1: more negatives, more loss: {} without, {} with", x[1], y[1]);
+    assert!(m["steps"][1]["memory_negatives"].as_u64().unwrap() > 0, "{}", m["steps"][1]);
     let e = fails(train_with("multi-similarity", "2", &ms).args(["--ms-beta", "20", "--resume"]).arg(ms.join("last")));
     assert!(e.contains("other settings") && e.contains("multi_similarity"), "{e}");
     for (flag, v) in [("--ms-beta", "0"), ("--ms-alpha", "-1"), ("--ms-epsilon", "-0.1")] {

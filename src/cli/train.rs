@@ -84,19 +84,21 @@ pub struct Args {
     /// batch-hard: frames of a group farther than this (metres) are negatives.
     #[arg(long, default_value_t = 20.0)]
     pub neg_radius: f64,
-    /// batch-hard: a cross-batch memory (Wang et al. 2020) of the last this many descriptors
-    /// (about this / (--batch-places x --place-views) steps): each anchor's hardest negative is
-    /// taken from its batch and the memory, whose rows are constants of earlier steps (no
-    /// forward pass, no gradient); the same positive and negative radii relate them (0: none).
-    /// Not kept in checkpoints: a resumed run fills it again.
+    /// batch-hard and multi-similarity: a cross-batch memory (Wang et al. 2020) of the last this
+    /// many descriptors (about this / (--batch-places x --place-views) steps), whose rows are
+    /// extra negatives, constants of earlier steps (no forward pass, no gradient), related to
+    /// the batch by the same radii: batch-hard takes each anchor's hardest negative from its
+    /// batch and the memory (see --memory-mining), multi-similarity mines and weighs them with
+    /// the batch's (0: none). Not kept in checkpoints: a resumed run fills it again.
     #[arg(long, default_value_t = 0)]
     pub memory: usize,
     /// --memory: the optimizer step from which memory rows are negatives (it fills from the
     /// start); early descriptors change too fast to stand in for fresh ones.
     #[arg(long, default_value_t = 200)]
     pub memory_from: u64,
-    /// --memory: which rows may be an anchor's hardest negative: those farther than its hardest
-    /// positive (semi-hard), or any (hardest: measured to collapse the recipe at once).
+    /// --memory with batch-hard: which rows may be an anchor's hardest negative: those farther
+    /// than its hardest positive (semi-hard), or any (hardest). Both collapsed the recipe within
+    /// 10 steps of the memory's first use (the README has the runs).
     #[arg(long, default_value = "semi-hard", value_parser = ["semi-hard", "hardest"])]
     pub memory_mining: String,
     /// Initial NetVLAD clusters: from --init as given (none), or k-means over the NetVLAD input
@@ -643,10 +645,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.place_views
         );
         anyhow::ensure!(
-            a.memory == 0 || ms.is_none(),
-            "--memory is for --loss batch-hard (its hardest negatives); multi-similarity weighs every pair of the batch"
-        );
-        anyhow::ensure!(
             a.pos_radius > 0.0 && a.neg_radius >= a.pos_radius,
             "--pos-radius ({}) must be positive and at most --neg-radius ({})",
             a.pos_radius,
@@ -744,10 +742,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             o.insert("lateral_shift".into(), serde_json::json!({"max": l.max, "probability": l.probability}));
         }
         if a.memory > 0 {
-            o.insert(
-                "memory".into(),
-                serde_json::json!({"size": a.memory, "from_step": a.memory_from, "mining": a.memory_mining}),
-            );
+            o.insert("memory".into(), serde_json::json!({"size": a.memory, "from_step": a.memory_from}));
+            if ms.is_none() {
+                o["memory"]["mining"] = a.memory_mining.clone().into();
+            }
         }
     }
     // schedule settings, recorded only when used (older checkpoints resume unchanged)
@@ -1004,7 +1002,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     };
                     let s = trainer.step_with(&images, frames.len(), h, w, clip, |d| {
                         let (bh, g) = match ms {
-                            Some(ms) => train::multi_similarity_loss(d, frames.len(), rel, ms),
+                            Some(ms) => train::multi_similarity_loss_with_memory(d, frames.len(), rel, rows, mrel, ms),
                             None => {
                                 train::batch_hard_loss_with_memory(d, frames.len(), rel, rows, mrel, mining, a.margin)
                             }

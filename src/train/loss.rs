@@ -222,24 +222,58 @@ pub fn multi_similarity_loss(
     relation: impl Fn(usize, usize) -> Relation,
     ms: MultiSimilarity,
 ) -> (BatchLoss, Vec<f32>) {
+    multi_similarity_loss_with_memory(desc, n, relation, &[], |_, _| Relation::Ignore, ms)
+}
+
+/// [`multi_similarity_loss`] whose negatives also include `memory`'s rows (`m x 256`
+/// descriptors of earlier batches, constants; see [`super::memory`]) that `memory_relation(i, k)`
+/// calls negatives of image `i`: mined as the batch's are (against the anchor's least similar
+/// positive; a positive is kept against the most similar negative of batch and memory), weighed
+/// in the same log-sum-exp, with a gradient on the anchor only. As with
+/// [`batch_hard_loss_with_memory`], an anchor needs a positive and a negative in its batch, and
+/// the memory's positives are not used. `memory_negatives` counts the active anchors that kept
+/// a memory row. Unlike the hardest negative of a triplet, every kept negative weighs by its
+/// softmax share, so a thousand more candidates make the term larger, not the pull to one point
+/// (Wang et al. pair a cross-batch memory with this loss and the contrastive one).
+pub fn multi_similarity_loss_with_memory(
+    desc: &[f32],
+    n: usize,
+    relation: impl Fn(usize, usize) -> Relation,
+    memory: &[f32],
+    memory_relation: impl Fn(usize, usize) -> Relation,
+    ms: MultiSimilarity,
+) -> (BatchLoss, Vec<f32>) {
     assert_eq!(desc.len(), n * DESC_DIM, "batch layout");
+    assert_eq!(memory.len() % DESC_DIM, 0, "memory layout");
     let row = |i: usize| &desc[i * DESC_DIM..(i + 1) * DESC_DIM];
+    let mem = |k: usize| &memory[k * DESC_DIM..(k + 1) * DESC_DIM];
     let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum::<f64>();
     let (alpha, beta, base, eps) = (ms.alpha as f64, ms.beta as f64, ms.base as f64, ms.epsilon as f64);
-    // dL/dS for every (anchor, other) pair that weighs in, before the mean over anchors
-    let mut pairs: Vec<(usize, usize, f64)> = Vec::new();
-    let (mut loss, mut anchors, mut active) = (0f64, 0usize, 0usize);
+    // dL/dS for every (anchor, other) pair that weighs in, before the mean over anchors; the
+    // other is a batch image, or a memory row (a constant)
+    #[derive(Clone, Copy)]
+    enum Other {
+        Batch(usize),
+        Memory(usize),
+    }
+    let mut pairs: Vec<(usize, Other, f64)> = Vec::new();
+    let (mut loss, mut anchors, mut active, mut from_memory) = (0f64, 0usize, 0usize, 0usize);
     for i in 0..n {
         let (mut pos, mut neg) = (Vec::new(), Vec::new());
         for j in (0..n).filter(|&j| j != i) {
             match relation(i, j) {
                 Relation::Positive => pos.push((j, dot(row(i), row(j)))),
-                Relation::Negative => neg.push((j, dot(row(i), row(j)))),
+                Relation::Negative => neg.push((Other::Batch(j), dot(row(i), row(j)))),
                 Relation::Ignore => {}
             }
         }
         if pos.is_empty() || neg.is_empty() {
             continue;
+        }
+        for k in 0..memory.len() / DESC_DIM {
+            if memory_relation(i, k) == Relation::Negative {
+                neg.push((Other::Memory(k), dot(row(i), mem(k))));
+            }
         }
         anchors += 1;
         let least_pos = pos.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
@@ -250,6 +284,9 @@ pub fn multi_similarity_loss(
             continue;
         }
         active += 1;
+        if neg.iter().any(|q| matches!(q.0, Other::Memory(_))) {
+            from_memory += 1;
+        }
         // log(1 + sum exp(z)), stably, with the softmax weights (including the 1) of each term
         let term = |zs: &[f64]| -> (f64, Vec<f64>) {
             let m = zs.iter().copied().fold(0f64, f64::max);
@@ -263,21 +300,30 @@ pub fn multi_similarity_loss(
         let (ln, wn) = term(&zn);
         loss += lp / alpha + ln / beta;
         // d/dS_ip (1/alpha lse) = -w_p; d/dS_in (1/beta lse) = w_n
-        pairs.extend(pos.iter().zip(&wp).map(|(p, w)| (i, p.0, -w)));
+        pairs.extend(pos.iter().zip(&wp).map(|(p, w)| (i, Other::Batch(p.0), -w)));
         pairs.extend(neg.iter().zip(&wn).map(|(q, w)| (i, q.0, *w)));
     }
     let scale = 1.0 / anchors.max(1) as f64;
     let mut grad = vec![0f32; desc.len()];
-    for &(i, j, g) in &pairs {
+    for &(i, other, g) in &pairs {
         let g = (g * scale) as f32;
-        // dS_ij/dx_i = x_j, dS_ij/dx_j = x_i
-        for k in 0..DESC_DIM {
-            let (xi, xj) = (desc[i * DESC_DIM + k], desc[j * DESC_DIM + k]);
-            grad[i * DESC_DIM + k] += g * xj;
-            grad[j * DESC_DIM + k] += g * xi;
+        // dS_ij/dx_i = x_j, dS_ij/dx_j = x_i (a memory row is a constant)
+        match other {
+            Other::Batch(j) => {
+                for k in 0..DESC_DIM {
+                    let (xi, xj) = (desc[i * DESC_DIM + k], desc[j * DESC_DIM + k]);
+                    grad[i * DESC_DIM + k] += g * xj;
+                    grad[j * DESC_DIM + k] += g * xi;
+                }
+            }
+            Other::Memory(m) => {
+                for k in 0..DESC_DIM {
+                    grad[i * DESC_DIM + k] += g * memory[m * DESC_DIM + k];
+                }
+            }
         }
     }
-    (BatchLoss { loss: (loss * scale) as f32, anchors, active, memory_negatives: 0 }, grad)
+    (BatchLoss { loss: (loss * scale) as f32, anchors, active, memory_negatives: from_memory }, grad)
 }
 
 #[cfg(test)]
@@ -417,6 +463,33 @@ mod tests {
         assert!(semi.loss > plain.loss);
         assert_matches_finite_differences(&d, &g, &entries, |x| {
             batch_hard_loss_with_memory(x, n, rel, &far, only3, MemoryMining::SemiHard, 2.0).0.loss
+        });
+    }
+
+    #[test]
+    fn multi_similarity_memory_rows_are_constant_negatives() {
+        let n = 6;
+        let d = batch(n, 6151);
+        let place = [0, 0, 0, 1, 1, 2];
+        let rel = |i: usize, j: usize| match (place[i], place[j]) {
+            (a, b) if a == b => Relation::Positive,
+            (2, 0) | (0, 2) => Relation::Ignore,
+            _ => Relation::Negative,
+        };
+        let wide = MultiSimilarity { epsilon: 1.0, ..MultiSimilarity::default() };
+        let memory = batch(3, 7919);
+        let (plain, g0) = multi_similarity_loss(&d, n, rel, wide);
+        let (same, g1) = multi_similarity_loss_with_memory(&d, n, rel, &memory, |_, _| Relation::Ignore, wide);
+        assert_eq!((plain, &g0), (same, &g1), "unrelated rows change nothing");
+        // every row a negative of images 3 and 4: more loss, the same anchors
+        let mrel = |i: usize, _k: usize| if place[i] == 1 { Relation::Negative } else { Relation::Ignore };
+        let (s, g) = multi_similarity_loss_with_memory(&d, n, rel, &memory, mrel, wide);
+        assert_eq!(s.anchors, plain.anchors);
+        assert_eq!(s.memory_negatives, 2);
+        assert!(s.loss > plain.loss);
+        let entries = [0usize, 7, DESC_DIM + 1, 3 * DESC_DIM + 50, 4 * DESC_DIM + 255, 5 * DESC_DIM + 3];
+        assert_matches_finite_differences(&d, &g, &entries, |x| {
+            multi_similarity_loss_with_memory(x, n, rel, &memory, mrel, wide).0.loss
         });
     }
 

@@ -18,8 +18,8 @@ pub use adam::Adam;
 pub use augment::LateralShift;
 pub use data::{PlaceSet, TrainSet};
 pub use loss::{
-    batch_hard_loss, batch_hard_loss_with_memory, multi_similarity_loss, triplet_loss, BatchLoss, MemoryMining,
-    MultiSimilarity, Relation,
+    batch_hard_loss, batch_hard_loss_with_memory, multi_similarity_loss, multi_similarity_loss_with_memory,
+    triplet_loss, BatchLoss, MemoryMining, MultiSimilarity, Relation,
 };
 pub use memory::Memory;
 
