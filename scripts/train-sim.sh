@@ -42,10 +42,12 @@
 #                             parked and moving cars; `overlapd simulate --route-session 1
 #                             --lane-offset`): every frame of session 1 then has a revisit from
 #                             the next lane (0: sessions 1 and 2 only)
-#   MEMORY [0]                batch-hard: a cross-batch memory of this many recent descriptors
-#   MEMORY_FROM [200]         (the trainer's --memory), whose rows are also candidates for each
-#   MEMORY_MINING [semi-hard] anchor's hardest negative from step MEMORY_FROM on: those farther
-#                             than its positive (semi-hard) or any (hardest) (0: none)
+#   MEMORY [0]                a cross-batch memory of this many recent descriptors (the
+#   MEMORY_FROM [200]         trainer's --memory), whose rows are extra negatives from step
+#   MEMORY_MINING [semi-hard] MEMORY_FROM on: batch-hard takes each anchor's hardest from batch
+#                             and memory, those farther than its positive (semi-hard) or any
+#                             (hardest); multi-similarity mines and weighs them with the
+#                             batch's (0: none; the README has what each did)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
