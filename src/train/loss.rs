@@ -378,13 +378,7 @@ mod tests {
             let s = r.iter().map(|v| v * v).sum::<f32>().sqrt();
             r.iter_mut().for_each(|v| *v /= s * 1.1);
         }
-        // places: images 0, 1, 2 at one place, 3, 4 at another, 5 between (ignored by 0..=2)
-        let place = [0, 0, 0, 1, 1, 2];
-        let rel = |i: usize, j: usize| match (place[i], place[j]) {
-            (a, b) if a == b => Relation::Positive,
-            (2, 0) | (0, 2) => Relation::Ignore,
-            _ => Relation::Negative,
-        };
+        let rel = six_image_relation;
         let (s, g) = batch_hard_loss(&d, n, rel, 2.0);
         assert_eq!(s.anchors, 5, "image 5 has no positive");
         assert!(s.active > 0 && s.loss > 0.0);
@@ -405,12 +399,7 @@ mod tests {
     fn memory_negatives_are_constants_that_can_be_the_hardest() {
         let n = 6;
         let d = batch(n, 6151);
-        let place = [0, 0, 0, 1, 1, 2];
-        let rel = |i: usize, j: usize| match (place[i], place[j]) {
-            (a, b) if a == b => Relation::Positive,
-            (2, 0) | (0, 2) => Relation::Ignore,
-            _ => Relation::Negative,
-        };
+        let rel = six_image_relation;
         // a memory of rows that relate to nothing changes nothing
         let memory = batch(4, 7919);
         let (plain, g0) = batch_hard_loss(&d, n, rel, 2.0);
@@ -422,7 +411,7 @@ mod tests {
         // another city's): at distance 0, the hardest negative of each
         let mut memory = memory;
         memory[..2 * DESC_DIM].copy_from_slice(&d[3 * DESC_DIM..5 * DESC_DIM]);
-        let mrel = |i: usize, k: usize| if place[i] == 1 && k == i - 3 { Relation::Negative } else { Relation::Ignore };
+        let mrel = |i: usize, k: usize| if PLACE[i] == 1 && k == i - 3 { Relation::Negative } else { Relation::Ignore };
         let (s, g) = batch_hard_loss_with_memory(&d, n, rel, &memory, mrel, MemoryMining::Hardest, 2.0);
         assert_eq!(s.anchors, plain.anchors, "a memory never adds anchors");
         assert_eq!(s.memory_negatives, 2, "anchors 3 and 4");
@@ -470,19 +459,14 @@ mod tests {
     fn multi_similarity_memory_rows_are_constant_negatives() {
         let n = 6;
         let d = batch(n, 6151);
-        let place = [0, 0, 0, 1, 1, 2];
-        let rel = |i: usize, j: usize| match (place[i], place[j]) {
-            (a, b) if a == b => Relation::Positive,
-            (2, 0) | (0, 2) => Relation::Ignore,
-            _ => Relation::Negative,
-        };
+        let rel = six_image_relation;
         let wide = MultiSimilarity { epsilon: 1.0, ..MultiSimilarity::default() };
         let memory = batch(3, 7919);
         let (plain, g0) = multi_similarity_loss(&d, n, rel, wide);
         let (same, g1) = multi_similarity_loss_with_memory(&d, n, rel, &memory, |_, _| Relation::Ignore, wide);
         assert_eq!((plain, &g0), (same, &g1), "unrelated rows change nothing");
         // every row a negative of images 3 and 4: more loss, the same anchors
-        let mrel = |i: usize, _k: usize| if place[i] == 1 { Relation::Negative } else { Relation::Ignore };
+        let mrel = |i: usize, _k: usize| if PLACE[i] == 1 { Relation::Negative } else { Relation::Ignore };
         let (s, g) = multi_similarity_loss_with_memory(&d, n, rel, &memory, mrel, wide);
         assert_eq!(s.anchors, plain.anchors);
         assert_eq!(s.memory_negatives, 2);
@@ -491,6 +475,18 @@ mod tests {
         assert_matches_finite_differences(&d, &g, &entries, |x| {
             multi_similarity_loss_with_memory(x, n, rel, &memory, mrel, wide).0.loss
         });
+    }
+
+    /// The six-image batch of the batch-loss tests: images 0, 1, 2 at one place, 3, 4 at
+    /// another, 5 between (neither a positive nor a negative of 0..=2).
+    const PLACE: [usize; 6] = [0, 0, 0, 1, 1, 2];
+
+    fn six_image_relation(i: usize, j: usize) -> Relation {
+        match (PLACE[i], PLACE[j]) {
+            (a, b) if a == b => Relation::Positive,
+            (2, 0) | (0, 2) => Relation::Ignore,
+            _ => Relation::Negative,
+        }
     }
 
     fn batch(n: usize, seed: usize) -> Vec<f32> {
@@ -505,12 +501,7 @@ mod tests {
     #[test]
     fn multi_similarity_gradient_matches_finite_differences() {
         let n = 6;
-        let place = [0, 0, 0, 1, 1, 2];
-        let rel = |i: usize, j: usize| match (place[i], place[j]) {
-            (a, b) if a == b => Relation::Positive,
-            (2, 0) | (0, 2) => Relation::Ignore,
-            _ => Relation::Negative,
-        };
+        let rel = six_image_relation;
         // no mining (epsilon large), then the default mining; beta small enough for f32 differences
         for epsilon in [10.0, 0.1] {
             let ms = MultiSimilarity { alpha: 2.0, beta: 10.0, base: 0.3, epsilon };
