@@ -132,11 +132,15 @@ elapsed=$(( $(date +%s) - start ))
 # the training gets what is left of the budget, less 4 minutes for loading and the last steps
 minutes=$(( budget_min - elapsed / 60 - 4 ))
 echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >&2
+memory_args=(--memory "$memory" --memory-from "$memory_from")
+if [ "$memory" != 0 ] && [ "$loss" = batch-hard ]; then
+  memory_args+=(--memory-mining "$memory_mining")
+fi
 "$bin" train --loss "$loss" --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" \
-  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" --memory "$memory" --memory-from "$memory_from" --memory-mining "$memory_mining" --margin 0.5 --lr-gamma 1 \
+  --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" "${memory_args[@]}" --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the

@@ -389,6 +389,26 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
             .arg(tmp.path().join("x")),
     );
     assert!(e.contains("--lateral-shift") && e.contains("batch-hard"), "{e}");
+    // the memory is for the batch losses, its mining for batch-hard's memory
+    let e = fails(
+        overlapd()
+            .args(["train", "--train"])
+            .arg(&s1)
+            .args(["--memory", "16", "--sensor"])
+            .arg(&sensor)
+            .arg("--out")
+            .arg(tmp.path().join("x")),
+    );
+    assert!(e.contains("--memory is for") && e.contains("batch-hard"), "{e}");
+    let e = fails(train("1", &tmp.path().join("x")).args(["--memory-mining", "hardest"]));
+    assert!(e.contains("--memory-mining hardest") && e.contains("--memory N"), "{e}");
+    let e = fails(train_with("multi-similarity", "1", &tmp.path().join("x")).args([
+        "--memory",
+        "16",
+        "--memory-mining",
+        "semi-hard",
+    ]));
+    assert!(e.contains("--memory-mining semi-hard"), "{e}");
 
     // groups are for the batch losses
     let e = fails(

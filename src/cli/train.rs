@@ -97,10 +97,11 @@ pub struct Args {
     #[arg(long, default_value_t = 200)]
     pub memory_from: u64,
     /// --memory with batch-hard: which rows may be an anchor's hardest negative: those farther
-    /// than its hardest positive (semi-hard), or any (hardest). Both collapsed the recipe within
-    /// 10 steps of the memory's first use (the README has the runs).
-    #[arg(long, default_value = "semi-hard", value_parser = ["semi-hard", "hardest"])]
-    pub memory_mining: String,
+    /// than its hardest positive (semi-hard, the default), or any (hardest). Both collapsed the
+    /// recipe within 10 steps of the memory's first use (the README has the runs). Refused
+    /// without --memory and with multi-similarity, which mines its own.
+    #[arg(long, value_parser = ["semi-hard", "hardest"])]
+    pub memory_mining: Option<String>,
     /// Initial NetVLAD clusters: from --init as given (none), or k-means over the NetVLAD input
     /// features of 100 training images spread over every --train sequence, as the NetVLAD paper
     /// does (kmeans; the other layers stay as --init has them). Not redone on --resume.
@@ -675,6 +676,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "--lateral-shift is for --loss batch-hard or multi-similarity (the triplet loss's overlap ground truth \
          is of the scans as taken)"
     );
+    anyhow::ensure!(
+        a.memory == 0 || batch_hard,
+        "--memory is for --loss batch-hard or multi-similarity (the triplet loss's tuples come from the overlap \
+         ground truth, not from a batch of places)"
+    );
+    if let Some(m) = &a.memory_mining {
+        anyhow::ensure!(
+            a.memory > 0 && a.loss == "batch-hard",
+            "--memory-mining {m} chooses batch-hard's memory negatives: give it with --loss batch-hard and \
+             --memory N (multi-similarity mines the memory's rows with the batch's)"
+        );
+    }
+    let memory_mining = a.memory_mining.as_deref().unwrap_or("semi-hard");
     // everything that can be checked before any work
     let groups = train_groups(&a)?;
     let seqs: Vec<Sequence> = groups
@@ -744,7 +758,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if a.memory > 0 {
             o.insert("memory".into(), serde_json::json!({"size": a.memory, "from_step": a.memory_from}));
             if ms.is_none() {
-                o["memory"]["mining"] = a.memory_mining.clone().into();
+                o["memory"]["mining"] = memory_mining.into();
             }
         }
     }
@@ -900,8 +914,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let side = lateral.map(|l| SideViews::new(l, &seqs));
     // --memory: descriptors of earlier batches, each with its frame and where it was seen from
     let mut memory = train::Memory::<(usize, [f64; 3])>::new(if batch_hard { a.memory } else { 0 });
-    let mining =
-        if a.memory_mining == "hardest" { train::MemoryMining::Hardest } else { train::MemoryMining::SemiHard };
+    let mining = if memory_mining == "hardest" { train::MemoryMining::Hardest } else { train::MemoryMining::SemiHard };
     let val = a.val.as_ref().map(|d| Validation::open(&a, d, &pre, &limits)).transpose()?;
     if let (Some(v), None) = (&val, log.val_recall_at_1_initial) {
         let r = v.recall_at_1(&trainer.net);
