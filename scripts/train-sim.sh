@@ -25,6 +25,8 @@
 #                             average`). The README has what each gave on held-out cities.
 #   KEEP_COLUMNS [1]          each training image keeps a random subset of this fraction of its
 #                             columns (the trainer's --keep-columns; whole images are validated)
+#   KEEP_COLUMNS_UNTIL [1]    with KEEP_COLUMNS: subsample only for this fraction of the training
+#                             time, then whole images (the trainer's --keep-columns-until)
 #   BATCH_PLACES [16]         places per batch (the trainer's --batch-places)
 #   PLACE_VIEWS [2]           images per place in a batch, an anchor and its positives (the
 #                             trainer's --place-views; a batch holds BATCH_PLACES x this many)
@@ -74,6 +76,7 @@ seed="${SEED:-1}"
 choose="${WEIGHTS:-last}"
 lr_decay="${LR_DECAY:-none}"
 keep_columns="${KEEP_COLUMNS:-1}"
+keep_columns_until="${KEEP_COLUMNS_UNTIL:-1}"
 batch_places="${BATCH_PLACES:-16}"
 place_views="${PLACE_VIEWS:-2}"
 loss="${LOSS:-batch-hard}"
@@ -139,7 +142,7 @@ fi
 "$bin" train --loss "$loss" --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
-  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" \
+  --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --keep-columns-until "$keep_columns_until" \
   --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" "${memory_args[@]}" --margin 0.5 --lr-gamma 1 \
   --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"

@@ -317,9 +317,22 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     assert_eq!(active[1], 12, "4 places x 3 views, every image an anchor");
     let e = fails(train("2", &pk).args(["--place-views", "3"]).arg("--resume").arg(pk.join("last")));
     assert!(e.contains("other settings") && e.contains("keep_columns"), "{e}");
-    for (flag, v) in
-        [("--keep-columns", "0"), ("--keep-columns", "1.5"), ("--place-views", "1"), ("--positive-min-distance", "7")]
-    {
+    // subsampled columns for the first half of the run (3 of 6 planned steps), then whole images
+    let tail = tmp.path().join("tail");
+    run(train("2", &tail).args(["--keep-columns", "0.5", "--keep-columns-until", "0.5"]));
+    let l = json(&tail.join("train.json"));
+    assert_eq!(l["settings"]["keep_columns_until"], 0.5);
+    let columns: Vec<u64> = l["steps"].as_array().unwrap().iter().map(|s| s["columns"].as_u64().unwrap()).collect();
+    assert_eq!(columns, [225, 225, 225, 450, 450, 450]);
+    assert!(json(&full.join("train.json"))["steps"][0].get("columns").is_none(), "whole images: not logged");
+    for (flag, v) in [
+        ("--keep-columns", "0"),
+        ("--keep-columns", "1.5"),
+        ("--keep-columns-until", "0"),
+        ("--keep-columns-until", "1.2"),
+        ("--place-views", "1"),
+        ("--positive-min-distance", "7"),
+    ] {
         let e = fails(train("1", &tmp.path().join("x")).args([flag, v]));
         assert!(e.contains(flag), "{flag} {v}: {e}");
     }

@@ -126,6 +126,11 @@ pub struct Args {
     /// whole one (the attention, its square). Validation, eval and serve always see whole images.
     #[arg(long, default_value_t = 1.0)]
     pub keep_columns: f64,
+    /// --keep-columns: subsample only until this fraction of the run (its planned steps or, with
+    /// --max-minutes, its time, as --lr-decay measures it), then train on whole images (1: the
+    /// whole run). FLIP's unmasked tuning: the last steps see what validation, eval and serve see.
+    #[arg(long, default_value_t = 1.0)]
+    pub keep_columns_until: f64,
     /// batch-hard: train on views of scans from beside where they were taken: each image of a
     /// batch is, with probability --lateral-shift-probability, its point cloud as a sensor moved
     /// sideways by a uniform offset of up to this many metres (left or right, along its own y
@@ -230,6 +235,10 @@ struct StepLog {
     /// --memory: active anchors whose hardest negative came from the memory.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     memory_negatives: Option<usize>,
+    /// --keep-columns: the columns each image of the step kept (the width after
+    /// --keep-columns-until).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    columns: Option<usize>,
 }
 
 /// A validation during an epoch (--val-every).
@@ -660,6 +669,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     );
     let keep = ((a.keep_columns * pre.sensor.width as f64).round() as usize).clamp(1, pre.sensor.width);
     anyhow::ensure!(
+        a.keep_columns_until > 0.0 && a.keep_columns_until <= 1.0,
+        "--keep-columns-until must be a fraction of the run in (0, 1], got {}",
+        a.keep_columns_until
+    );
+    anyhow::ensure!(
         a.lateral_shift >= 0.0 && a.lateral_shift.is_finite(),
         "--lateral-shift must be 0 or a distance in metres, got {}",
         a.lateral_shift
@@ -778,6 +792,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // the columns a step sees are part of the draws: a resumed run keeps them
     if keep < pre.sensor.width {
         settings["keep_columns"] = keep.into();
+        if a.keep_columns_until < 1.0 {
+            settings["keep_columns_until"] = a.keep_columns_until.into();
+        }
     }
     let (mut trainer, mut pos) = match &a.resume {
         Some(p) => {
@@ -978,8 +995,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let step_lr = schedule::learning_rate(lr, trainer.adam.step, a.warmup, decay, progress);
             trainer.adam.lr = step_lr;
             // whole images, or each reduced to `keep` random columns (deterministic per step)
+            let columns = if progress < a.keep_columns_until { keep } else { w };
             let inputs = |images: Vec<f32>, b: usize| -> (Vec<f32>, usize) {
-                if keep == w {
+                if columns == w {
                     return (images, w);
                 }
                 let mut rng = Rng::new(a.seed, &[0x636f_6c75_6d6e, epoch as u64, pos.tuple as u64]);
@@ -1040,6 +1058,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 elapsed_s: Some(started.elapsed().as_secs_f64()),
                 active: batch.map(|b| b.0),
                 memory_negatives: batch.filter(|_| a.memory > 0).map(|b| b.1),
+                columns: (keep < w).then_some(columns),
             });
             pos.tuple += 1;
             let recent = &log.steps[log.steps.len().saturating_sub(50)..];
