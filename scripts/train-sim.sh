@@ -9,6 +9,7 @@
 # Settings can be overridden through the environment (defaults in brackets):
 #   TRAIN_SEEDS [101 .. 110]  cities to train on (seeds below 1000; the checks use others)
 #   VAL_SEED [900]            the held-out validation city (session 1 the database, 2 the queries)
+#   VAL_FRAMES [800]          frames per validation session
 #   FRAMES [600]  STEP [2]    frames per training session and metres between them
 #   BUDGET_MIN [75]           the whole recipe's wall-time budget, minutes
 #   POS_RADIUS [10]           metres within which another scan is a positive
@@ -52,6 +53,8 @@
 #                             batch's (0: none; the README has what each did)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
+#   EPOCHS [40]  EPOCH_STEPS [375]  at most this many epochs of this many steps (the budget
+#                             ends every run here first; small values make a smoke test)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
 set -euo pipefail
 if [ $# -ne 1 ]; then
@@ -64,6 +67,9 @@ start=$(date +%s)
 bin="$(overlapd_bin)"
 seeds="${TRAIN_SEEDS:-101 102 103 104 105 106 107 108 109 110}"
 val_seed="${VAL_SEED:-900}"
+val_frames="${VAL_FRAMES:-800}"
+epochs="${EPOCHS:-40}"
+epoch_steps="${EPOCH_STEPS:-375}"
 frames="${FRAMES:-600}"
 step="${STEP:-2}"
 budget_min="${BUDGET_MIN:-75}"
@@ -129,12 +135,14 @@ for s in $seeds; do
   fi
   groups+=("$group")
 done
-val_db="$(sim "$val_seed" 1 800)"
-val_q="$(sim "$val_seed" 2 800)"
+val_db="$(sim "$val_seed" 1 "$val_frames")"
+val_q="$(sim "$val_seed" 2 "$val_frames")"
 elapsed=$(( $(date +%s) - start ))
 # the training gets what is left of the budget, less 4 minutes for loading and the last steps
 minutes=$(( budget_min - elapsed / 60 - 4 ))
 echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >&2
+# the budget ends the run: 40 epochs of 375 steps is more than any run here reaches (the 4
+# epochs of earlier versions stopped a run on half of each image's columns after 60 minutes)
 memory_args=(--memory "$memory" --memory-from "$memory_from")
 if [ "$memory" != 0 ] && [ "$loss" = batch-hard ]; then
   memory_args+=(--memory-mining "$memory_mining")
@@ -144,7 +152,7 @@ fi
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --keep-columns-until "$keep_columns_until" \
   --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" "${memory_args[@]}" --margin 0.5 --lr-gamma 1 \
-  --epochs 4 --max-tuples 375 --max-minutes "$minutes" --seed "$seed" \
+  --epochs "$epochs" --max-tuples "$epoch_steps" --max-minutes "$minutes" --seed "$seed" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the
 # second half's checkpoints; printed as one line: the trainer's validation Recall@1 of the file
@@ -155,8 +163,8 @@ run, choose = sys.argv[1], sys.argv[2]
 log = json.load(open(os.path.join(run, "train.json")))
 name = lambda step: "step-%06d.safetensors" % step
 vals = [v for v in log.get("val", []) if os.path.exists(os.path.join(run, name(v["step"])))]
-if not vals:
-    sys.exit("no validated checkpoint in " + run)
+if not vals and choose != "last":
+    sys.exit("WEIGHTS=%s: no validated checkpoint in %s (the run ended before its first validation)" % (choose, run))
 recall = {name(v["step"]): "%r" % v["recall_at_1"] for v in vals}
 steps = len(log["steps"])
 if choose == "last":

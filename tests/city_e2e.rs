@@ -1,6 +1,7 @@
 //! End to end on simulated cities: two sessions of one city (deterministic, exactly spaced,
 //! sharing streets) and a third driving the first's route in the next lane, place recognition with the Scan Context baseline beside the model, and
-//! batch-hard training on the two sessions as one group, resumed exactly.
+//! batch-hard training on the two sessions as one group, resumed exactly; and the training recipe
+//! (`scripts/train-sim.sh`) at a smoke test's size.
 
 mod common;
 use common::*;
@@ -428,4 +429,62 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
         overlapd().args(["train", "--train", &group, "--sensor"]).arg(&sensor).arg("--out").arg(tmp.path().join("x")),
     );
     assert!(e.contains("batch-hard"), "{e}");
+}
+
+/// `scripts/train-sim.sh`, the training recipe, end to end at a smoke test's size (two cities of
+/// 150 frames, three steps of 8 images, a training city as the validation city): it simulates,
+/// trains, picks and validates its weights, and writes what its header says; and it refuses
+/// settings it cannot use, naming them.
+#[test]
+fn the_training_recipe_runs_end_to_end_at_a_small_size() {
+    common::golden_dir();
+    let tmp = tempfile::tempdir().unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/train-sim.sh");
+    let recipe = |out: &Path, env: &[(&str, &str)]| {
+        let mut c = std::process::Command::new("bash");
+        c.arg(&script).arg(out).env("OVERLAPD", env!("CARGO_BIN_EXE_overlapd"));
+        for (k, v) in [
+            ("TRAIN_SEEDS", "101 102"),
+            ("VAL_SEED", "101"),
+            ("FRAMES", "150"),
+            ("VAL_FRAMES", "150"),
+            ("EPOCHS", "1"),
+            ("EPOCH_STEPS", "3"),
+            ("BATCH_PLACES", "4"),
+            ("BUDGET_MIN", "30"),
+        ]
+        .iter()
+        .chain(env)
+        {
+            c.env(k, v);
+        }
+        c
+    };
+    let out = tmp.path().join("recipe");
+    run(&mut recipe(&out, &[]));
+    let log = json(&out.join("train.json"));
+    assert_eq!(log["settings"]["loss"], "batch-hard");
+    assert_eq!(log["settings"]["batch_places"], 4);
+    assert_eq!(log["settings"]["pos_radius"], 10.0);
+    assert_eq!(log["steps"].as_array().unwrap().len(), 3);
+    assert_eq!(log["recipe"]["choice"], "last");
+    let r = log["recipe"]["val_recall_at_1"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&r), "{r}");
+    assert!(log["recipe"]["wall_s"].as_f64().unwrap() > 0.0);
+    // the weights load and describe a scan of the cities they were trained on
+    let scan = out.join("data/city101-s1/velodyne/000000.bin");
+    let npy = tmp.path().join("d.npy");
+    run(overlapd()
+        .args(["describe", "--weights"])
+        .arg(out.join("weights.safetensors"))
+        .arg("--out")
+        .arg(&npy)
+        .arg(&scan));
+    assert!(std::fs::metadata(&npy).unwrap().len() > 256 * 4);
+
+    let bad: [(&str, &str); 3] = [("LOSS", "contrastive"), ("TRAIN_SEEDS", "101 1001"), ("WEIGHTS", "median")];
+    for (k, v) in bad {
+        let e = fails(&mut recipe(&tmp.path().join("x"), &[(k, v)]));
+        assert!(e.contains(k) && e.contains(v.split(' ').next_back().unwrap()), "{k}={v}: {e}");
+    }
 }
