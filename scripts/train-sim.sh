@@ -7,7 +7,8 @@
 # figures). Usage: scripts/train-sim.sh OUT_DIR
 #
 # Settings can be overridden through the environment (defaults in brackets):
-#   TRAIN_SEEDS [101 .. 110]  cities to train on (seeds below 1000; the checks use others)
+#   TRAIN_SEEDS [101 .. 120]  cities to train on (seeds below 1000; the checks use others; 101 ..
+#                             110 until 2026-12-18: twenty did better on held-out cities)
 #   VAL_SEED [900]            the held-out validation city (session 1 the database, 2 the queries)
 #   VAL_FRAMES [800]          frames per validation session
 #   FRAMES [600]  STEP [2]    frames per training session and metres between them
@@ -65,7 +66,7 @@ out="$1"
 start=$(date +%s)
 . "$(dirname "$0")/lib.sh"
 bin="$(overlapd_bin)"
-seeds="${TRAIN_SEEDS:-101 102 103 104 105 106 107 108 109 110}"
+seeds="${TRAIN_SEEDS:-$(seq -s ' ' 101 120)}"
 val_seed="${VAL_SEED:-900}"
 val_frames="${VAL_FRAMES:-800}"
 epochs="${EPOCHS:-40}"
