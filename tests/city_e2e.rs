@@ -393,26 +393,22 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
         let e = fails(train("1", &tmp.path().join("x")).args(args));
         assert!(e.contains(&format!("{flag} must be")), "{args:?}: {e}");
     }
-    let e = fails(
-        overlapd()
-            .args(["train", "--train"])
-            .arg(&s1)
-            .args(["--lateral-shift", "2", "--sensor"])
-            .arg(&sensor)
-            .arg("--out")
-            .arg(tmp.path().join("x")),
-    );
+    // the triplet loss (the default) on one sequence, refusing a batch loss's flag
+    let triplet_fails = |flag: &str, value: &str| {
+        fails(
+            overlapd()
+                .args(["train", "--train"])
+                .arg(&s1)
+                .args([flag, value, "--sensor"])
+                .arg(&sensor)
+                .arg("--out")
+                .arg(tmp.path().join("x")),
+        )
+    };
+    let e = triplet_fails("--lateral-shift", "2");
     assert!(e.contains("--lateral-shift") && e.contains("batch-hard"), "{e}");
     // the memory is for the batch losses, its mining for batch-hard's memory
-    let e = fails(
-        overlapd()
-            .args(["train", "--train"])
-            .arg(&s1)
-            .args(["--memory", "16", "--sensor"])
-            .arg(&sensor)
-            .arg("--out")
-            .arg(tmp.path().join("x")),
-    );
+    let e = triplet_fails("--memory", "16");
     assert!(e.contains("--memory is for") && e.contains("batch-hard"), "{e}");
     let e = fails(train("1", &tmp.path().join("x")).args(["--memory-mining", "hardest"]));
     assert!(e.contains("--memory-mining hardest") && e.contains("--memory N"), "{e}");
