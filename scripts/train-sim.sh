@@ -12,6 +12,16 @@
 #   VAL_SEED [900]            the held-out validation city (session 1 the database, 2 the queries)
 #   VAL_FRAMES [800]          frames per validation session
 #   FRAMES [600]  STEP [2]    frames per training session and metres between them
+#   SIM_JOBS [2]              simulations run at a time
+#   SCANS [range-images]      range-images: the cities are written as their range images
+#                             (`overlapd simulate --scans range-images`, velodyne/NNNNNN.npy,
+#                             what the trainer makes of the points, a seventh of the disk);
+#                             points: KITTI .bin (needed by LATERAL_SHIFT); each into its own
+#                             folders (cityS-sK-range for range images)
+#   SENSOR [kitti64]          the sensor profile the cities are scanned with and the network
+#                             is trained for: kitti64, haomo32 or a TOML file (`overlapd
+#                             simulate --sensor`); another than kitti64 simulates into its own
+#                             folders (cityS-sK-NAME, NAME the file's stem)
 #   BUDGET_MIN [75]           the whole recipe's wall-time budget, minutes
 #   POS_RADIUS [10]           metres within which another scan is a positive
 #   NEG_RADIUS [20]           metres beyond which another scan of the city is a negative (the
@@ -73,6 +83,9 @@ epochs="${EPOCHS:-40}"
 epoch_steps="${EPOCH_STEPS:-375}"
 frames="${FRAMES:-600}"
 step="${STEP:-2}"
+sensor="${SENSOR:-kitti64}"
+sim_jobs="${SIM_JOBS:-2}"
+scans="${SCANS:-range-images}"
 budget_min="${BUDGET_MIN:-75}"
 pos_radius="${POS_RADIUS:-10}"
 neg_radius="${NEG_RADIUS:-20}"
@@ -114,13 +127,48 @@ case "$choose" in
     exit 2
     ;;
 esac
+case "$sensor" in
+  kitti64) tag="" ;;
+  haomo32) tag="-haomo32" ;;
+  *)
+    if [ ! -f "$sensor" ]; then
+      echo "SENSOR: $sensor is not kitti64, haomo32 or a TOML file" >&2
+      exit 2
+    fi
+    tag="-$(basename "${sensor%.*}")"
+    ;;
+esac
+val_is_training=0
+for s in $seeds; do
+  [ "$s" = "$val_seed" ] && val_is_training=1
+done
+if [ "$val_is_training" = 1 ] && [ "$val_frames" != "$frames" ]; then
+  echo "VAL_SEED: $val_seed is a training city simulated with FRAMES=$frames; VAL_FRAMES=$val_frames would simulate its sessions again over the training scans" >&2
+  exit 2
+fi
+if ! [ "$sim_jobs" -ge 1 ] 2>/dev/null; then
+  echo "SIM_JOBS: $sim_jobs is not a positive whole number" >&2
+  exit 2
+fi
+case "$scans" in
+  points) ;;
+  range-images) tag="$tag-range" ;;
+  *)
+    echo "SCANS: $scans is not range-images or points" >&2
+    exit 2
+    ;;
+esac
+if [ "$lateral_shift" != 0 ] && [ "$scans" != points ]; then
+  echo "LATERAL_SHIFT: $lateral_shift makes its views from point clouds: set SCANS=points" >&2
+  exit 2
+fi
 mkdir -p "$out/data"
 sim() { # seed session frames
-  simulate_cached "$bin" "$1" "$2" "$3" "$step" "$out/data/city$1-s$2"
+  simulate_cached "$bin" "$1" "$2" "$3" "$step" "$out/data/city$1-s$2$tag" --sensor "$sensor" --scans "$scans"
 }
 next_lane() { # seed: session 1's route, LANE_OFFSET m to its left, in session 3's world
-  simulate_cached "$bin" "$1" 3 "$frames" "$step" "$out/data/city$1-s3-route1-left$lane_offset" \
-    --route-session 1 --lane-offset "$lane_offset"
+  simulate_cached "$bin" "$1" 3 "$frames" "$step" "$out/data/city$1-s3-route1-left$lane_offset$tag" \
+    --route-session 1 --lane-offset "$lane_offset" --sensor "$sensor" --scans "$scans"
 }
 if [ "$lane_offset" = 0 ]; then
   what="sessions 1 and 2"
@@ -128,19 +176,42 @@ else
   what="sessions 1 and 2, and session 1's route $lane_offset m to its left in session 3's world"
 fi
 echo "== simulating: training cities $seeds ($what, $frames frames), validation city $val_seed" >&2
+# SIM_JOBS simulations at a time (one keeps about 1.3 cores busy, the rest writing files); a
+# failed one stops the recipe (`wait -n` returns its status to `set -e`)
+running=0
+start_sim() { # COMMAND...: in the background, waiting for one to end when SIM_JOBS run
+  "$@" >/dev/null &
+  running=$((running + 1))
+  if [ "$running" -ge "$sim_jobs" ]; then
+    wait -n
+    running=$((running - 1))
+  fi
+}
 groups=()
 for s in $seeds; do
-  group="$(sim "$s" 1 "$frames"),$(sim "$s" 2 "$frames")"
+  start_sim sim "$s" 1 "$frames"
+  start_sim sim "$s" 2 "$frames"
+  group="$out/data/city$s-s1$tag,$out/data/city$s-s2$tag"
   if [ "$lane_offset" != 0 ]; then
-    group="$group,$(next_lane "$s")"
+    start_sim next_lane "$s"
+    group="$group,$out/data/city$s-s3-route1-left$lane_offset$tag"
   fi
   groups+=("$group")
 done
-val_db="$(sim "$val_seed" 1 "$val_frames")"
-val_q="$(sim "$val_seed" 2 "$val_frames")"
+if [ "$val_is_training" = 0 ]; then
+  start_sim sim "$val_seed" 1 "$val_frames"
+  start_sim sim "$val_seed" 2 "$val_frames"
+fi
+while [ "$running" -gt 0 ]; do
+  wait -n
+  running=$((running - 1))
+done
+val_db="$out/data/city$val_seed-s1$tag"
+val_q="$out/data/city$val_seed-s2$tag"
 elapsed=$(( $(date +%s) - start ))
-# the training gets what is left of the budget, less 4 minutes for loading and the last steps
-minutes=$(( budget_min - elapsed / 60 - 4 ))
+# the training gets what is left of the budget (whole minutes), less 5 for loading the images,
+# the first and last validations and saving (about 3 for 24 000 images; 4 left a run 4 s over)
+minutes=$(( budget_min - (elapsed + 59) / 60 - 5 ))
 echo "== training for at most $minutes minutes (simulation took ${elapsed} s)" >&2
 # the budget ends the run: 40 epochs of 375 steps is more than any run here reaches (the 4
 # epochs of earlier versions stopped a run on half of each image's columns after 60 minutes)
@@ -148,7 +219,7 @@ memory_args=(--memory "$memory" --memory-from "$memory_from")
 if [ "$memory" != 0 ] && [ "$loss" = batch-hard ]; then
   memory_args+=(--memory-mining "$memory_mining")
 fi
-"$bin" train --loss "$loss" --train "${groups[@]}" \
+"$bin" train --loss "$loss" --sensor "$sensor" --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --keep-columns-until "$keep_columns_until" \
@@ -198,7 +269,7 @@ fi
 # weights the trainer did not validate (a mean, or a finished run's last epoch) are validated
 # here, with the trainer's protocol (eval's place recognition on the same city and queries)
 if [ "$val_r1" = "-" ]; then
-  "$bin" eval --weights "$out/weights.safetensors" "$val_db" --query-seq "$val_q" --distance-threshold 10 \
+  "$bin" eval --weights "$out/weights.safetensors" --sensor "$sensor" "$val_db" --query-seq "$val_q" --distance-threshold 10 \
     --out "$out/val-eval" >&2
   val_r1="$(python3 -c 'import json, sys; print(repr(json.load(open(sys.argv[1]))["recall_at_1"]))' "$out/val-eval/report.json")"
 fi

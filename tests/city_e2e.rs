@@ -20,7 +20,7 @@ fn simulate(sensor: &Path, seed: &str, session: &str, frames: &str, out: &Path) 
 /// the directory, the sensor profile, and both sequences.
 fn two_sessions(seed: &str, frames: &str) -> (tempfile::TempDir, PathBuf, PathBuf, PathBuf) {
     common::golden_dir();
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = common::tempdir();
     let sensor = narrow32_sensor(tmp.path());
     let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
     simulate(&sensor, seed, "1", frames, &s1);
@@ -284,6 +284,51 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
         assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "step {i}: {x} straight, {y} resumed");
     }
 
+    // the same sessions simulated as range images (what the recipe trains on): the same run,
+    // bit for bit; what needs the points refuses them by name
+    let ranged = |s: &str| {
+        let dir = tmp.path().join(format!("s{s}-range"));
+        run(overlapd()
+            .args(["simulate", "--seed", "4", "--session", s, "--frames", "150", "--step", "2", "--scans"])
+            .arg("range-images")
+            .arg("--sensor")
+            .arg(&sensor)
+            .arg("--out")
+            .arg(&dir));
+        dir
+    };
+    let (r1, r2) = (ranged("1"), ranged("2"));
+    assert!(r1.join("velodyne/000149.npy").is_file() && !r1.join("velodyne/000149.bin").exists());
+    let train_images = |out: &Path| {
+        let mut c = overlapd();
+        c.args(["train", "--loss", "batch-hard", "--train", &format!("{},{}", r1.display(), r2.display()), "--sensor"]);
+        c.arg(&sensor).args(["--batch-places", "4", "--max-tuples", "3", "--lr", "1e-4", "--warmup", "2"]);
+        c.args(["--clip-grad", "10", "--epochs", "2", "--val-every", "3", "--val-query"])
+            .arg(&r2)
+            .arg("--val")
+            .arg(&r1);
+        c.arg("--out").arg(out);
+        c
+    };
+    let images = tmp.path().join("images");
+    run(&mut train_images(&images));
+    let r = losses(&json(&images.join("train.json")));
+    assert_eq!(r.len(), a.len());
+    for (i, (x, y)) in a.iter().zip(&r).enumerate() {
+        assert_eq!(x.to_bits(), y.to_bits(), "step {i}: {x} on points, {y} on range images");
+    }
+    let e = fails(train_images(&tmp.path().join("shifted")).args(["--lateral-shift", "3"]));
+    assert!(e.contains("000000.npy") && e.contains("--lateral-shift") && e.contains("--scans points"), "{e}");
+    let e = fails(
+        overlapd()
+            .args(["eval", "--weights", "random:7", "--sensor"])
+            .arg(&sensor)
+            .arg(&r1)
+            .arg("--out")
+            .arg(tmp.path().join("gt")),
+    );
+    assert!(e.contains(".npy") && e.contains("range images"), "{e}");
+
     // a cross-batch memory: the same first step (the memory is empty), then negatives at least
     // as hard as the batch's alone, some of them from the memory
     let mem = tmp.path().join("mem");
@@ -428,17 +473,19 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
 }
 
 /// `scripts/train-sim.sh`, the training recipe, end to end at a smoke test's size (two cities of
-/// 150 frames, three steps of 8 images, a training city as the validation city): it simulates,
-/// trains, picks and validates its weights, and writes what its header says; and it refuses
-/// settings it cannot use, naming them.
+/// 150 frames of the narrow sensor, three steps of 8 images, a training city as the validation
+/// city): it simulates, trains, picks and validates its weights, and writes what its header says;
+/// and it refuses settings it cannot use, naming them. (The narrow sensor keeps the test's files
+/// to about a tenth of kitti64's: CI machines may have a small temporary directory.)
 #[test]
 fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     common::golden_dir();
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = common::tempdir();
+    let sensor = narrow32_sensor(tmp.path());
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/train-sim.sh");
     let recipe = |out: &Path, env: &[(&str, &str)]| {
         let mut c = std::process::Command::new("bash");
-        c.arg(&script).arg(out).env("OVERLAPD", env!("CARGO_BIN_EXE_overlapd"));
+        c.arg(&script).arg(out).env("OVERLAPD", env!("CARGO_BIN_EXE_overlapd")).env("SENSOR", &sensor);
         for (k, v) in [
             ("TRAIN_SEEDS", "101 102"),
             ("VAL_SEED", "101"),
@@ -468,17 +515,30 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     assert!((0.0..=1.0).contains(&r), "{r}");
     assert!(log["recipe"]["wall_s"].as_f64().unwrap() > 0.0);
     // the weights load and describe a scan of the cities they were trained on
-    let scan = out.join("data/city101-s1/velodyne/000000.bin");
+    // (the recipe simulates range images: SCANS' default)
+    let scan = out.join("data/city101-s1-narrow32-range/velodyne/000000.npy");
     let npy = tmp.path().join("d.npy");
     run(overlapd()
         .args(["describe", "--weights"])
         .arg(out.join("weights.safetensors"))
+        .arg("--sensor")
+        .arg(&sensor)
         .arg("--out")
         .arg(&npy)
         .arg(&scan));
     assert!(std::fs::metadata(&npy).unwrap().len() > 256 * 4);
 
-    let bad: [(&str, &str); 3] = [("LOSS", "contrastive"), ("TRAIN_SEEDS", "101 1001"), ("WEIGHTS", "median")];
+    // (VAL_FRAMES: the validation city is a training city here, whose scans it would overwrite)
+    let bad: [(&str, &str); 8] = [
+        ("LOSS", "contrastive"),
+        ("TRAIN_SEEDS", "101 1001"),
+        ("WEIGHTS", "median"),
+        ("SENSOR", "velodyne128"),
+        ("SIM_JOBS", "0"),
+        ("VAL_FRAMES", "100"),
+        ("SCANS", "voxels"),
+        ("LATERAL_SHIFT", "4"),
+    ];
     for (k, v) in bad {
         let e = fails(&mut recipe(&tmp.path().join("x"), &[(k, v)]));
         assert!(e.contains(k) && e.contains(v.split(' ').next_back().unwrap()), "{k}={v}: {e}");

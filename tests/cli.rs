@@ -13,7 +13,7 @@ fn read_npy(path: &Path) -> (Vec<u64>, Vec<f32>) {
 
 #[test]
 fn project_writes_the_reference_png8_images() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let out = overlapd().args(["project", "--out"]).arg(dir.path()).args(FRAMES.map(scan_path)).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let g = golden();
@@ -46,7 +46,7 @@ fn project_writes_the_reference_png8_images() {
 
 #[test]
 fn describe_matches_the_reference_in_argument_order() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let g = golden();
     // the golden network inputs as .npy range images: exact parity, order 15, 0, 5
     let order = ["000015", "000000", "000005"];
@@ -94,7 +94,7 @@ fn describe_matches_the_reference_in_argument_order() {
 
 #[test]
 fn average_writes_the_mean_of_checkpoints_and_names_bad_ones() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let g = golden();
     let ckpt = golden_dir().join("weights").join("kitti64_seed7.pth.tar");
     // the mean of a checkpoint with itself is that checkpoint: the golden descriptors again
@@ -139,7 +139,7 @@ fn bench_json_has_the_documented_fields() {
 
 #[test]
 fn bad_inputs_fail_with_the_input_named() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let bad = dir.path().join("broken.bin");
     std::fs::write(&bad, [0u8; 20]).unwrap();
     let empty = dir.path().join("empty.bin");
@@ -219,7 +219,7 @@ fn bad_inputs_fail_with_the_input_named() {
 
 #[test]
 fn custom_sensor_profile_from_toml() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let prof = dir.path().join("vlp16.toml");
     std::fs::write(&prof, "name = \"vlp16\"\nbeams = 16\nwidth = 1800\nfov_up = 15.0\nfov_down = -15.0\n").unwrap();
     let out = overlapd()
@@ -238,7 +238,7 @@ fn custom_sensor_profile_from_toml() {
 
 #[test]
 fn a_second_server_on_a_data_dir_names_the_process_holding_it() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let data = dir.path().join("data");
     let s = common::server::Server::start(&data, &[]);
     let out = overlapd()

@@ -12,7 +12,7 @@ fn report(dir: &Path) -> serde_json::Value {
 #[test]
 fn simulated_loop_closure_beats_a_shuffled_control() {
     common::golden_dir();
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = common::tempdir();
     let seq = tmp.path().join("town");
     // 3 laps of 2 m steps: forward, a lane over, then reverse
     run(overlapd()

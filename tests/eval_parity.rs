@@ -39,7 +39,7 @@ fn overlaps_match_the_reference_com_overlap() {
 fn plain_lidar_poses_file_gives_the_same_poses() {
     let dir = golden_dir().join("kitti00");
     let seq = Sequence::open(&dir, PoseFrame::FirstFrame, None).unwrap();
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = common::tempdir();
     let p = tmp.path().join("lidar_poses.txt");
     // write every LiDAR pose the KITTI conversion gives, then read them back as a plain file
     let mut text = String::new();

@@ -80,7 +80,7 @@ fn seeds(target: &str) -> Vec<Vec<u8>> {
             },
         ],
         "scan_npy" => {
-            let dir = tempfile::tempdir().unwrap();
+            let dir = common::tempdir();
             let p = dir.path().join("r.npy");
             overlapd::scan::decode::write_npy_f32(&p, &[4, 6], &[1.5; 24]).unwrap();
             let small = std::fs::read(&p).unwrap();

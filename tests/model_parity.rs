@@ -103,7 +103,7 @@ fn haomo32_descriptors_match() {
 fn haomo32_weights_round_trip_through_safetensors() {
     let g = golden();
     let w = Weights::random(7, Variant::Haomo32);
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let p = dir.path().join("haomo.safetensors");
     w.save_safetensors(&p).unwrap();
     let model = Model::load(&WeightsSpec::File(p), pre(SensorProfile::haomo32())).unwrap();
@@ -161,7 +161,7 @@ fn reference_yaw_roll_gives_the_same_descriptor() {
 
 #[test]
 fn mis_shaped_and_missing_tensors_are_named() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let mut w = Weights::random(7, Variant::Kitti64);
     w.tensors.get_mut("convLast1.weight").unwrap().truncate(10);
     // write by hand: one tensor with the wrong shape

@@ -68,7 +68,7 @@ async fn after_reopen(store: &dyn Store, m: overlapd::store::MapRecord) {
 
 #[test]
 fn sled_keeps_the_store_contract() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir();
     let spec = StoreSpec::Sled(dir.path().join("data"));
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {

@@ -21,7 +21,7 @@ fn train(args: &[&str], sensor: &Path, train: &Path, val: &Path, out: &Path) -> 
 #[test]
 fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     common::golden_dir();
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = common::tempdir();
     let sensor = narrow32_sensor(tmp.path());
     let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
     for (dir, session) in [(&s1, "1"), (&s2, "2")] {

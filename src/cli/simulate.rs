@@ -1,7 +1,8 @@
-//! `overlapd simulate`: a procedural drive through a city (or the small town) in the KITTI layout.
+//! `overlapd simulate`: a procedural drive through a city (or the small town) in the KITTI layout
+//! (scans as points, or as their range images).
 
 use overlapd::scan::SensorProfile;
-use overlapd::sim::{write_sequence, Lidar, SimConfig, World};
+use overlapd::sim::{write_sequence, Lidar, ScanOutput, SimConfig, World};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -45,6 +46,16 @@ pub struct Args {
     /// on curves the offset path is longer or shorter by the offset times the turn.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_name = "METRES")]
     pub lane_offset: f64,
+    /// points: KITTI `velodyne/NNNNNN.bin`; range-images: `velodyne/NNNNNN.npy`, each the range
+    /// image overlapd's readers make of that `.bin` (before png8), about a seventh of the bytes:
+    /// enough to train and to describe; overlap ground truth, Scan Context and
+    /// `train --lateral-shift` need the points.
+    #[arg(long, default_value = "points", value_parser = ["points", "range-images"])]
+    pub scans: String,
+    /// With `--scans range-images`: points at or beyond this range (metres) are left out of the
+    /// images, as the readers' `--max-range` (80) does.
+    #[arg(long, default_value_t = 80.0)]
+    pub max_range: f32,
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -64,6 +75,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         poses_only: a.poses_only,
         route_session: a.route_session,
         lane_offset: a.lane_offset,
+        output: ScanOutput::parse(&a.scans, a.max_range)?,
     };
     let pb = super::common::progress(a.frames as u64, "simulate");
     let t = Instant::now();

@@ -531,14 +531,21 @@ struct SideViews {
 }
 
 impl SideViews {
-    /// For the frames of `seqs`, in the place set's order.
-    fn new(shift: train::LateralShift, seqs: &[Sequence]) -> SideViews {
+    /// For the frames of `seqs`, in the place set's order; refused when a frame is a range
+    /// image (`simulate --scans range-images`): the views are made from point clouds.
+    fn new(shift: train::LateralShift, seqs: &[Sequence]) -> anyhow::Result<SideViews> {
         let frames = || seqs.iter().flat_map(|s| s.frames.iter());
-        SideViews {
+        if let Some(f) = frames().find(|f| f.path.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy"))) {
+            anyhow::bail!(
+                "{}: a range image: --lateral-shift makes its views from point clouds (simulate with --scans points)",
+                f.path.display()
+            );
+        }
+        Ok(SideViews {
             shift,
             paths: frames().map(|f| f.path.clone()).collect(),
             y_axis: frames().map(|f| f.y_axis()).collect(),
-        }
+        })
     }
 
     /// The network inputs of `frames`, each as seen from its drawn offset (a scan read and
@@ -566,7 +573,7 @@ impl SideViews {
                         train::augment::move_sensor_sideways(&mut c, dy as f32);
                         Ok(pre.image(&input, Decoded::Cloud(c))?.data)
                     }
-                    // sequences hold velodyne/*.bin, which decode to clouds
+                    // SideViews::new refused .npy frames, and a .bin decodes to a cloud
                     Decoded::Image(_) => Err(overlapd::Error::invalid(
                         &input,
                         "a range image: --lateral-shift makes its views from point clouds".to_string(),
@@ -928,7 +935,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
         log.vlad_init = Some(info);
     }
-    let side = lateral.map(|l| SideViews::new(l, &seqs));
+    let side = lateral.map(|l| SideViews::new(l, &seqs)).transpose()?;
     // --memory: descriptors of earlier batches, each with its frame and where it was seen from
     let mut memory = train::Memory::<(usize, [f64; 3])>::new(if batch_hard { a.memory } else { 0 });
     let mining = if memory_mining == "hardest" { train::MemoryMining::Hardest } else { train::MemoryMining::SemiHard };

@@ -1,4 +1,5 @@
-//! Sequences in the KITTI odometry layout: `velodyne/NNNNNN.bin`, `poses.txt` (camera poses,
+//! Sequences in the KITTI odometry layout: `velodyne/NNNNNN.bin` (or `.npy` range images, as
+//! `overlapd simulate --scans range-images` writes), `poses.txt` (camera poses,
 //! 12 numbers a line, 3x4 row-major), `calib.txt` (`Tr`: velodyne to camera), optional
 //! `times.txt`. Frames may be missing from `velodyne/`; poses are indexed by the file number.
 //!
@@ -227,7 +228,8 @@ impl Sequence {
         for e in entries {
             let e = e.map_err(|e| Error::io(&velo, e))?;
             let path = e.path();
-            if path.extension().and_then(|x| x.to_str()) != Some("bin") {
+            // points, or range images (`overlapd simulate --scans range-images`)
+            if !matches!(path.extension().and_then(|x| x.to_str()), Some("bin" | "npy")) {
                 continue;
             }
             let Some(index) = path.file_stem().and_then(|s| s.to_str()).and_then(|s| s.parse::<usize>().ok()) else {
@@ -242,9 +244,20 @@ impl Sequence {
             frames.push(Frame { index, path, pose, time: times.as_ref().and_then(|t| t.get(index).copied()) });
         }
         if frames.is_empty() {
-            return Err(Error::invalid(velo.display().to_string(), "no NNNNNN.bin scans"));
+            return Err(Error::invalid(velo.display().to_string(), "no NNNNNN.bin scans (or NNNNNN.npy range images)"));
         }
         frames.sort_by_key(|f| f.index);
+        if let Some(w) = frames.windows(2).find(|w| w[0].index == w[1].index) {
+            return Err(Error::invalid(
+                velo.display().to_string(),
+                format!(
+                    "frame {} is there twice ({} and {}): one scan per frame",
+                    w[0].index,
+                    w[0].path.display(),
+                    w[1].path.display()
+                ),
+            ));
+        }
         Ok(Sequence { dir: dir.to_path_buf(), frames, num_poses: poses.len() })
     }
 }

@@ -17,6 +17,8 @@ pub use scene::Scene;
 
 use crate::error::{Error, Result};
 use crate::eval::dataset::{inv4, mul, Pose, IDENTITY};
+use crate::scan::decode::write_npy_f32;
+use crate::scan::{decode_bin, project, DecodeLimits};
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::Path;
@@ -59,6 +61,33 @@ impl World {
     }
 }
 
+/// What each frame is written as.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ScanOutput {
+    /// `velodyne/NNNNNN.bin`: KITTI points (x, y, z, intensity as little-endian f32).
+    Points,
+    /// `velodyne/NNNNNN.npy`: the range image overlapd's readers make of that `.bin` (decoded
+    /// the same way, then the sensor profile's projection at `max_range`, before the png8 round
+    /// trip, which the readers apply), float32 H x W, -1 where no point falls: about a seventh
+    /// of the bytes, for training, which needs nothing else of a scan. What needs the points
+    /// (overlap ground truth, Scan Context, `train --lateral-shift`) refuses such frames by name.
+    RangeImages { max_range: f32 },
+}
+
+impl ScanOutput {
+    /// `--scans`: points or range-images (at `max_range`).
+    pub fn parse(s: &str, max_range: f32) -> Result<ScanOutput> {
+        match s {
+            "points" => Ok(ScanOutput::Points),
+            "range-images" if max_range.is_finite() && max_range > 0.0 => Ok(ScanOutput::RangeImages { max_range }),
+            "range-images" => {
+                Err(Error::invalid("--max-range", format!("must be a positive number of metres, got {max_range}")))
+            }
+            _ => Err(Error::invalid("--scans", format!("expected points or range-images, got {s:?}"))),
+        }
+    }
+}
+
 /// What to simulate.
 #[derive(Clone, Debug)]
 pub struct SimConfig {
@@ -78,6 +107,8 @@ pub struct SimConfig {
     /// Metres to the left of travel (negative: right) that every pose of the drive is moved,
     /// heading kept: the same drive in the next lane. 0: the drive as planned.
     pub lane_offset: f64,
+    /// Points, or their range images.
+    pub output: ScanOutput,
 }
 
 impl SimConfig {
@@ -93,6 +124,7 @@ impl SimConfig {
             poses_only: false,
             route_session: None,
             lane_offset: 0.0,
+            output: ScanOutput::Points,
         }
     }
 
@@ -176,8 +208,19 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
         let moving = city.as_ref().map(|c| c.moving_objects(k as f64 * 0.1, [p.x, p.y])).unwrap_or_default();
         let pts = cfg.lidar.scan(scene, p, &moving, &mut rng);
         let bytes: Vec<u8> = pts.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
-        let path = velo.join(format!("{k:06}.bin"));
-        std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
+        match cfg.output {
+            ScanOutput::Points => {
+                let path = velo.join(format!("{k:06}.bin"));
+                std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
+            }
+            ScanOutput::RangeImages { max_range } => {
+                // through the reader's own decoding, so the image is the one the .bin would give
+                let path = velo.join(format!("{k:06}.npy"));
+                let cloud = decode_bin(&path.display().to_string(), &bytes, &DecodeLimits::default())?;
+                let img = project(&cloud, &cfg.lidar.profile, max_range);
+                write_npy_f32(&path, &[img.h, img.w], &img.data)?;
+            }
+        }
         progress();
         Ok(())
     })?;
@@ -211,6 +254,13 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
         "azimuth_steps": cfg.lidar.azimuth_steps,
         "route_session": cfg.route_session.unwrap_or(cfg.session),
         "lane_offset_m": cfg.lane_offset,
+        "scans": match cfg.output {
+            ScanOutput::Points => serde_json::json!("points (velodyne/NNNNNN.bin)"),
+            ScanOutput::RangeImages { max_range } => serde_json::json!({
+                "range_images": "velodyne/NNNNNN.npy, float32 H x W, before png8, -1 where empty",
+                "max_range_m": max_range,
+            }),
+        },
         "poses": "KITTI camera poses; LiDAR poses are inv(Tr) * P_k * Tr in the world frame (shared by the sessions of a seed)",
     });
     write("simulation.json", &serde_json::to_string_pretty(&meta).unwrap())?;
@@ -232,6 +282,52 @@ mod tests {
         let p = beside(&north, -2.0);
         assert!((p.x - 12.0).abs() < 1e-12 && (p.y - 5.0).abs() < 1e-12, "right of north is east: {p:?}");
         assert_eq!(beside(&north, 0.0), north);
+    }
+
+    #[test]
+    fn range_images_are_the_images_of_the_points() {
+        use crate::eval::dataset::{PoseFrame, Sequence};
+        use crate::scan::{decode_file, Decoded, Preprocess};
+        let dir = tempfile::tempdir().unwrap();
+        let (pts, imgs) = (dir.path().join("points"), dir.path().join("images"));
+        let cfg = SimConfig::new(World::City, 7, 1, 3, 2.0, Lidar::new(SensorProfile::haomo32()));
+        write_sequence(&pts, &cfg, &|| ()).unwrap();
+        let images = SimConfig { output: ScanOutput::RangeImages { max_range: 50.0 }, ..cfg };
+        write_sequence(&imgs, &images, &|| ()).unwrap();
+        let (a, b) = (
+            Sequence::open(&pts, PoseFrame::FirstFrame, None).unwrap(),
+            Sequence::open(&imgs, PoseFrame::FirstFrame, None).unwrap(),
+        );
+        assert_eq!(a.frames.len(), 3);
+        assert_eq!(b.frames.len(), 3);
+        let pre = Preprocess { sensor: SensorProfile::haomo32(), max_range: 50.0, png8: true };
+        for (fa, fb) in a.frames.iter().zip(&b.frames) {
+            assert_eq!((fa.index, fa.pose), (fb.index, fb.pose));
+            assert_eq!(fb.path.extension().unwrap(), "npy");
+            let Decoded::Cloud(cloud) = decode_file(&fa.path, &DecodeLimits::default()).unwrap() else {
+                panic!("a .bin is a cloud")
+            };
+            let Decoded::Image(img) = decode_file(&fb.path, &DecodeLimits::default()).unwrap() else {
+                panic!("a .npy is an image")
+            };
+            // before png8 exactly the projection, and the reader's network input the same
+            let want = project(&cloud, &SensorProfile::haomo32(), 50.0);
+            assert_eq!((img.h, img.w), (want.h, want.w));
+            assert!(img.data.iter().zip(&want.data).all(|(x, y)| x.to_bits() == y.to_bits()));
+            assert!(img.data.iter().any(|&v| v > 0.0) && img.data.contains(&-1.0));
+            assert_eq!(
+                pre.image_from_file(&fa.path, &DecodeLimits::default()).unwrap().data,
+                pre.image_from_file(&fb.path, &DecodeLimits::default()).unwrap().data
+            );
+        }
+        let meta = std::fs::read_to_string(imgs.join("simulation.json")).unwrap();
+        assert!(meta.contains("range_images") && meta.contains("\"max_range_m\": 50.0"), "{meta}");
+        // one scan per frame: a .bin beside a .npy of the same frame is refused by name
+        std::fs::copy(a.frames[0].path.clone(), imgs.join("velodyne/000000.bin")).unwrap();
+        let e = Sequence::open(&imgs, PoseFrame::FirstFrame, None).unwrap_err().to_string();
+        assert!(e.contains("frame 0 is there twice") && e.contains("000000.npy"), "{e}");
+        assert!(ScanOutput::parse("range-images", 0.0).unwrap_err().to_string().contains("--max-range"));
+        assert!(ScanOutput::parse("voxels", 80.0).unwrap_err().to_string().contains("voxels"));
     }
 
     #[test]

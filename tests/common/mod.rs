@@ -13,6 +13,15 @@ pub fn overlapd() -> Command {
     Command::new(env!("CARGO_BIN_EXE_overlapd"))
 }
 
+/// A temporary directory for one test, removed when dropped, under Cargo's target directory
+/// (`CARGO_TARGET_TMPDIR`) rather than the system's: the end-to-end tests write hundreds of
+/// megabytes of simulated scans, more than a small `/tmp` holds (a CI machine's did not).
+pub fn tempdir() -> tempfile::TempDir {
+    let base = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"));
+    std::fs::create_dir_all(base).unwrap();
+    tempfile::Builder::new().prefix("overlapd-test-").tempdir_in(base).unwrap()
+}
+
 /// Runs `cmd`, asserts it succeeds (showing its stderr if not), returns its stdout.
 pub fn run(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap();
