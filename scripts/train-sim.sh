@@ -176,8 +176,9 @@ else
   what="sessions 1 and 2, and session 1's route $lane_offset m to its left in session 3's world"
 fi
 echo "== simulating: training cities $seeds ($what, $frames frames), validation city $val_seed" >&2
-# SIM_JOBS simulations at a time (one keeps about 1.3 cores busy, the rest writing files); a
-# failed one stops the recipe (`wait -n` returns its status to `set -e`)
+# SIM_JOBS simulations at a time (one keeps about 1.3 of two cores busy); a failed one stops the
+# recipe (`wait -n` returns its status to `set -e`), and the others with it
+trap 'rc=$?; jobs -p | xargs -r kill 2>/dev/null; exit $rc' EXIT
 running=0
 start_sim() { # COMMAND...: in the background, waiting for one to end when SIM_JOBS run
   "$@" >/dev/null &

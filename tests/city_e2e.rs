@@ -150,12 +150,20 @@ fn the_next_lane_is_the_same_drive_moved_left(sensor: &Path, s1: &Path, a: &Sequ
         ("--lane-offset", "11", "at most 10.4 m"),
         ("--lane-offset", "NaN", "--lane-offset"),
         ("--route-session", "0", "numbered from 1"),
+        ("--max-range", "50", "--scans range-images"),
+        ("--scans", "voxels", "range-images"),
     ] {
         let e = fails(
             overlapd().args(["simulate", "--frames", "2", &format!("{flag}={value}"), "--out"]).arg(dir.join("bad")),
         );
         assert!(e.contains(flag) && e.contains(want), "{flag} {value}: {e}");
     }
+    let e = fails(
+        overlapd()
+            .args(["simulate", "--frames", "2", "--scans", "range-images", "--max-range=-1", "--out"])
+            .arg(dir.join("bad")),
+    );
+    assert!(e.contains("--max-range") && e.contains("positive"), "{e}");
 }
 
 #[test]

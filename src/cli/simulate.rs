@@ -53,9 +53,9 @@ pub struct Args {
     #[arg(long, default_value = "points", value_parser = ["points", "range-images"])]
     pub scans: String,
     /// With `--scans range-images`: points at or beyond this range (metres) are left out of the
-    /// images, as the readers' `--max-range` (80) does.
-    #[arg(long, default_value_t = 80.0)]
-    pub max_range: f32,
+    /// images, as the readers' `--max-range` does [default: 80].
+    #[arg(long, value_name = "METRES")]
+    pub max_range: Option<f32>,
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -75,7 +75,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         poses_only: a.poses_only,
         route_session: a.route_session,
         lane_offset: a.lane_offset,
-        output: ScanOutput::parse(&a.scans, a.max_range)?,
+        output: match (a.scans.as_str(), a.max_range) {
+            ("points", Some(_)) => {
+                anyhow::bail!("--max-range is for --scans range-images (points are written as cast)")
+            }
+            (scans, m) => ScanOutput::parse(scans, m.unwrap_or(80.0))?,
+        },
     };
     let pb = super::common::progress(a.frames as u64, "simulate");
     let t = Instant::now();
