@@ -163,11 +163,18 @@ if [ "$lateral_shift" != 0 ] && [ "$scans" != points ]; then
   exit 2
 fi
 mkdir -p "$out/data"
+# the folders, named once: a session's own drive, and session 1's route in the next lane
+sim_dir() { # seed session
+  echo "$out/data/city$1-s$2$tag"
+}
+next_lane_dir() { # seed
+  echo "$out/data/city$1-s3-route1-left$lane_offset$tag"
+}
 sim() { # seed session frames
-  simulate_cached "$bin" "$1" "$2" "$3" "$step" "$out/data/city$1-s$2$tag" --sensor "$sensor" --scans "$scans"
+  simulate_cached "$bin" "$1" "$2" "$3" "$step" "$(sim_dir "$1" "$2")" --sensor "$sensor" --scans "$scans"
 }
 next_lane() { # seed: session 1's route, LANE_OFFSET m to its left, in session 3's world
-  simulate_cached "$bin" "$1" 3 "$frames" "$step" "$out/data/city$1-s3-route1-left$lane_offset$tag" \
+  simulate_cached "$bin" "$1" 3 "$frames" "$step" "$(next_lane_dir "$1")" \
     --route-session 1 --lane-offset "$lane_offset" --sensor "$sensor" --scans "$scans"
 }
 if [ "$lane_offset" = 0 ]; then
@@ -192,10 +199,10 @@ groups=()
 for s in $seeds; do
   start_sim sim "$s" 1 "$frames"
   start_sim sim "$s" 2 "$frames"
-  group="$out/data/city$s-s1$tag,$out/data/city$s-s2$tag"
+  group="$(sim_dir "$s" 1),$(sim_dir "$s" 2)"
   if [ "$lane_offset" != 0 ]; then
     start_sim next_lane "$s"
-    group="$group,$out/data/city$s-s3-route1-left$lane_offset$tag"
+    group="$group,$(next_lane_dir "$s")"
   fi
   groups+=("$group")
 done
@@ -207,8 +214,8 @@ while [ "$running" -gt 0 ]; do
   wait -n
   running=$((running - 1))
 done
-val_db="$out/data/city$val_seed-s1$tag"
-val_q="$out/data/city$val_seed-s2$tag"
+val_db="$(sim_dir "$val_seed" 1)"
+val_q="$(sim_dir "$val_seed" 2)"
 elapsed=$(( $(date +%s) - start ))
 # the training gets what is left of the budget (whole minutes), less 5 for loading the images,
 # the first and last validations and saving (about 3 for 24 000 images; 4 left a run 4 s over)

@@ -9,9 +9,15 @@ use overlapd::eval::dataset::{planar_distance, PoseFrame, Sequence};
 use std::path::{Path, PathBuf};
 
 fn simulate(sensor: &Path, seed: &str, session: &str, frames: &str, out: &Path) {
+    simulate_with(sensor, seed, session, frames, out, &[]);
+}
+
+/// [`simulate`] with further `overlapd simulate` arguments.
+fn simulate_with(sensor: &Path, seed: &str, session: &str, frames: &str, out: &Path, extra: &[&str]) {
     run(overlapd()
         .args(["simulate", "--seed", seed, "--session", session, "--frames", frames, "--step", "2", "--sensor"])
         .arg(sensor)
+        .args(extra)
         .arg("--out")
         .arg(out));
 }
@@ -296,13 +302,7 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     // bit for bit; what needs the points refuses them by name
     let ranged = |s: &str| {
         let dir = tmp.path().join(format!("s{s}-range"));
-        run(overlapd()
-            .args(["simulate", "--seed", "4", "--session", s, "--frames", "150", "--step", "2", "--scans"])
-            .arg("range-images")
-            .arg("--sensor")
-            .arg(&sensor)
-            .arg("--out")
-            .arg(&dir));
+        simulate_with(&sensor, "4", s, "150", &dir, &["--scans", "range-images"]);
         dir
     };
     let (r1, r2) = (ranged("1"), ranged("2"));

@@ -75,12 +75,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         poses_only: a.poses_only,
         route_session: a.route_session,
         lane_offset: a.lane_offset,
-        output: match (a.scans.as_str(), a.max_range) {
-            ("points", Some(_)) => {
-                anyhow::bail!("--max-range is for --scans range-images (points are written as cast)")
-            }
-            (scans, m) => ScanOutput::parse(scans, m.unwrap_or(80.0))?,
-        },
+        output: ScanOutput::parse(&a.scans, a.max_range)?,
     };
     let pb = super::common::progress(a.frames as u64, "simulate");
     let t = Instant::now();

@@ -75,14 +75,18 @@ pub enum ScanOutput {
 }
 
 impl ScanOutput {
-    /// `--scans`: points or range-images (at `max_range`).
-    pub fn parse(s: &str, max_range: f32) -> Result<ScanOutput> {
-        match s {
-            "points" => Ok(ScanOutput::Points),
-            "range-images" if max_range.is_finite() && max_range > 0.0 => Ok(ScanOutput::RangeImages { max_range }),
-            "range-images" => {
-                Err(Error::invalid("--max-range", format!("must be a positive number of metres, got {max_range}")))
+    /// `--scans`: points, or range-images at `max_range` (the readers' default, 80 m, when not
+    /// given); a `max_range` for points is refused, as points are written as cast.
+    pub fn parse(s: &str, max_range: Option<f32>) -> Result<ScanOutput> {
+        match (s, max_range) {
+            ("points", None) => Ok(ScanOutput::Points),
+            ("points", Some(_)) => {
+                Err(Error::invalid("--max-range", "is for --scans range-images (points are written as cast)"))
             }
+            ("range-images", m) => match m.unwrap_or(crate::scan::Preprocess::default().max_range) {
+                m if m.is_finite() && m > 0.0 => Ok(ScanOutput::RangeImages { max_range: m }),
+                m => Err(Error::invalid("--max-range", format!("must be a positive number of metres, got {m}"))),
+            },
             _ => Err(Error::invalid("--scans", format!("expected points or range-images, got {s:?}"))),
         }
     }
@@ -326,8 +330,10 @@ mod tests {
         std::fs::copy(a.frames[0].path.clone(), imgs.join("velodyne/000000.bin")).unwrap();
         let e = Sequence::open(&imgs, PoseFrame::FirstFrame, None).unwrap_err().to_string();
         assert!(e.contains("frame 0 is there twice") && e.contains("000000.npy"), "{e}");
-        assert!(ScanOutput::parse("range-images", 0.0).unwrap_err().to_string().contains("--max-range"));
-        assert!(ScanOutput::parse("voxels", 80.0).unwrap_err().to_string().contains("voxels"));
+        assert!(ScanOutput::parse("range-images", Some(0.0)).unwrap_err().to_string().contains("--max-range"));
+        assert!(ScanOutput::parse("voxels", None).unwrap_err().to_string().contains("voxels"));
+        assert!(ScanOutput::parse("points", Some(50.0)).unwrap_err().to_string().contains("--scans range-images"));
+        assert_eq!(ScanOutput::parse("range-images", None).unwrap(), ScanOutput::RangeImages { max_range: 80.0 });
     }
 
     #[test]
