@@ -100,15 +100,15 @@ pub struct Args {
     /// than its hardest positive (semi-hard, the default), or any (hardest). Both collapsed the
     /// recipe within 10 steps of the memory's first use (the README has the runs). Refused
     /// without --memory and with multi-similarity, which mines its own.
-    #[arg(long, value_parser = ["semi-hard", "hardest"])]
-    pub memory_mining: Option<String>,
+    #[arg(long, value_enum)]
+    pub memory_mining: Option<train::MemoryMining>,
     /// batch-hard: the distance its margin is measured in: squared (|x - y|^2, the default) or
     /// euclidean (|x - y|, as Hermans et al. 2017 train; its gradient does not shrink with the
     /// distances, so a network that maps every scan near one point still gets one of full size).
     /// Refused with the other losses (the triplet loss is the reference's, multi-similarity's are
     /// cosine similarities).
-    #[arg(long, value_parser = ["squared", "euclidean"])]
-    pub distance: Option<String>,
+    #[arg(long, value_enum)]
+    pub distance: Option<train::Distance>,
     /// Initial NetVLAD clusters: from --init as given (none), or k-means over the NetVLAD input
     /// features of 100 training images spread over every --train sequence, as the NetVLAD paper
     /// does (kmeans; the other layers stay as --init has them). Not redone on --resume.
@@ -709,22 +709,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "--memory is for --loss batch-hard or multi-similarity (the triplet loss's tuples come from the overlap \
          ground truth, not from a batch of places)"
     );
-    if let Some(m) = &a.memory_mining {
+    if let Some(m) = a.memory_mining {
+        let m = value_name(m);
         anyhow::ensure!(
             a.memory > 0 && a.loss == "batch-hard",
             "--memory-mining {m} chooses batch-hard's memory negatives: give it with --loss batch-hard and \
              --memory N (multi-similarity mines the memory's rows with the batch's)"
         );
     }
-    let memory_mining = a.memory_mining.as_deref().unwrap_or("semi-hard");
-    if let Some(d) = &a.distance {
+    let mining = a.memory_mining.unwrap_or(train::MemoryMining::SemiHard);
+    if let Some(d) = a.distance {
+        let d = value_name(d);
         anyhow::ensure!(
             a.loss == "batch-hard",
             "--distance {d} is batch-hard's: give it with --loss batch-hard (the triplet loss is the reference \
              trainer's, squared; multi-similarity's are cosine similarities)"
         );
     }
-    let distance = a.distance.as_deref().unwrap_or("squared");
+    let distance = a.distance.unwrap_or(train::Distance::Squared);
     // everything that can be checked before any work
     let groups = train_groups(&a)?;
     let seqs: Vec<Sequence> = groups
@@ -794,12 +796,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if a.memory > 0 {
             o.insert("memory".into(), serde_json::json!({"size": a.memory, "from_step": a.memory_from}));
             if ms.is_none() {
-                o["memory"]["mining"] = memory_mining.into();
+                o["memory"]["mining"] = value_name(mining).into();
             }
         }
         // only when not the default, so that earlier checkpoints resume unchanged
-        if distance != "squared" {
-            o.insert("distance".into(), distance.into());
+        if distance != train::Distance::Squared {
+            o.insert("distance".into(), value_name(distance).into());
         }
     }
     // schedule settings, recorded only when used (older checkpoints resume unchanged)
@@ -957,12 +959,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let side = lateral.map(|l| SideViews::new(l, &seqs)).transpose()?;
     // --memory: descriptors of earlier batches, each with its frame and where it was seen from
     let mut memory = train::Memory::<(usize, [f64; 3])>::new(if batch_hard { a.memory } else { 0 });
-    let mining = if memory_mining == "hardest" { train::MemoryMining::Hardest } else { train::MemoryMining::SemiHard };
-    let bh = train::BatchHard {
-        margin: a.margin,
-        distance: if distance == "euclidean" { train::Distance::Euclidean } else { train::Distance::Squared },
-        mining,
-    };
+    let bh = train::BatchHard { margin: a.margin, distance, mining };
     let val = a.val.as_ref().map(|d| Validation::open(&a, d, &pre, &limits)).transpose()?;
     if let (Some(v), None) = (&val, log.val_recall_at_1_initial) {
         let r = v.recall_at_1(&trainer.net);
@@ -1195,4 +1192,9 @@ fn write_log(out: &Path, log: &TrainLog) -> anyhow::Result<()> {
         report::plot_validation(&out.join("val.png"), &points)?;
     }
     Ok(())
+}
+
+/// An option value's name on the command line, which is also how `train.json` records it.
+fn value_name(v: impl clap::ValueEnum) -> String {
+    v.to_possible_value().expect("no skipped values").get_name().to_owned()
 }

@@ -5,12 +5,16 @@
 
 use crate::model::DESC_DIM;
 
+/// `|a - b|^2`.
+fn d2(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
 /// Loss and the gradient of each descriptor of a tuple laid out `[q, p_1..p_kp, n_1..n_kn]`
 /// (`(1 + kp + kn) x 256`, row-major).
 pub fn triplet_loss(desc: &[f32], kp: usize, kn: usize, margin: f32) -> (f32, Vec<f32>) {
     assert!(kp >= 1 && desc.len() == (1 + kp + kn) * DESC_DIM, "tuple layout");
     let row = |i: usize| &desc[i * DESC_DIM..(i + 1) * DESC_DIM];
-    let d2 = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
     let q = row(0);
     // the hardest positive (the first of equal maxima, as torch.max)
     let (mut best, mut pos) = (1, f32::NEG_INFINITY);
@@ -86,17 +90,20 @@ pub fn batch_hard_loss(
     batch_hard_loss_with_memory(desc, n, relation, &[], |_, _| Relation::Ignore, b)
 }
 
-/// The distance between descriptors that batch-hard's margin is measured in.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// The distance between descriptors that batch-hard's margin is measured in (`overlapd train
+/// --distance`, whose values are these names in kebab case, as are `train.json`'s).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Distance {
     /// `|x_i - x_j|^2`, FaceNet's (Schroff et al. 2015): its gradient, `2 (x_i - x_j)`, shrinks
     /// with the distances, so a network that maps every scan near one point (as `random:7` does)
     /// gets a gradient as small as its descriptors' spread, and the loss sits at the margin.
+    #[value(help = "|x - y|^2, FaceNet's (the default)")]
     Squared,
     /// `|x_i - x_j|`, as Hermans et al. ("In Defense of the Triplet Loss", 2017) train: its
     /// gradient, `(x_i - x_j) / |x_i - x_j|`, is a unit vector however close the descriptors are.
     /// The hardest pairs are the same (the order of distances is); the loss and its gradient are
     /// not.
+    #[value(help = "|x - y|, Hermans et al.'s")]
     Euclidean,
 }
 
@@ -111,16 +118,20 @@ pub struct BatchHard {
     pub mining: MemoryMining,
 }
 
-/// Which memory rows may be an anchor's hardest negative ([`batch_hard_loss_with_memory`]).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Which memory rows may be an anchor's hardest negative ([`batch_hard_loss_with_memory`];
+/// `overlapd train --memory-mining`, whose values are these names in kebab case, as are
+/// `train.json`'s).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum MemoryMining {
     /// Any negative row: the nearest of about a thousand is nearly always nearer than the
     /// anchor's positive, and the loss sits at the margin (measured: the recipe collapsed within
     /// 10 steps of the memory's first use).
+    #[value(help = "any negative row")]
     Hardest,
     /// Only rows farther than the anchor's hardest positive (the semi-hard negatives of Schroff
     /// et al., "FaceNet", CVPR 2015, the remedy for that collapse): the memory makes more anchors
     /// active, never an anchor's loss larger than the margin.
+    #[value(help = "rows farther than the anchor's hardest positive (the default)")]
     SemiHard,
 }
 
@@ -143,7 +154,6 @@ pub fn batch_hard_loss_with_memory(
     assert_eq!(desc.len(), n * DESC_DIM, "batch layout");
     assert_eq!(memory.len() % DESC_DIM, 0, "memory layout");
     let row = |i: usize| &desc[i * DESC_DIM..(i + 1) * DESC_DIM];
-    let d2 = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
     // the hardest negative: a batch image (gets a gradient) or a memory row (a constant)
     #[derive(Clone, Copy)]
     enum Neg {
@@ -459,14 +469,8 @@ mod tests {
         let rel = six_image_relation;
         let none = |_: usize, _: usize| Relation::Ignore;
         // each anchor's hardest pair by hand, distances not squared
-        let dist = |i: usize, j: usize| {
-            d[i * DESC_DIM..(i + 1) * DESC_DIM]
-                .iter()
-                .zip(&d[j * DESC_DIM..(j + 1) * DESC_DIM])
-                .map(|(a, b)| (a - b) * (a - b))
-                .sum::<f32>()
-                .sqrt()
-        };
+        let dist =
+            |i: usize, j: usize| d2(&d[i * DESC_DIM..(i + 1) * DESC_DIM], &d[j * DESC_DIM..(j + 1) * DESC_DIM]).sqrt();
         let gaps: Vec<f32> = (0..n)
             .filter_map(|i| {
                 let of = |r: Relation| (0..n).filter(move |&j| j != i && rel(i, j) == r);
@@ -566,7 +570,6 @@ mod tests {
         let moved: Vec<f32> = (0..DESC_DIM).map(|k| d[3 * DESC_DIM + k] + 0.5 * d[4 * DESC_DIM + k]).collect();
         let norm = moved.iter().map(|v| v * v).sum::<f32>().sqrt();
         d[4 * DESC_DIM..5 * DESC_DIM].iter_mut().zip(&moved).for_each(|(x, m)| *x = m / norm);
-        let d2 = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>();
         let r = |i: usize| &d[i * DESC_DIM..(i + 1) * DESC_DIM];
         let p3 = d2(r(3), r(4));
         let nearest_batch_negative = [0, 1, 2, 5].map(|j| d2(r(3), r(j))).into_iter().fold(f32::MAX, f32::min);
