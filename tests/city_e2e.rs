@@ -235,6 +235,31 @@ fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
     for f in ["pr_curve.png", "recall_at_n.png"] {
         assert!(out.join(f).is_file(), "{f}");
     }
+    // query by query: every 10th scan of session 2, each method's first candidate, and Recall@1
+    // again from the rows (a true reference is one within 10 m, so exactly the near first ones)
+    let csv = std::fs::read_to_string(out.join("queries.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 40, "400 scans, every 10th a query");
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r.len(), header.len(), "row {i}: {r:?}");
+        assert_eq!(r[0], (10 * i).to_string(), "the query's frame number");
+    }
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("{name}: {header:?}"));
+    for (m, report) in [("model", &r), ("scan_context", base)] {
+        let (ok, near, dir) = (col(&format!("{m}_correct")), col(&format!("{m}_top1_m")), col("direction"));
+        let answered: Vec<&Vec<&str>> = rows.iter().filter(|r| !r[dir].is_empty()).collect();
+        assert_eq!(answered.len() as u64, report["num_queries"].as_u64().unwrap(), "{m}");
+        let hits = answered.iter().filter(|r| r[ok] == "true").count();
+        let r1 = report["recall_at_1"].as_f64().unwrap();
+        assert!((hits as f64 / answered.len() as f64 - r1).abs() < 1e-9, "{m}: {hits} rows right, Recall@1 {r1}");
+        for row in &answered {
+            let m_away: f64 = row[near].parse().unwrap();
+            // (metres are written to the millimetre)
+            assert!((m_away - 10.0).abs() < 1e-3 || (row[ok] == "true") == (m_away < 10.0), "{m}: {row:?}");
+        }
+    }
 
     // loop closure within session 1, with the baseline too
     let out = tmp.path().join("loop");
@@ -263,17 +288,22 @@ fn city_sessions_meet_and_the_baseline_is_scored_beside_the_model() {
 fn batch_hard_training_on_a_city_group_resumes_exactly() {
     let (tmp, sensor, s1, s2) = two_sessions("4", "150");
     let group = format!("{},{}", s1.display(), s2.display());
+    // validation takes most of a run this small, so only the runs that check it validate
     let train_with = |loss: &str, epochs: &str, out: &Path| {
         let mut c = overlapd();
         c.args(["train", "--loss", loss, "--train", &group, "--sensor"]).arg(&sensor);
         c.args(["--batch-places", "4", "--max-tuples", "3", "--lr", "1e-4", "--warmup", "2", "--clip-grad", "10"]);
-        c.args(["--epochs", epochs, "--val-every", "3", "--val-query"]).arg(&s2).arg("--val").arg(&s1);
-        c.arg("--out").arg(out);
+        c.args(["--epochs", epochs]).arg("--out").arg(out);
         c
     };
     let train = |epochs: &str, out: &Path| train_with("batch-hard", epochs, out);
+    let validated = |epochs: &str, out: &Path| {
+        let mut c = train(epochs, out);
+        c.args(["--val-every", "3", "--val-query"]).arg(&s2).arg("--val").arg(&s1);
+        c
+    };
     let full = tmp.path().join("full");
-    run(&mut train("2", &full));
+    run(&mut validated("2", &full));
     let l = json(&full.join("train.json"));
     assert_eq!(l["settings"]["loss"], "batch-hard");
     assert_eq!(l["settings"]["warmup"], 2);
@@ -285,7 +315,8 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     assert_eq!(l["val"].as_array().unwrap().len(), 2, "validated every 3 steps");
     assert!(full.join("step-000003.safetensors").is_file() && full.join("epoch-002.safetensors").is_file());
 
-    // one epoch, then a resumed second: the same batches and losses
+    // one epoch, then a resumed second, neither validated: the same batches and losses (so
+    // validating does not touch the run either)
     let part = tmp.path().join("part");
     run(&mut train("1", &part));
     run(train("2", &part).arg("--resume").arg(part.join("last")));
@@ -311,11 +342,7 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
         let mut c = overlapd();
         c.args(["train", "--loss", "batch-hard", "--train", &format!("{},{}", r1.display(), r2.display()), "--sensor"]);
         c.arg(&sensor).args(["--batch-places", "4", "--max-tuples", "3", "--lr", "1e-4", "--warmup", "2"]);
-        c.args(["--clip-grad", "10", "--epochs", "2", "--val-every", "3", "--val-query"])
-            .arg(&r2)
-            .arg("--val")
-            .arg(&r1);
-        c.arg("--out").arg(out);
+        c.args(["--clip-grad", "10", "--epochs", "2", "--out"]).arg(out);
         c
     };
     let images = tmp.path().join("images");
@@ -354,7 +381,7 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
 
     // P x K batches on column subsamples: recorded in the settings, and kept by a resume
     let pk = tmp.path().join("pk");
-    let out = train("1", &pk)
+    let out = validated("1", &pk)
         .args(["--place-views", "3", "--keep-columns", "0.5", "--positive-min-distance", "3"])
         .output()
         .unwrap();

@@ -39,7 +39,9 @@ pub struct Args {
     /// Ground truth JSON (a list per query of true frame positions) instead of computing overlaps.
     #[arg(long)]
     pub gt: Option<PathBuf>,
-    /// Output directory for report.json, pr_curve.png, recall_at_n.png.
+    /// Output directory for report.json, pr_curve.png, recall_at_n.png (and for place
+    /// recognition queries.csv: each query's nearest true reference and each method's first
+    /// candidate).
     #[arg(long, default_value = "eval-report")]
     pub out: PathBuf,
     /// Overlap inlier threshold in metres (the reference code uses 1.2; the paper's text says 1).
@@ -141,6 +143,61 @@ fn direction_split(reverse: &[Option<bool>], truth: &[Vec<usize>], cands: &[Cand
         reverse_queries: rn,
         recall_at_1_reverse: rr,
     }
+}
+
+/// Place recognition query by query, `queries.csv`: each query's frame number in the query
+/// sequence and planar position, its revisit direction (`same`, `reverse`, or empty without a
+/// true reference), its nearest true reference (database frame number) and how far that is, then
+/// for each method (`model_`, and `scan_context_` with the baseline) its first candidate, how far
+/// that is from the query, its descriptor distance (squared L2 for the model, Scan Context's
+/// column-shift cosine distance), whether it is a true reference, and the rank of the first true
+/// reference among the candidates (empty when none is).
+fn write_queries(
+    path: &Path,
+    q: &Sequence,
+    db: &Sequence,
+    truth: &[Vec<usize>],
+    reverse: &[Option<bool>],
+    methods: &[(&str, Vec<Candidates>)],
+) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let mut out = String::from("query_frame,x,y,direction,nearest_reference,nearest_reference_m");
+    for (m, _) in methods {
+        write!(out, ",{m}_top1,{m}_top1_m,{m}_top1_distance,{m}_correct,{m}_first_true_rank")?;
+    }
+    out.push('\n');
+    let far = |i: usize, j: usize| planar_distance(q.frames[i].position(), db.frames[j].position());
+    for (i, f) in q.frames.iter().enumerate() {
+        let [x, y, _] = f.position();
+        let direction = match reverse[i] {
+            Some(true) => "reverse",
+            Some(false) => "same",
+            None => "",
+        };
+        write!(out, "{},{x:.3},{y:.3},{direction}", f.index)?;
+        match truth[i].iter().copied().min_by(|&a, &b| far(i, a).total_cmp(&far(i, b))) {
+            Some(j) => write!(out, ",{},{:.3}", db.frames[j].index, far(i, j))?,
+            None => out.push_str(",,"),
+        }
+        for (_, cands) in methods {
+            match cands[i].first() {
+                Some(&(j, d)) => {
+                    let rank = cands[i].iter().position(|c| truth[i].contains(&c.0)).map(|r| (r + 1).to_string());
+                    write!(
+                        out,
+                        ",{},{:.3},{d:.6},{},{}",
+                        db.frames[j].index,
+                        far(i, j),
+                        truth[i].contains(&j),
+                        rank.unwrap_or_default()
+                    )?;
+                }
+                None => out.push_str(",,,,,"),
+            }
+        }
+        out.push('\n');
+    }
+    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
 }
 
 /// What one method (the model or the baseline) scored.
@@ -281,6 +338,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             metrics: metrics::place_recognition(seq.frames.len(), &truth, &cands, k),
             directions: Some(direction_split(&reverse, &truth, &cands)),
         }];
+        let mut per_method = vec![("model", cands)];
         if a.baseline.is_some() {
             let t = Instant::now();
             let db_sc = scan_contexts(&seq, "scan context")?;
@@ -293,7 +351,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 metrics: metrics::place_recognition(seq.frames.len(), &truth, &cands, k),
                 directions: Some(direction_split(&reverse, &truth, &cands)),
             });
+            per_method.push(("scan_context", cands));
         }
+        write_queries(&a.out.join("queries.csv"), &q, &seq, &truth, &reverse, &per_method)?;
         ("place recognition".to_string(), scored)
     } else {
         let n = seq.frames.len();
