@@ -3,7 +3,9 @@
 # on) and evaluates weights on each with the recognition issue's protocol: database = session 1,
 # queries = every 10th scan of session 2, a query is right when its nearest reference is within
 # 10 m (planar), with Scan Context on the same queries. Prints a Markdown table: Recall@1 per
-# city and weights (in brackets: Recall@1 on reverse revisits, AUC), and the mean.
+# city and weights (in brackets: Recall@1 on reverse revisits, AUC), and the mean; then Recall@1
+# of all cities' queries by how far each is from its nearest true reference (same lane, the next
+# lane, farther), from the evaluations' queries.csv.
 # Usage: scripts/eval-heldout.sh OUT_DIR [LABEL=]WEIGHTS...
 #   WEIGHTS: a checkpoint file or random:SEED; LABEL names its column [the file name].
 #
@@ -103,4 +105,32 @@ for c in cities:
 n = len(cities)
 means = ["%.3f (%s, %.3f)" % (s[0] / n, "%.3f" % (s[2] / s[3]) if s[3] else "-", s[1] / n) for s in sums.values()]
 print("| mean | %.3f | " % (sc / n) + " | ".join(means) + " |")
+
+# where the queries fail: Recall@1 of all cities' queries together, by how far each query is
+# from its nearest true reference (the lanes are 3.5 m apart), from each evaluation's queries.csv
+import csv
+bins = [("same lane, < 2 m", 0, 2), ("next lane, 2-5 m", 2, 5), ("farther, 5-10 m", 5, 10)]
+def rows(label):
+    got = []
+    for c in cities:
+        p = os.path.join(out, "eval", label, "city" + c, "queries.csv")
+        if not os.path.exists(p):
+            return None  # an evaluation kept from before eval wrote queries.csv
+        got += [r for r in csv.DictReader(open(p)) if r["direction"]]
+    return got
+def cells(rs, method):
+    out_ = []
+    for _, lo, hi in bins:
+        b = [r for r in rs if lo <= float(r["nearest_reference_m"]) < hi]
+        out_.append("%.3f (%d)" % (sum(r[method + "_correct"] == "true" for r in b) / len(b), len(b)) if b else "-")
+    return out_
+table = [(l, rows(l)) for l in labels]
+table = [(l, rs) for l, rs in table if rs is not None]
+if table:
+    print()
+    print("| Recall@1 by the nearest true reference (queries) | " + " | ".join(b[0] for b in bins) + " |")
+    print("| --- " * (len(bins) + 1) + "|")
+    print("| Scan Context | " + " | ".join(cells(table[0][1], "scan_context")) + " |")
+    for l, rs in table:
+        print("| %s | " % l + " | ".join(cells(rs, "model")) + " |")
 PY
