@@ -111,28 +111,36 @@ struct DirectionSplit {
     recall_at_1_reverse: Option<f64>,
 }
 
-/// Per query with a true reference: whether the nearest one is a reverse revisit.
-fn reverse_revisits(q: &Sequence, db: &Sequence, truth: &[Vec<usize>]) -> Vec<Option<bool>> {
+/// A query's nearest true reference (planar distance; the first of equals in `truth`'s order)
+/// and whether it is a reverse revisit: headings more than 90 degrees apart.
+#[derive(Clone, Copy, Debug)]
+struct NearestTruth {
+    reference: usize,
+    metres: f64,
+    reverse: bool,
+}
+
+/// Per query, its nearest true reference (`None` for a query without one): the one rule for
+/// "nearest" that the direction split and `queries.csv` both read.
+fn nearest_truths(q: &Sequence, db: &Sequence, truth: &[Vec<usize>]) -> Vec<Option<NearestTruth>> {
     q.frames
         .iter()
         .zip(truth)
         .map(|(f, t)| {
-            let nearest = t.iter().min_by(|&&a, &&b| {
-                let d = |j: usize| planar_distance(f.position(), db.frames[j].position());
-                d(a).total_cmp(&d(b))
-            })?;
-            let mut dh = (heading(&f.pose) - heading(&db.frames[*nearest].pose)).rem_euclid(std::f64::consts::TAU);
+            let d = |j: usize| planar_distance(f.position(), db.frames[j].position());
+            let reference = t.iter().copied().min_by(|&a, &b| d(a).total_cmp(&d(b)))?;
+            let mut dh = (heading(&f.pose) - heading(&db.frames[reference].pose)).rem_euclid(std::f64::consts::TAU);
             if dh > std::f64::consts::PI {
                 dh = std::f64::consts::TAU - dh;
             }
-            Some(dh > std::f64::consts::FRAC_PI_2)
+            Some(NearestTruth { reference, metres: d(reference), reverse: dh > std::f64::consts::FRAC_PI_2 })
         })
         .collect()
 }
 
-fn direction_split(reverse: &[Option<bool>], truth: &[Vec<usize>], cands: &[Candidates]) -> DirectionSplit {
+fn direction_split(nearest: &[Option<NearestTruth>], truth: &[Vec<usize>], cands: &[Candidates]) -> DirectionSplit {
     let recall = |want: bool| {
-        let qs: Vec<usize> = (0..reverse.len()).filter(|&i| reverse[i] == Some(want)).collect();
+        let qs: Vec<usize> = (0..nearest.len()).filter(|&i| nearest[i].is_some_and(|n| n.reverse == want)).collect();
         let hits = qs.iter().filter(|&&i| cands[i].first().is_some_and(|c| truth[i].contains(&c.0))).count();
         (qs.len(), (!qs.is_empty()).then(|| hits as f64 / qs.len() as f64))
     };
@@ -157,7 +165,7 @@ fn write_queries(
     q: &Sequence,
     db: &Sequence,
     truth: &[Vec<usize>],
-    reverse: &[Option<bool>],
+    nearest: &[Option<NearestTruth>],
     methods: &[(&str, Vec<Candidates>)],
 ) -> anyhow::Result<()> {
     use std::fmt::Write as _;
@@ -169,15 +177,12 @@ fn write_queries(
     let far = |i: usize, j: usize| planar_distance(q.frames[i].position(), db.frames[j].position());
     for (i, f) in q.frames.iter().enumerate() {
         let [x, y, _] = f.position();
-        let direction = match reverse[i] {
-            Some(true) => "reverse",
-            Some(false) => "same",
-            None => "",
-        };
-        write!(out, "{},{x:.3},{y:.3},{direction}", f.index)?;
-        match truth[i].iter().copied().min_by(|&a, &b| far(i, a).total_cmp(&far(i, b))) {
-            Some(j) => write!(out, ",{},{:.3}", db.frames[j].index, far(i, j))?,
-            None => out.push_str(",,"),
+        match nearest[i] {
+            Some(n) => {
+                let direction = if n.reverse { "reverse" } else { "same" };
+                write!(out, "{},{x:.3},{y:.3},{direction},{},{:.3}", f.index, db.frames[n.reference].index, n.metres)?
+            }
+            None => write!(out, "{},{x:.3},{y:.3},,,", f.index)?,
         }
         for (_, cands) in methods {
             match cands[i].first() {
@@ -332,11 +337,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let cands: Vec<Candidates> =
             hits.into_iter().map(|h| h.into_iter().map(|h| (h.row, h.dist2)).collect()).collect();
         timings.insert("search_s", t.elapsed().as_secs_f64());
-        let reverse = reverse_revisits(&q, &seq, &truth);
+        let nearest = nearest_truths(&q, &seq, &truth);
         let mut scored = vec![Scored {
             label: model_label(model.as_ref()),
             metrics: metrics::place_recognition(seq.frames.len(), &truth, &cands, k),
-            directions: Some(direction_split(&reverse, &truth, &cands)),
+            directions: Some(direction_split(&nearest, &truth, &cands)),
         }];
         let mut per_method = vec![("model", cands)];
         if a.baseline.is_some() {
@@ -349,11 +354,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             scored.push(Scored {
                 label: "Scan Context".into(),
                 metrics: metrics::place_recognition(seq.frames.len(), &truth, &cands, k),
-                directions: Some(direction_split(&reverse, &truth, &cands)),
+                directions: Some(direction_split(&nearest, &truth, &cands)),
             });
             per_method.push(("scan_context", cands));
         }
-        write_queries(&a.out.join("queries.csv"), &q, &seq, &truth, &reverse, &per_method)?;
+        write_queries(&a.out.join("queries.csv"), &q, &seq, &truth, &nearest, &per_method)?;
         ("place recognition".to_string(), scored)
     } else {
         let n = seq.frames.len();
