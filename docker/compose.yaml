@@ -4,6 +4,7 @@
 #   docker compose -f docker/compose.yaml --profile cluster up postgres node-a node-b
 # Weights: mount a checkpoint and set OVERLAPD_WEIGHTS=/weights/model.pth.tar, or use random:SEED
 # for a dry run (untrained). Without weights only the descriptor endpoints work.
+# OVERLAPD_PRECISION=bf16 computes the network's products in bf16 (a CPU with AVX512-BF16).
 #
 # Ports are published on 127.0.0.1 only: overlapd has no authentication or TLS yet, so it is not
 # exposed beyond this machine by default. To serve other machines, put it behind a reverse proxy
@@ -28,6 +29,7 @@ services:
     environment:
       OVERLAPD_WEIGHTS: ${OVERLAPD_WEIGHTS:-}
       OVERLAPD_SENSOR: ${OVERLAPD_SENSOR:-kitti64}
+      OVERLAPD_PRECISION: ${OVERLAPD_PRECISION:-f32}
       OVERLAPD_LOG: ${OVERLAPD_LOG:-info}
     volumes:
       - overlapd-data:/var/lib/overlapd/data
@@ -63,6 +65,7 @@ services:
       OVERLAPD_STORE: postgres://overlapd:${OVERLAPD_PG_PASSWORD:-overlapd}@postgres:5432/overlapd
       OVERLAPD_WEIGHTS: ${OVERLAPD_WEIGHTS:-}
       OVERLAPD_SENSOR: ${OVERLAPD_SENSOR:-kitti64}
+      OVERLAPD_PRECISION: ${OVERLAPD_PRECISION:-f32}
       OVERLAPD_LOG: ${OVERLAPD_LOG:-info}
 
   node-b:

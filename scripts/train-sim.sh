@@ -70,6 +70,9 @@
 #                             batch's (0: none; the README has what each did)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
+#   PRECISION [f32]           f32 or bf16: the products' arithmetic in training (the trainer's
+#                             --precision; bf16 needs AVX512-BF16 and is about 1.4x the steps
+#                             per minute here; the README has what it gave)
 #   EPOCHS [40]  EPOCH_STEPS [375]  at most this many epochs of this many steps (the budget
 #                             ends every run here first; small values make a smoke test)
 #   OVERLAPD                  the overlapd binary [target/release/overlapd, built if missing]
@@ -114,10 +117,18 @@ lane_offset="${LANE_OFFSET:-0}"
 memory="${MEMORY:-0}"
 memory_from="${MEMORY_FROM:-200}"
 memory_mining="${MEMORY_MINING:-semi-hard}"
+precision="${PRECISION:-f32}"
 case "$loss" in
   batch-hard | multi-similarity) ;;
   *)
     echo "LOSS: $loss is not batch-hard or multi-similarity" >&2
+    exit 2
+    ;;
+esac
+case "$precision" in
+  f32 | bf16) ;;
+  *)
+    echo "PRECISION: $precision is not f32 or bf16" >&2
     exit 2
     ;;
 esac
@@ -263,7 +274,7 @@ fi
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --keep-columns-until "$keep_columns_until" \
   --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" "${memory_args[@]}" --margin 0.5 --lr-gamma 1 \
-  --epochs "$epochs" --max-tuples "$epoch_steps" --max-minutes "$minutes" --seed "$seed" \
+  --epochs "$epochs" --max-tuples "$epoch_steps" --max-minutes "$minutes" --seed "$seed" --precision "$precision" \
   --out "$out/run"
 # the weights: the last, the best-validated checkpoint (the latest of equals), or the mean of the
 # second half's checkpoints; printed as one line: the trainer's validation Recall@1 of the file

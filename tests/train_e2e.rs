@@ -79,6 +79,22 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     for f in ["epoch-001.safetensors", "epoch-003.safetensors", "last", "train.json", "loss.png"] {
         assert!(full.join(f).is_file(), "{f}");
     }
+    // bf16 products (--precision bf16): the same run lowers the loss as the f32 one does, starts
+    // within bf16's rounding of f32's first loss (but not at it), records the precision in its
+    // settings (f32 runs record none) and refuses a resume in f32
+    let bf = tmp.path().join("bf16");
+    run(&mut train(&["--epochs", "3", "--precision", "bf16"], &sensor, &s1, &s2, &bf));
+    let lb = log(&bf);
+    assert_eq!(lb["settings"]["precision"], "bf16");
+    assert!(l["settings"].get("precision").is_none(), "{}", l["settings"]);
+    let eb = lb["epochs"].as_array().unwrap();
+    assert!(loss(&eb[2]) < loss(&eb[0]), "the bf16 loss falls: {eb:?}");
+    let first = |v: &serde_json::Value| v["steps"][0]["loss"].as_f64().unwrap();
+    let (f, b) = (first(&l), first(&lb));
+    assert!((f - b).abs() <= 0.02 * f.abs().max(0.1) && f != b, "first loss: f32 {f}, bf16 {b}");
+    let e = fails(train(&["--epochs", "4"], &sensor, &s1, &s2, &bf).arg("--resume").arg(bf.join("last")));
+    assert!(e.contains("other settings") && e.contains("precision"), "{e}");
+
     // the positives are cached next to the sequence
     assert!(std::fs::read_dir(s1.join("overlapd-gt")).unwrap().any(|e| e
         .unwrap()

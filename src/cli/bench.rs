@@ -1,7 +1,7 @@
 //! `overlapd bench`: medians on this machine, as a table or one JSON object.
 
 use overlapd::index::{Filter, Index};
-use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM};
+use overlapd::model::{Model, Precision, WeightsSpec, Workspace, DESC_DIM};
 use overlapd::scan::{self, Preprocess};
 use std::time::Instant;
 
@@ -23,14 +23,25 @@ pub struct Args {
     /// Also time one training step (13 images: forward, backward, Adam), as anchors.py times PyTorch's.
     #[arg(long)]
     pub train: bool,
+    /// The products' arithmetic: f32 (the reference's) or bf16 (bf16 operands, f32 sums; needs
+    /// AVX512-BF16).
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    pub precision: Precision,
 }
 
 /// Median ms of one training step on 13 copies of `img`, the step's phases (ms), and the median
 /// of a step on half of each image's columns (`train --keep-columns 0.5`).
-fn bench_train(img: &[f32], h: usize, w: usize, reps: usize) -> (f64, Vec<(&'static str, f64)>, f64) {
+fn bench_train(
+    img: &[f32],
+    h: usize,
+    w: usize,
+    reps: usize,
+    precision: Precision,
+) -> (f64, Vec<(&'static str, f64)>, f64) {
     use overlapd::model::{Network, Variant, Weights};
     use overlapd::train::{Adam, Trainer};
-    let net = Network::new(&Weights::random(7, Variant::Kitti64));
+    let mut net = Network::new(&Weights::random(7, Variant::Kitti64));
+    net.precision = precision;
     let adam = Adam::new(&net, 5e-6, 0.9, 0.999, 1e-8);
     let mut trainer = Trainer::new(net, adam);
     let batch: Vec<f32> = (0..13).flat_map(|_| img.iter().copied()).collect();
@@ -138,7 +149,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
     let threads = rayon::current_num_threads();
     let pre = Preprocess::default();
-    let model = Model::load(&WeightsSpec::Random { seed: 7, variant: None }, pre.clone())?;
+    let model =
+        Model::load(&WeightsSpec::Random { seed: 7, variant: None }, pre.clone())?.with_precision(a.precision)?;
     let bytes = synthetic_scan_bytes();
     let limits = scan::DecodeLimits::default();
     let projection_ms = median_ms(a.reps * 2, || {
@@ -178,6 +190,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let stages_b8 = stages(8, &b8);
     let mut obj = serde_json::json!({
         "threads": threads,
+        "precision": a.precision.name(),
         "projection_ms": projection_ms,
         "inference_ms_b1": inference_ms_b1,
         "inference_ms_b8": inference_ms_b8,
@@ -193,7 +206,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         obj["search_f32_single_ms"] = f.f32_single_ms.into();
         obj["search_resident_mb"] = f.resident_mb.into();
     }
-    let train = a.train.then(|| bench_train(&img.data, img.h, img.w, a.reps));
+    let train = a.train.then(|| bench_train(&img.data, img.h, img.w, a.reps, a.precision));
     if let Some((ms, _, half_ms)) = &train {
         obj["train_step_ms"] = (*ms).into();
         obj["train_step_half_columns_ms"] = (*half_ms).into();
@@ -202,6 +215,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("{obj}");
     } else {
         println!("threads               {threads}");
+        println!("precision             {}", a.precision);
         println!("projection            {projection_ms:8.2} ms per scan ({} points)", bytes.len() / 16);
         println!("inference, batch 1    {inference_ms_b1:8.2} ms per scan");
         println!("inference, batch 8    {inference_ms_b8:8.2} ms per scan");

@@ -1,7 +1,7 @@
 //! `overlapd describe`: scans to descriptors.
 
 use super::common::PreprocessArgs;
-use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM};
+use overlapd::model::{Model, Precision, WeightsSpec, Workspace, DESC_DIM};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -11,6 +11,11 @@ pub struct Args {
     pub weights: String,
     #[command(flatten)]
     pub pre: PreprocessArgs,
+    /// The products' arithmetic: f32 (the reference's, the default) or bf16 (bf16 operands,
+    /// f32 sums, on AVX512-BF16: faster, descriptors within 4e-3 of f32's). The fingerprint
+    /// records it, so a map never mixes the two.
+    #[arg(long, value_enum, env = "OVERLAPD_PRECISION", default_value_t = Precision::F32)]
+    pub precision: Precision,
     /// Output `.npy`: N x 256 float32, rows in argument order.
     #[arg(long)]
     pub out: PathBuf,
@@ -26,7 +31,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
     let pre = a.pre.preprocess()?;
     let limits = a.pre.limits();
-    let model = Model::load(&WeightsSpec::parse(&a.weights)?, pre)?;
+    let model = Model::load(&WeightsSpec::parse(&a.weights)?, pre)?.with_precision(a.precision)?;
     tracing::info!(fingerprint = %model.fingerprint, "model loaded");
     let pb = super::common::progress(a.scans.len() as u64, "describe");
     let paths: Vec<&std::path::Path> = a.scans.iter().map(|p| p.as_path()).collect();

@@ -31,6 +31,12 @@ pub struct Args {
     /// Weights: a checkpoint or random:SEED. Without them only descriptor endpoints work.
     #[arg(long, env = "OVERLAPD_WEIGHTS")]
     pub weights: Option<String>,
+    /// The products' arithmetic: f32 (the reference's) or bf16 (bf16 operands,
+    /// f32 sums, on AVX512-BF16: faster, descriptors within 4e-3 of f32's). The fingerprint
+    /// records it, so a map never mixes the two.
+    /// [default: f32]
+    #[arg(long, value_enum, env = "OVERLAPD_PRECISION")]
+    pub precision: Option<overlapd::model::Precision>,
     /// Sensor profile: kitti64, haomo32 or a TOML file [default: kitti64].
     #[arg(long, env = "OVERLAPD_SENSOR")]
     pub sensor: Option<String>,
@@ -82,6 +88,7 @@ struct FileConfig {
     grpc_listen: Option<String>,
     http_listen: Option<String>,
     weights: Option<String>,
+    precision: Option<overlapd::model::Precision>,
     sensor: Option<String>,
     max_range: Option<f32>,
     png8: Option<bool>,
@@ -123,12 +130,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // an empty OVERLAPD_WEIGHTS (as compose passes by default) means no weights
     let model = match a.weights.clone().or(f.weights).filter(|w| !w.trim().is_empty()) {
         Some(w) => {
-            let m = Model::load(&WeightsSpec::parse(&w)?, pre)?;
+            let m = Model::load(&WeightsSpec::parse(&w)?, pre)?
+                .with_precision(a.precision.or(f.precision).unwrap_or_default())?;
             tracing::info!(fingerprint = %m.fingerprint, "model loaded");
             Some(m)
         }
         None => {
             tracing::warn!("no --weights: scan endpoints answer FAILED_PRECONDITION; descriptor endpoints work");
+            if let Some(p) = a.precision.or(f.precision).filter(|p| *p != overlapd::model::Precision::F32) {
+                tracing::warn!("--precision {p} has no effect without --weights: no model runs here");
+            }
             None
         }
     };

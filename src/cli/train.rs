@@ -114,6 +114,12 @@ pub struct Args {
     /// does (kmeans; the other layers stay as --init has them). Not redone on --resume.
     #[arg(long, default_value = "none", value_parser = ["none", "kmeans"])]
     pub vlad_init: String,
+    /// The products' arithmetic, forward and backward: f32 (the reference's, the default) or
+    /// bf16 (bf16 operands, f32 sums, on AVX512-BF16; the weights, gradients, Adam and every
+    /// elementwise step stay f32, as PyTorch's bf16 autocast trains). The validation runs in it
+    /// too. Part of a checkpoint's settings: a resumed run keeps it.
+    #[arg(long, value_enum, default_value_t = overlapd::model::Precision::F32)]
+    pub precision: overlapd::model::Precision,
     /// Linear learning-rate warm-up over this many steps (0: none).
     #[arg(long, default_value_t = 0)]
     pub warmup: usize,
@@ -817,6 +823,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.vlad_init != "none" {
         settings["vlad_init"] = a.vlad_init.clone().into();
     }
+    // only when not f32, so that earlier checkpoints resume unchanged
+    if a.precision != overlapd::model::Precision::F32 {
+        a.precision.check().map_err(|why| anyhow::anyhow!("--precision {}: {why}", a.precision))?;
+        settings["precision"] = a.precision.name().into();
+    }
     // the columns a step sees are part of the draws: a resumed run keeps them
     if keep < pre.sensor.width {
         settings["keep_columns"] = keep.into();
@@ -863,6 +874,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             (Trainer::new(net, adam), Position { epoch: 0, tuple: 0, settings: settings.clone() })
         }
     };
+    trainer.net.precision = a.precision;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let log_path = a.out.join("train.json");
     let mut log: TrainLog = match &a.resume {

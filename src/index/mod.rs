@@ -468,7 +468,7 @@ mod tests {
     ) -> Result<(), TestCaseError> {
         let n = data.len() / DESC_DIM;
         let idx = Index::from_rows(data.to_vec());
-        let keep = move |r: usize| r % every == 0;
+        let keep = move |r: usize| r.is_multiple_of(every);
         let filters = [Filter::all(), Filter::prefix(n / 2), Filter { rows: Some(start..n), keep: Some(&keep) }];
         for f in &filters {
             let batch = idx.search_batch(queries, k, f);

@@ -15,14 +15,13 @@ use super::forward::{
     Conv, EncoderLayer, LayerNorm, Linear, NetVlad, Network, Workspace, CLUSTERS, DESC_DIM, D_MODEL, HEADS, HEAD_DIM,
     LN_EPS, VLAD_FEATURES,
 };
-use super::kernels::{self, par, rm, rm_mut, SendPtr};
+use super::kernels::{self, matmul, par, rm, rm_mut, Precision, SendPtr};
 use super::tape::Tape;
-use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-fn mm(dst: MatMut<'_, f32>, acc: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
-    matmul(dst, acc, a, b, 1.0, par());
+fn mm(p: Precision, dst: MatMut<'_, f32>, acc: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    matmul(p, dst, acc, a, b, 1.0, par());
 }
 
 /// `d *= (y > 0)`: ReLU's backward from its output.
@@ -84,6 +83,7 @@ impl Conv {
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
+        p: Precision,
         x: &[f32],
         y: &[f32],
         dy: &mut [f32],
@@ -109,7 +109,7 @@ impl Conv {
                     for r in 0..rows {
                         let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n).subcols(c0, cols);
                         let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n).subcols(c0, cols);
-                        matmul(rm_mut(&mut acc, cout, kc), Accum::Add, dyr, xin.transpose(), 1.0, Par::Seq);
+                        matmul(p, rm_mut(&mut acc, cout, kc), Accum::Add, dyr, xin.transpose(), 1.0, Par::Seq);
                     }
                     acc
                 },
@@ -136,7 +136,7 @@ impl Conv {
                     let dst = unsafe {
                         MatMut::from_raw_parts_mut(dp.at(r * stride * cin * n + c0), kc, cols, n as isize, 1)
                     };
-                    matmul(dst, Accum::Add, wt, dyr, 1.0, Par::Seq);
+                    matmul(p, dst, Accum::Add, wt, dyr, 1.0, Par::Seq);
                 }
             });
         }
@@ -146,15 +146,22 @@ impl Conv {
 impl Linear {
     /// Backward of `y = x W^T + b`: adds `dy^T x` to `g.w` and the column sums of `dy` to `g.b`;
     /// with `dx`, writes (or adds, by its `Accum`) `dy W`.
-    pub fn backward(&self, x: MatRef<'_, f32>, dy: &[f32], g: &mut Linear, dx: Option<(MatMut<'_, f32>, Accum)>) {
+    pub fn backward(
+        &self,
+        p: Precision,
+        x: MatRef<'_, f32>,
+        dy: &[f32],
+        g: &mut Linear,
+        dx: Option<(MatMut<'_, f32>, Accum)>,
+    ) {
         let n = x.nrows();
         let dym = rm(dy, n, self.out);
-        mm(rm_mut(&mut g.w, self.out, self.inp), Accum::Add, dym.transpose(), x);
+        mm(p, rm_mut(&mut g.w, self.out, self.inp), Accum::Add, dym.transpose(), x);
         if let Some(gb) = g.b.as_mut() {
             add_col_sums(gb, &dy[..n * self.out], self.out);
         }
         if let Some((dst, acc)) = dx {
-            mm(dst, acc, dym, rm(&self.w, self.out, self.inp));
+            mm(p, dst, acc, dym, rm(&self.w, self.out, self.inp));
         }
     }
 }
@@ -213,7 +220,15 @@ thread_local! {
 impl EncoderLayer {
     /// Backward of the attention block: `dattn` (`N x 256`, heads side by side) to `dqkv`
     /// (`N x 768`). Probabilities are recomputed exactly as the forward pass computes them.
-    pub fn attention_backward(&self, qkv: &[f32], dattn: &[f32], b: usize, w: usize, dqkv: &mut [f32]) {
+    pub fn attention_backward(
+        &self,
+        prec: Precision,
+        qkv: &[f32],
+        dattn: &[f32],
+        b: usize,
+        w: usize,
+        dqkv: &mut [f32],
+    ) {
         let n = b * w;
         let qkv = rm(qkv, n, 3 * D_MODEL);
         let dout = rm(dattn, n, D_MODEL);
@@ -241,11 +256,11 @@ impl EncoderLayer {
                 let (p, dpm) = &mut *bufs.borrow_mut();
                 p.resize(w * w, 0.0);
                 dpm.resize(w * w, 0.0);
-                matmul(rm_mut(p, w, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
+                matmul(prec, rm_mut(p, w, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
                 kernels::softmax_rows(p, w, 1.0);
                 // dV = P^T dO, dP = dO V^T
-                matmul(block(2 * D_MODEL), Accum::Replace, rm(p, w, w).transpose(), d_o, 1.0, Par::Seq);
-                matmul(rm_mut(dpm, w, w), Accum::Replace, d_o, v.transpose(), 1.0, Par::Seq);
+                matmul(prec, block(2 * D_MODEL), Accum::Replace, rm(p, w, w).transpose(), d_o, 1.0, Par::Seq);
+                matmul(prec, rm_mut(dpm, w, w), Accum::Replace, d_o, v.transpose(), 1.0, Par::Seq);
                 // dS = P * (dP - rowsum(dP * P)), in place in dpm
                 for (pr, dr) in p.chunks_exact(w).zip(dpm.chunks_exact_mut(w)) {
                     let dot: f32 = pr.iter().zip(dr.iter()).map(|(a, b)| a * b).sum();
@@ -254,14 +269,14 @@ impl EncoderLayer {
                     }
                 }
                 let ds = rm(dpm, w, w);
-                matmul(block(0), Accum::Replace, ds, k, scale, Par::Seq);
-                matmul(block(D_MODEL), Accum::Replace, ds.transpose(), q, scale, Par::Seq);
+                matmul(prec, block(0), Accum::Replace, ds, k, scale, Par::Seq);
+                matmul(prec, block(D_MODEL), Accum::Replace, ds.transpose(), q, scale, Par::Seq);
             });
         });
     }
 
     /// Backward of the post-norm encoder layer: `dy` (`N x 256`) to `dx` (written).
-    pub fn backward(&self, x: &[f32], tape: &Tape, dy: &[f32], g: &mut EncoderLayer, dx: &mut [f32]) {
+    pub fn backward(&self, p: Precision, x: &[f32], tape: &Tape, dy: &[f32], g: &mut EncoderLayer, dx: &mut [f32]) {
         let (b, w) = (tape.b, tape.w);
         let n = b * w;
         // y = norm2(u2), u2 = x1 + linear2(hidden)
@@ -269,6 +284,7 @@ impl EncoderLayer {
         self.norm2.backward(&tape.u2, dy, &mut du2, &mut g.norm2);
         let mut dh = vec![0f32; n * self.linear1.out];
         self.linear2.backward(
+            p,
             rm(&tape.hidden, n, self.linear2.inp),
             &du2,
             &mut g.linear2,
@@ -278,6 +294,7 @@ impl EncoderLayer {
         // dx1 = du2 + dh W1
         let mut dx1 = du2;
         self.linear1.backward(
+            p,
             rm(&tape.x1, n, D_MODEL),
             &dh,
             &mut g.linear1,
@@ -289,23 +306,24 @@ impl EncoderLayer {
         self.norm1.backward(&tape.u1, &dx1, &mut du1, &mut g.norm1);
         let mut dattn = dx1;
         self.out_proj.backward(
+            p,
             rm(&tape.attn, n, D_MODEL),
             &du1,
             &mut g.out_proj,
             Some((rm_mut(&mut dattn, n, D_MODEL), Accum::Replace)),
         );
         let mut dqkv = vec![0f32; n * 3 * D_MODEL];
-        self.attention_backward(&tape.qkv, &dattn, b, w, &mut dqkv);
+        self.attention_backward(p, &tape.qkv, &dattn, b, w, &mut dqkv);
         // dx = du1 + dqkv W_in
         dx[..n * D_MODEL].copy_from_slice(&du1);
-        self.in_proj.backward(rm(x, n, D_MODEL), &dqkv, &mut g.in_proj, Some((rm_mut(dx, n, D_MODEL), Accum::Add)));
+        self.in_proj.backward(p, rm(x, n, D_MODEL), &dqkv, &mut g.in_proj, Some((rm_mut(dx, n, D_MODEL), Accum::Add)));
     }
 }
 
 impl NetVlad {
     /// Backward of NetVLAD and context gating: `dout` (`B x 256`, the gradient of the gated
     /// output before the final L2) to `dx` (`N x 1024`, the gradient of the normalized features).
-    pub fn backward(&self, tape: &Tape, dout: &[f32], g: &mut NetVlad, dx: &mut [f32]) {
+    pub fn backward(&self, p: Precision, tape: &Tape, dout: &[f32], g: &mut NetVlad, dx: &mut [f32]) {
         let (b, w) = (tape.b, tape.w);
         let flat = VLAD_FEATURES * CLUSTERS;
         // out = o * sigmoid(gates), gates = o G + g_b
@@ -317,6 +335,7 @@ impl NetVlad {
             dgates[i] = dout[i] * tape.o[i] * s * (1.0 - s);
         }
         matmul(
+            p,
             rm_mut(&mut g.gating_w, DESC_DIM, DESC_DIM),
             Accum::Add,
             rm(&tape.o, b, DESC_DIM).transpose(),
@@ -326,6 +345,7 @@ impl NetVlad {
         );
         add_col_sums(&mut g.gating_b, &dgates, DESC_DIM);
         matmul(
+            p,
             rm_mut(&mut d_o, b, DESC_DIM),
             Accum::Add,
             rm(&dgates, b, DESC_DIM),
@@ -335,6 +355,7 @@ impl NetVlad {
         );
         // o = v2 H
         mm(
+            p,
             rm_mut(&mut g.hidden1, flat, DESC_DIM),
             Accum::Add,
             rm(&tape.v2, b, flat).transpose(),
@@ -342,6 +363,7 @@ impl NetVlad {
         );
         let mut dv2 = vec![0f32; b * flat];
         mm(
+            p,
             rm_mut(&mut dv2, b, flat),
             Accum::Replace,
             rm(&d_o, b, DESC_DIM),
@@ -399,9 +421,9 @@ impl NetVlad {
             let a = &tape.act[s * w * CLUSTERS..(s + 1) * w * CLUSTERS];
             let dvm = rm(&dvlad, VLAD_FEATURES, CLUSTERS);
             let dxs = &mut dx[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES];
-            mm(rm_mut(dxs, w, VLAD_FEATURES), Accum::Replace, rm(a, w, CLUSTERS), dvm.transpose());
+            mm(p, rm_mut(dxs, w, VLAD_FEATURES), Accum::Replace, rm(a, w, CLUSTERS), dvm.transpose());
             // da = x dvlad + dasum, then the softmax backward
-            mm(rm_mut(&mut da, w, CLUSTERS), Accum::Replace, xs, dvm);
+            mm(p, rm_mut(&mut da, w, CLUSTERS), Accum::Replace, xs, dvm);
             for (dr, ar) in da.chunks_exact_mut(CLUSTERS).zip(a.chunks_exact(CLUSTERS)) {
                 for c in 0..CLUSTERS {
                     dr[c] += dasum[c] as f32;
@@ -412,8 +434,9 @@ impl NetVlad {
                 }
             }
             add_col_sums(&mut g.cluster_b, &da, CLUSTERS);
-            mm(rm_mut(&mut g.cluster_w, VLAD_FEATURES, CLUSTERS), Accum::Add, xs.transpose(), rm(&da, w, CLUSTERS));
+            mm(p, rm_mut(&mut g.cluster_w, VLAD_FEATURES, CLUSTERS), Accum::Add, xs.transpose(), rm(&da, w, CLUSTERS));
             mm(
+                p,
                 rm_mut(dxs, w, VLAD_FEATURES),
                 Accum::Add,
                 rm(&da, w, CLUSTERS),
@@ -445,6 +468,7 @@ impl Network {
         for t in grads.tensors_mut() {
             t.iter_mut().for_each(|v| *v = 0.0);
         }
+        let p = self.precision;
         let (b, w) = (tape.b, tape.w);
         let n = b * w;
         // descriptor = out / |out|
@@ -458,7 +482,7 @@ impl Network {
             l2_back_rows(&desc, &norms, d_desc, &mut dout, DESC_DIM);
         }
         let mut dgn = vec![0f32; n * VLAD_FEATURES];
-        self.net_vlad.backward(tape, &dout, &mut grads.net_vlad, &mut dgn);
+        self.net_vlad.backward(p, tape, &dout, &mut grads.net_vlad, &mut dgn);
         // gn = g / |g|, g = relu(concat(f, t) W2^T)
         let mut dg = vec![0f32; n * VLAD_FEATURES];
         l2_back_rows(&tape.gn, &row_norms(&tape.g, VLAD_FEATURES), &dgn, &mut dg, VLAD_FEATURES);
@@ -468,18 +492,18 @@ impl Network {
         {
             let gw = rm_mut(&mut grads.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
             let (left, right) = gw.split_at_col_mut(D_MODEL);
-            mm(left, Accum::Add, dgm.transpose(), rm(&tape.f, n, D_MODEL));
-            mm(right, Accum::Add, dgm.transpose(), rm(&tape.t, n, D_MODEL));
+            mm(p, left, Accum::Add, dgm.transpose(), rm(&tape.f, n, D_MODEL));
+            mm(p, right, Accum::Add, dgm.transpose(), rm(&tape.t, n, D_MODEL));
         }
         let wl = rm(&self.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
         let mut df = vec![0f32; n * D_MODEL];
         let mut dt = vec![0f32; n * D_MODEL];
-        mm(rm_mut(&mut df, n, D_MODEL), Accum::Replace, dgm, wl.subcols(0, D_MODEL));
-        mm(rm_mut(&mut dt, n, D_MODEL), Accum::Replace, dgm, wl.subcols(D_MODEL, D_MODEL));
+        mm(p, rm_mut(&mut df, n, D_MODEL), Accum::Replace, dgm, wl.subcols(0, D_MODEL));
+        mm(p, rm_mut(&mut dt, n, D_MODEL), Accum::Replace, dgm, wl.subcols(D_MODEL, D_MODEL));
         drop(dg);
         // the transformer's input gradient joins convLast1's output gradient
         let mut dft = vec![0f32; n * D_MODEL];
-        self.transformer.backward(&tape.f, tape, &dt, &mut grads.transformer, &mut dft);
+        self.transformer.backward(p, &tape.f, tape, &dt, &mut grads.transformer, &mut dft);
         for (a, b) in df.iter_mut().zip(&dft) {
             *a += b;
         }
@@ -488,6 +512,7 @@ impl Network {
         let last = tape.enc.last().expect("encoder activations on the tape");
         let mut denc = vec![0f32; 128 * n];
         self.conv_last1.backward(
+            p,
             rm(last, 128, n).transpose(),
             &df,
             &mut grads.conv_last1,
@@ -502,10 +527,10 @@ impl Network {
             let (gl, _) = grads.encoder.split_at_mut(i + 1);
             if i > 0 {
                 let mut dx = vec![0f32; conv.rows_needed(rows) * conv.spec.cin * n];
-                conv.backward(&tape.enc[i], &tape.enc[i + 1], &mut dy, n, rows, &mut gl[i], Some(&mut dx));
+                conv.backward(p, &tape.enc[i], &tape.enc[i + 1], &mut dy, n, rows, &mut gl[i], Some(&mut dx));
                 dy = dx;
             } else {
-                conv.backward(&tape.enc[i], &tape.enc[i + 1], &mut dy, n, rows, &mut gl[i], None);
+                conv.backward(p, &tape.enc[i], &tape.enc[i + 1], &mut dy, n, rows, &mut gl[i], None);
             }
         }
     }

@@ -1,13 +1,15 @@
 //! The fingerprint of a descriptor: everything it depends on. Two descriptors are comparable
 //! only when their fingerprints are equal; maps store theirs and refuse others.
 
+use super::kernels::Precision;
 use super::variant::Variant;
 use super::weights::Weights;
 use crate::scan::Preprocess;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-/// What a descriptor depends on: the weights' bytes, the variant and the preprocessing.
+/// What a descriptor depends on: the weights' bytes, the variant, the preprocessing and the
+/// arithmetic of the products.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Fingerprint {
     /// SHA-256 (hex) over the used tensors' names, shapes and f32 little-endian bytes.
@@ -18,6 +20,14 @@ pub struct Fingerprint {
     /// Maximum range in metres, formatted as written (`80`, `50.5`).
     pub max_range: String,
     pub png8: bool,
+    /// The products' arithmetic. f32 is left out of the canonical form, so every fingerprint of
+    /// an f32 model (every map made before bf16 existed) keeps its id.
+    #[serde(default, skip_serializing_if = "is_f32")]
+    pub precision: Precision,
+}
+
+fn is_f32(p: &Precision) -> bool {
+    *p == Precision::F32
 }
 
 impl Fingerprint {
@@ -45,6 +55,7 @@ impl Fingerprint {
             sensor: pre.sensor.describe(),
             max_range: format!("{}", pre.max_range),
             png8: pre.png8,
+            precision: Precision::F32,
         }
     }
 
@@ -57,14 +68,18 @@ impl Fingerprint {
 
     /// The canonical text form, which [`Fingerprint::id`] hashes.
     pub fn canonical(&self) -> String {
-        format!(
+        let mut s = format!(
             "weights={} variant={} sensor={} max_range={} png8={}",
             self.weights_sha256,
             self.variant.name(),
             self.sensor,
             self.max_range,
             if self.png8 { "on" } else { "off" }
-        )
+        );
+        if self.precision != Precision::F32 {
+            s.push_str(&format!(" precision={}", self.precision));
+        }
+        s
     }
 }
 
@@ -72,13 +87,14 @@ impl std::fmt::Display for Fingerprint {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{} (weights {}, {}, sensor {}, max range {} m, png8 {})",
+            "{} (weights {}, {}, sensor {}, max range {} m, png8 {}, {})",
             self.id(),
             &self.weights_sha256[..12],
             self.variant.name(),
             self.sensor,
             self.max_range,
-            if self.png8 { "on" } else { "off" }
+            if self.png8 { "on" } else { "off" },
+            self.precision
         )
     }
 }

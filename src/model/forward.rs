@@ -19,11 +19,10 @@
 //! Each layer's `forward` is a pure function of its inputs into a caller-owned buffer, so a
 //! training tape can keep the inputs it needs for the backward pass.
 
-use super::kernels::{self, par, rm, rm_mut, row_blocks_matmul, SendPtr};
+use super::kernels::{self, matmul, par, rm, rm_mut, row_blocks_matmul, Precision, SendPtr};
 use super::tape::Tape;
 use super::variant::{ConvSpec, Variant};
 use crate::profile::STAGE;
-use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
@@ -56,7 +55,7 @@ impl Conv {
     }
 
     /// `x`: `h x cin x n`; `y`: the first `rows` output rows, `rows x cout x n`, ReLU applied.
-    pub fn forward(&self, x: &[f32], h: usize, n: usize, rows: usize, y: &mut [f32]) {
+    pub fn forward(&self, p: Precision, x: &[f32], h: usize, n: usize, rows: usize, y: &mut [f32]) {
         let ConvSpec { cin, cout, k, stride, .. } = self.spec;
         assert!(rows >= 1 && rows <= self.out_height(h) && self.rows_needed(rows) <= h);
         let ho = rows;
@@ -76,7 +75,7 @@ impl Conv {
             let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n).subcols(c0, cols);
             // SAFETY: each task writes the disjoint block (row r, columns c0..c0+cols) of y.
             let dst = unsafe { MatMut::from_raw_parts_mut(yp.at(r * cout * n + c0), cout, cols, n as isize, 1) };
-            matmul(dst, Accum::Replace, wmat, xin, 1.0, Par::Seq);
+            matmul(p, dst, Accum::Replace, wmat, xin, 1.0, Par::Seq);
             for i in 0..cout {
                 // SAFETY: as above, row i of this task's block.
                 let row = unsafe { std::slice::from_raw_parts_mut(yp.at(r * cout * n + i * n + c0), cols) };
@@ -96,17 +95,17 @@ pub struct Linear {
 
 impl Linear {
     /// `x`: `n x inp` row-major (or any view); `y`: `n x out` row-major. `accum` adds into `y`.
-    pub fn forward_view(&self, x: MatRef<'_, f32>, y: &mut [f32], accum: bool) {
+    pub fn forward_view(&self, p: Precision, x: MatRef<'_, f32>, y: &mut [f32], accum: bool) {
         let wt = rm(&self.w, self.out, self.inp).transpose();
         match &self.b {
-            Some(b) => row_blocks_matmul(y, accum, x, wt, |rows| kernels::add_bias_rows(rows, b)),
-            None => row_blocks_matmul(y, accum, x, wt, |_| {}),
+            Some(b) => row_blocks_matmul(p, y, accum, x, wt, |rows| kernels::add_bias_rows(rows, b)),
+            None => row_blocks_matmul(p, y, accum, x, wt, |_| {}),
         }
     }
 
     /// `x`: `n x inp` row-major; `y`: `n x out` row-major.
-    pub fn forward(&self, x: &[f32], n: usize, y: &mut [f32]) {
-        self.forward_view(rm(x, n, self.inp), y, false)
+    pub fn forward(&self, p: Precision, x: &[f32], n: usize, y: &mut [f32]) {
+        self.forward_view(p, rm(x, n, self.inp), y, false)
     }
 }
 
@@ -149,13 +148,15 @@ thread_local! {
 impl EncoderLayer {
     /// `x`: `B*W x 256` token-major, the sequences are consecutive blocks of `w` rows.
     /// Writes the layer's output to `y` (same shape).
-    pub fn forward(&self, x: &[f32], b: usize, w: usize, y: &mut [f32], bufs: &mut EncoderBuffers) {
-        self.forward_keep(x, b, w, y, bufs, None)
+    pub fn forward(&self, p: Precision, x: &[f32], b: usize, w: usize, y: &mut [f32], bufs: &mut EncoderBuffers) {
+        self.forward_keep(p, x, b, w, y, bufs, None)
     }
 
     /// [`EncoderLayer::forward`]; with a tape, keeps what the backward pass needs.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward_keep(
         &self,
+        p: Precision,
         x: &[f32],
         b: usize,
         w: usize,
@@ -168,10 +169,10 @@ impl EncoderLayer {
         bufs.attn.resize(n * D_MODEL, 0.0);
         bufs.proj.resize(n * D_MODEL, 0.0);
         bufs.hidden.resize(n * D_FF, 0.0);
-        self.in_proj.forward(x, n, &mut bufs.qkv);
-        self.attention(&bufs.qkv, b, w, &mut bufs.attn);
+        self.in_proj.forward(p, x, n, &mut bufs.qkv);
+        self.attention(p, &bufs.qkv, b, w, &mut bufs.attn);
         // x1 = norm1(x + out_proj(attn)), kept in proj
-        self.out_proj.forward(&bufs.attn, n, &mut bufs.proj);
+        self.out_proj.forward(p, &bufs.attn, n, &mut bufs.proj);
         for (p, xi) in bufs.proj.iter_mut().zip(&x[..n * D_MODEL]) {
             *p += xi;
         }
@@ -184,13 +185,14 @@ impl EncoderLayer {
         // y = norm2(x1 + linear2(relu(linear1(x1))))
         let b1 = self.linear1.b.as_ref().unwrap();
         row_blocks_matmul(
+            p,
             &mut bufs.hidden,
             false,
             rm(&bufs.proj, n, D_MODEL),
             rm(&self.linear1.w, D_FF, D_MODEL).transpose(),
             |rows| kernels::add_bias_relu_rows(rows, b1),
         );
-        self.linear2.forward(&bufs.hidden, n, y);
+        self.linear2.forward(p, &bufs.hidden, n, y);
         for (yi, p) in y[..n * D_MODEL].iter_mut().zip(&bufs.proj) {
             *yi += p;
         }
@@ -209,7 +211,7 @@ impl EncoderLayer {
     /// in L2 from the `q k^T` product through the softmax to the product with `v`, where a whole
     /// head's `w x w` scores (3.2 MB at w = 900) would not; and there are enough tasks to keep
     /// every thread busy at batch 1.
-    pub fn attention(&self, qkv: &[f32], b: usize, w: usize, out: &mut [f32]) {
+    pub fn attention(&self, p: Precision, qkv: &[f32], b: usize, w: usize, out: &mut [f32]) {
         const QUERY_BLOCK: usize = 128;
         let n = b * w;
         let qkv = rm(qkv, n, 3 * D_MODEL);
@@ -226,7 +228,7 @@ impl EncoderLayer {
             SCORES.with(|sc| {
                 let mut sc = sc.borrow_mut();
                 sc.resize(rows * w, 0.0);
-                matmul(rm_mut(&mut sc, rows, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
+                matmul(p, rm_mut(&mut sc, rows, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
                 kernels::softmax_rows(&mut sc, w, 1.0);
                 // SAFETY: each task writes the disjoint block (its query rows of sequence s,
                 // the columns of head h).
@@ -239,7 +241,7 @@ impl EncoderLayer {
                         1,
                     )
                 };
-                matmul(dst, Accum::Replace, rm(&sc, rows, w), v, 1.0, Par::Seq);
+                matmul(p, dst, Accum::Replace, rm(&sc, rows, w), v, 1.0, Par::Seq);
             });
         });
     }
@@ -266,13 +268,15 @@ pub struct VladBuffers {
 
 impl NetVlad {
     /// `x`: `B*W x 1024` token-major, L2-normalized rows. Writes `B x 256` descriptors.
-    pub fn forward(&self, x: &[f32], b: usize, w: usize, out: &mut [f32], bufs: &mut VladBuffers) {
-        self.forward_keep(x, b, w, out, bufs, None)
+    pub fn forward(&self, p: Precision, x: &[f32], b: usize, w: usize, out: &mut [f32], bufs: &mut VladBuffers) {
+        self.forward_keep(p, x, b, w, out, bufs, None)
     }
 
     /// [`NetVlad::forward`]; with a tape, keeps what the backward pass needs.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward_keep(
         &self,
+        p: Precision,
         x: &[f32],
         b: usize,
         w: usize,
@@ -291,6 +295,7 @@ impl NetVlad {
         bufs.vlad.resize(b * flat, 0.0);
         // soft assignment of every token: softmax(x W + b) over clusters, per block of rows
         row_blocks_matmul(
+            p,
             &mut bufs.act,
             false,
             rm(&x[..b * w * VLAD_FEATURES], b * w, VLAD_FEATURES),
@@ -311,6 +316,7 @@ impl NetVlad {
             .map(|(s, (vlad, act))| {
                 let xs = rm(&x[s * w * VLAD_FEATURES..(s + 1) * w * VLAD_FEATURES], w, VLAD_FEATURES);
                 matmul(
+                    p,
                     rm_mut(vlad, VLAD_FEATURES, CLUSTERS),
                     Accum::Replace,
                     xs.transpose(),
@@ -390,6 +396,7 @@ impl NetVlad {
         // context gating: v * sigmoid(v G + g)
         bufs.gates.resize(b * DESC_DIM, 0.0);
         matmul(
+            p,
             rm_mut(&mut bufs.gates, b, DESC_DIM),
             Accum::Replace,
             rm(&bufs.out, b, DESC_DIM),
@@ -412,6 +419,8 @@ impl NetVlad {
 /// The whole network.
 pub struct Network {
     pub variant: Variant,
+    /// The arithmetic of the products (f32 unless set; the weights stay f32 either way).
+    pub precision: Precision,
     pub encoder: Vec<Conv>,
     pub conv_last1: Linear,
     pub transformer: EncoderLayer,
@@ -469,6 +478,7 @@ impl Network {
         mut tracer: Option<Tracer<'_>>,
         mut tape: Option<&mut Tape>,
     ) {
+        let p = self.precision;
         let n = b * w;
         assert_eq!(images.len(), b * h * w, "batch buffer size");
         let stage = tracing::trace_span!(target: STAGE, "encoder").entered();
@@ -499,7 +509,7 @@ impl Network {
         for (i, conv) in self.encoder.iter().enumerate() {
             let ho = if tracer.is_some() { conv.out_height(height) } else { rows[i] };
             ws.b.resize(ho * conv.spec.cout * n, 0.0);
-            conv.forward(&ws.a, height, n, ho, &mut ws.b);
+            conv.forward(p, &ws.a, height, n, ho, &mut ws.b);
             std::mem::swap(&mut ws.a, &mut ws.b);
             height = ho;
             if let Some(t) = tape.as_mut() {
@@ -524,13 +534,13 @@ impl Network {
         // encoder output: 128 x N channel-major = N x 128 token-major view
         let tokens = rm(&ws.a, 128, n).transpose();
         ws.f.resize(n * D_MODEL, 0.0);
-        self.conv_last1.forward_view(tokens, &mut ws.f, false);
+        self.conv_last1.forward_view(p, tokens, &mut ws.f, false);
         kernels::relu(&mut ws.f);
         trace_tokens(&mut tracer, "act.convLast1", &ws.f, D_MODEL, w);
         drop(stage);
         let stage = tracing::trace_span!(target: STAGE, "transformer").entered();
         ws.t.resize(n * D_MODEL, 0.0);
-        self.transformer.forward_keep(&ws.f, b, w, &mut ws.t, &mut ws.enc, tape.as_deref_mut());
+        self.transformer.forward_keep(p, &ws.f, b, w, &mut ws.t, &mut ws.enc, tape.as_deref_mut());
         trace_tokens(&mut tracer, "act.transformer", &ws.t, D_MODEL, w);
         drop(stage);
         let stage = tracing::trace_span!(target: STAGE, "convLast2").entered();
@@ -538,6 +548,7 @@ impl Network {
         ws.g.resize(n * VLAD_FEATURES, 0.0);
         let wl = rm(&self.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
         matmul(
+            p,
             rm_mut(&mut ws.g, n, VLAD_FEATURES),
             Accum::Replace,
             rm(&ws.f, n, D_MODEL),
@@ -546,6 +557,7 @@ impl Network {
             par(),
         );
         matmul(
+            p,
             rm_mut(&mut ws.g, n, VLAD_FEATURES),
             Accum::Add,
             rm(&ws.t, n, D_MODEL),
@@ -564,7 +576,7 @@ impl Network {
         trace_tokens(&mut tracer, "act.netvlad_in", &ws.g, VLAD_FEATURES, w);
         drop(stage);
         let stage = tracing::trace_span!(target: STAGE, "netvlad").entered();
-        self.net_vlad.forward_keep(&ws.g, b, w, out, &mut ws.vlad, tape.as_deref_mut());
+        self.net_vlad.forward_keep(p, &ws.g, b, w, out, &mut ws.vlad, tape.as_deref_mut());
         if let Some(t) = tape.as_mut() {
             t.gn.clone_from(&ws.g);
             t.out.clear();

@@ -13,6 +13,7 @@ pub mod weights;
 
 pub use fingerprint::Fingerprint;
 pub use forward::{Network, Workspace, DESC_DIM};
+pub use kernels::Precision;
 pub use variant::Variant;
 pub use weights::{Weights, WeightsSpec};
 
@@ -74,6 +75,16 @@ impl Model {
             source: weights.source.clone(),
             untrained: weights.untrained,
         })
+    }
+
+    /// The model computing its products in `precision`: its fingerprint records it, so maps
+    /// never mix descriptors of two precisions. Fails, naming what is missing, on a CPU that
+    /// cannot run it.
+    pub fn with_precision(mut self, precision: Precision) -> Result<Model> {
+        precision.check().map_err(|why| Error::invalid(format!("--precision {precision}"), why))?;
+        self.network.precision = precision;
+        self.fingerprint.precision = precision;
+        Ok(self)
     }
 
     /// Descriptors of preprocessed images (each `sensor.height x sensor.width`), in order,

@@ -7,6 +7,7 @@
 use super::forward::{
     Conv, EncoderLayer, LayerNorm, Linear, NetVlad, Network, CLUSTERS, DESC_DIM, D_FF, D_MODEL, VLAD_FEATURES,
 };
+use super::kernels::Precision;
 use super::variant::{ConvSpec, Variant, TRANSFORMER};
 use super::weights::Weights;
 use std::collections::HashMap;
@@ -137,6 +138,7 @@ impl Network {
         let norm = || LayerNorm { g: z(D_MODEL), b: z(D_MODEL) };
         Network {
             variant,
+            precision: Precision::F32,
             encoder: variant.encoder().iter().map(|&s| Conv { spec: s, w: z(s.cout * s.k * s.cin) }).collect(),
             conv_last1: lin(D_MODEL, 128, false),
             transformer: EncoderLayer {

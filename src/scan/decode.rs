@@ -165,7 +165,7 @@ fn check_not_all_dropped(input: &str, cloud: &PointCloud) -> Result<()> {
 
 /// KITTI `.bin`: records of four little-endian f32 (x, y, z, intensity).
 pub fn decode_bin(input: &str, bytes: &[u8], limits: &DecodeLimits) -> Result<PointCloud> {
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(Error::invalid(
             input,
             format!(

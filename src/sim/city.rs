@@ -192,7 +192,7 @@ impl StreetGraph {
         }
         // remove a few interior streets, never disconnecting the network
         let interior = |(a, b): (usize, usize)| {
-            let on_edge = |n: usize| n % nx == 0 || n % nx == nx - 1 || n / nx == 0 || n / nx == ny - 1;
+            let on_edge = |n: usize| n.is_multiple_of(nx) || n % nx == nx - 1 || n / nx == 0 || n / nx == ny - 1;
             !(on_edge(a) && on_edge(b))
         };
         for _ in 0..3 {

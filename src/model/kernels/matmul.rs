@@ -2,9 +2,27 @@
 //! views over slices, the parallel policy, and the row-blocked product with a fused epilogue.
 //! faer computes the products; these helpers decide how they are split across threads.
 
-use faer::linalg::matmul::matmul;
+use super::{bf16, Precision};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
+
+/// `dst (+)= alpha * a @ b` in `prec`'s arithmetic: faer's product for f32, [`bf16::matmul`]
+/// for bf16 (the same arguments and meaning as faer's `matmul`).
+#[inline]
+pub fn matmul(
+    prec: Precision,
+    dst: MatMut<'_, f32>,
+    accum: Accum,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    alpha: f32,
+    par: Par,
+) {
+    match prec {
+        Precision::F32 => faer::linalg::matmul::matmul(dst, accum, a, b, alpha, par),
+        Precision::Bf16 => bf16::matmul(dst, accum, a, b, alpha, par),
+    }
+}
 
 /// A row-major `rows x cols` view.
 #[inline]
@@ -28,6 +46,7 @@ pub fn par() -> Par {
 /// product (measured: convLast1 0.66-0.75x the time of faer's parallel product, the
 /// transformer 0.96-0.98x).
 pub fn row_blocks_matmul(
+    prec: Precision,
     y: &mut [f32],
     accum: bool,
     x: MatRef<'_, f32>,
@@ -41,7 +60,7 @@ pub fn row_blocks_matmul(
     let block = n.div_ceil(2 * threads).next_multiple_of(16).max(16);
     y[..n * m].par_chunks_mut(block * m).enumerate().for_each(|(i, rows)| {
         let r = rows.len() / m;
-        matmul(rm_mut(rows, r, m), acc, x.subrows(i * block, r), wt, 1.0, Par::Seq);
+        matmul(prec, rm_mut(rows, r, m), acc, x.subrows(i * block, r), wt, 1.0, Par::Seq);
         epilogue(rows);
     });
 }

@@ -5,9 +5,45 @@
 //! loops the compiler vectorizes, compiled twice (baseline and AVX2+FMA) and picked at run time,
 //! the way faer picks its own kernels.
 
+pub mod bf16;
 mod matmul;
 
-pub use matmul::{par, rm, rm_mut, row_blocks_matmul, SendPtr};
+pub use matmul::{matmul, par, rm, rm_mut, row_blocks_matmul, SendPtr};
+
+/// The arithmetic of the network's matrix products.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 operands and sums (faer): the reference's arithmetic, and every parity test's.
+    #[default]
+    F32,
+    /// bf16 operands, f32 sums (AVX512-BF16), as PyTorch's bf16 autocast computes its products;
+    /// everything else (softmax, LayerNorm, the normalizations, NetVLAD's last product) in f32.
+    Bf16,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+
+    /// Whether this CPU runs the precision's products; the error says what it lacks.
+    pub fn check(self) -> Result<(), String> {
+        match self {
+            Precision::F32 => Ok(()),
+            Precision::Bf16 => bf16::check(),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// `exp(x)` for f32 to about 1 ulp on the range softmax uses (Cephes' `expf` polynomial),
 /// branch-free so it vectorizes. Inputs below -87.3 give 0.
