@@ -219,16 +219,34 @@ impl EncoderLayer {
         let op = SendPtr(out.as_mut_ptr());
         assert!(out.len() >= n * D_MODEL);
         let blocks = w.div_ceil(QUERY_BLOCK);
+        let head = |s: usize, h: usize| {
+            let k = qkv.submatrix(s * w, D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
+            let v = qkv.submatrix(s * w, 2 * D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
+            (k, v)
+        };
+        // bf16: each head's k^T and v packed once for all its query blocks
+        let packed: Vec<(kernels::bf16::PackedB, kernels::bf16::PackedB)> = match p {
+            Precision::F32 => Vec::new(),
+            Precision::Bf16 => (0..b * HEADS)
+                .into_par_iter()
+                .map(|t| {
+                    let (k, v) = head(t / HEADS, t % HEADS);
+                    (kernels::bf16::PackedB::new(k.transpose()), kernels::bf16::PackedB::new(v))
+                })
+                .collect(),
+        };
         (0..b * HEADS * blocks).into_par_iter().for_each(|t| {
             let (s, h, blk) = (t / (HEADS * blocks), t / blocks % HEADS, t % blocks);
             let (r0, rows) = (blk * QUERY_BLOCK, QUERY_BLOCK.min(w - blk * QUERY_BLOCK));
             let q = qkv.submatrix(s * w + r0, h * HEAD_DIM, rows, HEAD_DIM);
-            let k = qkv.submatrix(s * w, D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
-            let v = qkv.submatrix(s * w, 2 * D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
+            let (k, v) = head(s, h);
             SCORES.with(|sc| {
                 let mut sc = sc.borrow_mut();
                 sc.resize(rows * w, 0.0);
-                matmul(p, rm_mut(&mut sc, rows, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
+                match packed.get(s * HEADS + h) {
+                    Some((kt, _)) => kt.matmul(rm_mut(&mut sc, rows, w), Accum::Replace, q, scale, Par::Seq),
+                    None => matmul(p, rm_mut(&mut sc, rows, w), Accum::Replace, q, k.transpose(), scale, Par::Seq),
+                }
                 kernels::softmax_rows(&mut sc, w, 1.0);
                 // SAFETY: each task writes the disjoint block (its query rows of sequence s,
                 // the columns of head h).
@@ -241,7 +259,10 @@ impl EncoderLayer {
                         1,
                     )
                 };
-                matmul(p, dst, Accum::Replace, rm(&sc, rows, w), v, 1.0, Par::Seq);
+                match packed.get(s * HEADS + h) {
+                    Some((_, vp)) => vp.matmul(dst, Accum::Replace, rm(&sc, rows, w), 1.0, Par::Seq),
+                    None => matmul(p, dst, Accum::Replace, rm(&sc, rows, w), v, 1.0, Par::Seq),
+                }
             });
         });
     }

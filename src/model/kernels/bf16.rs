@@ -121,22 +121,75 @@ pub fn matmul(dst: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef<
         return;
     }
     let kp = k.div_ceil(2);
-    let panels = n.div_ceil(NR);
-    let threads = match par {
+    let threads = threads_of(par);
+    // b packed once: panel j, then row pair p, then NR columns of two bf16 each
+    with_buffer(&PACKED_B, n.div_ceil(NR) * kp * NR, |bp| {
+        pack_b(b, kp, threads, bp);
+        products(d, accum, a, bp, (m, n, kp), alpha, threads);
+    });
+}
+
+fn threads_of(par: Par) -> usize {
+    match par {
         Par::Seq => 1,
         #[allow(unreachable_patterns)]
         _ => par.degree().max(1),
-    };
-    // b packed once: panel j, then row pair p, then NR columns of two bf16 each
-    with_buffer(&PACKED_B, panels * kp * NR, |bp| {
-        let pack_panel = |(jp, out): (usize, &mut [u32])| pack_b_panel(b, jp * NR, kp, out);
-        if threads > 1 && (k * n) >= 1 << 16 {
-            bp.par_chunks_mut(kp * NR).enumerate().for_each(pack_panel);
-        } else {
-            bp.chunks_mut(kp * NR).enumerate().for_each(pack_panel);
+    }
+}
+
+/// Packs all of `b` into `bp` (`panels * kp * NR` values).
+fn pack_b(b: MatRef<'_, f32>, kp: usize, threads: usize, bp: &mut [u32]) {
+    let pack_panel = |(jp, out): (usize, &mut [u32])| pack_b_panel(b, jp * NR, kp, out);
+    if threads > 1 && (b.nrows() * b.ncols()) >= 1 << 16 {
+        bp.par_chunks_mut(kp * NR).enumerate().for_each(pack_panel);
+    } else {
+        bp.chunks_mut(kp * NR).enumerate().for_each(pack_panel);
+    }
+}
+
+/// A right-hand operand packed (and rounded to bf16) once, for products that share it: a
+/// transformer head's `k^T` and `v` against every block of its queries.
+pub struct PackedB {
+    data: Vec<u32>,
+    k: usize,
+    n: usize,
+}
+
+impl PackedB {
+    /// Packs `b` on this thread.
+    ///
+    /// # Panics
+    /// When the CPU cannot run the products ([`check`]).
+    pub fn new(b: MatRef<'_, f32>) -> PackedB {
+        if let Err(why) = check() {
+            panic!("bf16 PackedB: {why}");
         }
-        products(d, accum, a, bp, (m, n, kp), alpha, threads);
-    });
+        let (k, n) = (b.nrows(), b.ncols());
+        let kp = k.div_ceil(2);
+        let mut data = vec![0u32; n.div_ceil(NR) * kp * NR];
+        if k > 0 {
+            pack_b(b, kp, 1, &mut data);
+        }
+        PackedB { data, k, n }
+    }
+
+    /// `dst (+)= alpha * a @ self`, as [`matmul`] with this `b`.
+    pub fn matmul(&self, dst: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, alpha: f32, par: Par) {
+        let (m, n, k) = (dst.nrows(), dst.ncols(), a.ncols());
+        assert!(
+            a.nrows() == m && self.k == k && self.n == n,
+            "bf16 matmul: {m}x{n} = {}x{k} @ {}x{}",
+            a.nrows(),
+            self.k,
+            self.n
+        );
+        if m == 0 || n == 0 || k == 0 {
+            // the empty and k = 0 cases as matmul has them
+            return matmul(dst, accum, a, MatRef::from_row_major_slice(&[], k, n), alpha, par);
+        }
+        let d = Dst { ptr: dst.as_ptr_mut(), rs: dst.row_stride(), cs: dst.col_stride() };
+        products(d, accum, a, &self.data, (m, n, k.div_ceil(2)), alpha, threads_of(par));
+    }
 }
 
 thread_local! {
@@ -697,6 +750,26 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn a_packed_operand_gives_the_products_of_the_unpacked_one() {
+        if let Err(why) = check() {
+            panic!("this test needs the bf16 products: {why}");
+        }
+        let mut rnd = lcg(9);
+        for &(m, n, k) in &[(128, 900, 64), (37, 64, 901), (5, 3, 1), (4, 7, 0)] {
+            let a = Mat::<f32>::from_fn(m, k, |_, _| rnd());
+            let bt = Mat::<f32>::from_fn(n, k, |_, _| rnd());
+            let packed = PackedB::new(bt.transpose());
+            for accum in [Accum::Replace, Accum::Add] {
+                let mut x = Mat::<f32>::from_fn(m, n, |i, j| (i * j) as f32);
+                let mut y = x.clone();
+                matmul(x.as_mut(), accum, a.as_ref(), bt.transpose(), 0.25, Par::Seq);
+                packed.matmul(y.as_mut(), accum, a.as_ref(), 0.25, Par::rayon(2));
+                assert!(x == y, "{m}x{n}x{k} {accum:?}");
             }
         }
     }

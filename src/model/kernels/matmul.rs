@@ -44,7 +44,7 @@ pub fn par() -> Par {
 /// `y`, with the rows split into blocks that run in parallel, each a sequential product. The
 /// epilogue (bias, ReLU) then touches rows while they are in cache, and the threads share no
 /// product (measured: convLast1 0.66-0.75x the time of faer's parallel product, the
-/// transformer 0.96-0.98x).
+/// transformer 0.96-0.98x). In bf16, one parallel product and then the epilogue by blocks.
 pub fn row_blocks_matmul(
     prec: Precision,
     y: &mut [f32],
@@ -58,6 +58,14 @@ pub fn row_blocks_matmul(
     assert!(y.len() >= n * m);
     let threads = rayon::current_num_threads().max(1);
     let block = n.div_ceil(2 * threads).next_multiple_of(16).max(16);
+    if prec == Precision::Bf16 {
+        // bf16 packs `wt` for each product it computes: one parallel product packs it once for
+        // every block (the blocks' own products packed it four times at batch 1), then the
+        // epilogue runs over the same blocks
+        bf16::matmul(rm_mut(y, n, m), acc, x, wt, 1.0, par());
+        y[..n * m].par_chunks_mut(block * m).for_each(|rows| epilogue(rows));
+        return;
+    }
     y[..n * m].par_chunks_mut(block * m).enumerate().for_each(|(i, rows)| {
         let r = rows.len() / m;
         matmul(prec, rm_mut(rows, r, m), acc, x.subrows(i * block, r), wt, 1.0, Par::Seq);
