@@ -63,7 +63,7 @@ pub fn row_blocks_matmul(
         // every block (the blocks' own products packed it four times at batch 1), then the
         // epilogue runs over the same blocks
         bf16::matmul(rm_mut(y, n, m), acc, x, wt, 1.0, par());
-        y[..n * m].par_chunks_mut(block * m).for_each(|rows| epilogue(rows));
+        y[..n * m].par_chunks_mut(block * m).for_each(&epilogue);
         return;
     }
     y[..n * m].par_chunks_mut(block * m).enumerate().for_each(|(i, rows)| {
