@@ -564,6 +564,17 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     assert_eq!(log["settings"]["batch_places"], 4);
     assert_eq!(log["settings"]["pos_radius"], 10.0);
     assert_eq!(log["settings"]["vlad_init"], "kmeans");
+    // PRECISION=auto: bf16 products where the CPU has AVX512-BF16 (and BW, DQ), else f32 (recorded
+    // only when not f32)
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let flag = |f: &str| cpu.split_whitespace().any(|w| w == f);
+    let bf16 = flag("avx512_bf16") && flag("avx512bw") && flag("avx512dq");
+    assert_eq!(
+        log["settings"].get("precision").and_then(|p| p.as_str()),
+        bf16.then_some("bf16"),
+        "{}",
+        log["settings"]
+    );
     assert_eq!(log["vlad_init"]["images"], 100, "k-means over 100 training images: {}", log["vlad_init"]);
     assert_eq!(log["steps"].as_array().unwrap().len(), 3);
     assert_eq!(log["recipe"]["choice"], "last");

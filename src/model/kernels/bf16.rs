@@ -9,8 +9,8 @@
 //! micro-kernel keeps its tile of `dst` in 16 registers over a block's pairs. Tasks are tiles of
 //! `dst` (`MC` rows by [`NC`] columns) that share the packed `b`, run on rayon with `Par::Rayon`.
 //!
-//! The CPU must have AVX512F and AVX512-BF16 ([`check`] names what it lacks); every entry point
-//! checks before it runs an instruction of either.
+//! The CPU must have AVX512F, BW, DQ and AVX512-BF16 ([`check`] names what it lacks); every
+//! entry point checks before it runs any of their instructions.
 
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -37,6 +37,9 @@ pub fn check() -> Result<(), String> {
         if !std::arch::is_x86_feature_detected!("avx512bw") {
             missing.push("avx512bw");
         }
+        if !std::arch::is_x86_feature_detected!("avx512dq") {
+            missing.push("avx512dq");
+        }
         if !std::arch::is_x86_feature_detected!("avx512bf16") {
             missing.push("avx512_bf16");
         }
@@ -44,7 +47,7 @@ pub fn check() -> Result<(), String> {
             Ok(())
         } else {
             Err(format!(
-                "this CPU lacks {} (bf16 products need AVX512F, AVX512BW and AVX512-BF16; AMX tiles are not used)",
+                "this CPU lacks {} (bf16 products need AVX512F, BW, DQ and AVX512-BF16; AMX tiles are not used)",
                 missing.join(", ")
             ))
         }
