@@ -6,8 +6,10 @@
 //! The layout is BLIS's: `b` is packed once into panels of [`NR`] columns in which each lane holds
 //! the pair of rows `2p, 2p + 1` of one column (`vdpbf16ps`'s pairs), blocks of `a` of [`MC`] rows
 //! and [`KC`] row pairs are packed per task into micro-panels of [`MR`] rows, and an `MR x NR`
-//! micro-kernel keeps its tile of `dst` in 16 registers over a block's pairs. Tasks are tiles of
-//! `dst` (`MC` rows by [`NC`] columns) that share the packed `b`, run on rayon with `Par::Rayon`.
+//! micro-kernel keeps its tile of `dst` in 16 registers over a block's pairs. Tasks are blocks of
+//! `MC` rows of `dst` (tiles of `MC` rows by [`NC`] columns when there are too few blocks for the
+//! threads) that share the packed `b`, run on rayon with `Par::Rayon`; [`PackedB`] keeps a
+//! packed `b` for several products.
 //!
 //! The CPU must have AVX512F, BW, DQ and AVX512-BF16 ([`check`] names what it lacks); every
 //! entry point checks before it runs any of their instructions.
@@ -56,12 +58,6 @@ pub fn check() -> Result<(), String> {
     {
         Err("bf16 products need an x86-64 CPU with AVX512-BF16".into())
     }
-}
-
-/// Whether [`check`] passes (cached).
-pub fn available() -> bool {
-    static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *OK.get_or_init(|| check().is_ok())
 }
 
 /// `x` rounded to bf16, nearest with ties to even (NaN stays a quiet NaN), as the bits of a bf16.
@@ -320,8 +316,8 @@ fn pack_b_panel(b: MatRef<'_, f32>, j0: usize, kp: usize, out: &mut [u32]) {
     if cs == 1 && cols == NR {
         for p in 0..kp {
             let (i0, i1) = (2 * p, 2 * p + 1);
-            // SAFETY: NR values from (i, j0) on are inside row i < k of b's view; check() passed
-            // in matmul, the only caller; out holds kp * NR values.
+            // SAFETY: NR values from (i, j0) on are inside row i < k of b's view; both callers
+            // (matmul, PackedB::new) passed check(); out holds kp * NR values.
             unsafe {
                 let r0 = ptr.offset(i0 as isize * rs + j0 as isize);
                 let r1 = if i1 < k { Some(ptr.offset(i1 as isize * rs + j0 as isize)) } else { None };
@@ -491,7 +487,7 @@ mod simd {
     /// `x`'s end. Callers have passed `check()`.
     pub fn pairs(x: &[f32], out: &mut [u32]) {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: check() passed (the only callers are inside matmul).
+        // SAFETY: check() passed (the callers are matmul and PackedB::new, through the packing).
         unsafe {
             pairs_avx512(x, out)
         }
