@@ -364,6 +364,12 @@ fn pack_a_block(a: MatRef<'_, f32>, i0: usize, mc: usize, pc: usize, kc: usize, 
     let (m, k) = (a.nrows(), a.ncols());
     let (ptr, rs, cs) = (a.as_ptr(), a.row_stride(), a.col_stride());
     let (k0, k1) = (2 * pc, (2 * (pc + kc)).min(k));
+    // the bf16 pair (a[i, c], a[i, c + 1]), zero past column k1, read one value at a time
+    let pair = |i: usize, c: usize| {
+        // SAFETY: row i < m and columns below k1 <= k are inside a's view.
+        let at = |c: usize| if c < k1 { unsafe { *ptr.offset(i as isize * rs + c as isize * cs) } } else { 0.0 };
+        to_bf16_bits(at(c)) as u32 | (to_bf16_bits(at(c + 1)) as u32) << 16
+    };
     let rows_of = |r: usize| (0..MR).map(move |ii| i0 + r * MR + ii).map(move |i| (i < m && i < i0 + mc).then_some(i));
     if cs == 1 {
         for (r, panel) in out.chunks_mut(MR * kc).take(mc.div_ceil(MR)).enumerate() {
@@ -399,11 +405,7 @@ fn pack_a_block(a: MatRef<'_, f32>, i0: usize, mc: usize, pc: usize, kc: usize, 
             for p in p..kc {
                 for ii in 0..MR {
                     let i = first + ii;
-                    let (c0, c1) = (k0 + 2 * p, k0 + 2 * p + 1);
-                    // SAFETY: row i < m and columns below k are inside a's view.
-                    let v0 = if c0 < k1 { unsafe { *ptr.offset(i as isize + c0 as isize * cs) } } else { 0.0 };
-                    let v1 = if c1 < k1 { unsafe { *ptr.offset(i as isize + c1 as isize * cs) } } else { 0.0 };
-                    panel[p * MR + ii] = to_bf16_bits(v0) as u32 | (to_bf16_bits(v1) as u32) << 16;
+                    panel[p * MR + ii] = pair(i, k0 + 2 * p);
                 }
             }
             continue;
@@ -416,11 +418,7 @@ fn pack_a_block(a: MatRef<'_, f32>, i0: usize, mc: usize, pc: usize, kc: usize, 
                 continue;
             };
             for p in 0..kc {
-                let (c0, c1) = (k0 + 2 * p, k0 + 2 * p + 1);
-                // SAFETY: row i < m and columns below k are inside a's view.
-                let v0 = if c0 < k1 { unsafe { *ptr.offset(i as isize * rs + c0 as isize * cs) } } else { 0.0 };
-                let v1 = if c1 < k1 { unsafe { *ptr.offset(i as isize * rs + c1 as isize * cs) } } else { 0.0 };
-                panel[p * MR + ii] = to_bf16_bits(v0) as u32 | (to_bf16_bits(v1) as u32) << 16;
+                panel[p * MR + ii] = pair(i, k0 + 2 * p);
             }
         }
     }
