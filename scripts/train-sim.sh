@@ -278,6 +278,10 @@ loss_args=(--loss "$loss")
 if [ "$loss" = batch-hard ]; then
   loss_args+=(--distance "$distance")
 fi
+# glibc: the blocks above its largest heap threshold (32 MiB; `overlapd train` sets that and keeps
+# freed heap) as transparent huge pages, so that a step does not fault them in by 4 kB pages
+# again (2.9 -> 2.4 s a step, measured 2026-12-20 beside the binary without either)
+GLIBC_TUNABLES="${GLIBC_TUNABLES:+$GLIBC_TUNABLES:}glibc.malloc.hugetlb=1" \
 "$bin" train "${loss_args[@]}" --sensor "$sensor" --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \

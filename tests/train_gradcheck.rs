@@ -76,3 +76,50 @@ fn kitti64_gradients_match_finite_differences() {
 fn haomo32_gradients_match_finite_differences() {
     check(Variant::Haomo32, 32);
 }
+
+/// The descriptors and every gradient of a forward and backward pass on `img`, computed with the
+/// given workspace and tape.
+fn pass(
+    net: &Network,
+    img: &[f32],
+    b: usize,
+    h: usize,
+    w: usize,
+    ws: &mut Workspace,
+    tape: &mut Tape,
+) -> Vec<Vec<f32>> {
+    let mut out = vec![0f32; b * DESC_DIM];
+    net.forward_train(img, b, h, w, &mut out, ws, tape);
+    let r: Vec<f32> = out.iter().enumerate().map(|(i, v)| v - (i % 7) as f32 * 0.01).collect();
+    let mut grads = net.zeros_like();
+    net.backward(tape, &r, &mut grads);
+    std::iter::once(out).chain(grads.tensors().iter().map(|t| t.to_vec())).collect()
+}
+
+/// The trainer keeps one workspace and tape for a whole run, and the tape takes buffers from the
+/// workspace instead of copying them: passes on other batches (of other sizes) before must not
+/// change a pass's descriptors or gradients by a bit, in either precision.
+#[test]
+fn a_reused_workspace_and_tape_give_the_gradients_of_fresh_ones() {
+    let (h, w) = (64, 16);
+    let mut s = 9u64;
+    let mut image = |b: usize| -> Vec<f32> { (0..b * h * w).map(|_| lcg(&mut s)).collect() };
+    let (first, second, third) = (image(3), image(1), image(2));
+    let mut precisions = vec![overlapd::model::Precision::F32];
+    if overlapd::model::kernels::bf16::check().is_ok() {
+        precisions.push(overlapd::model::Precision::Bf16);
+    }
+    for p in precisions {
+        let mut net = Network::new(&Weights::random(3, Variant::Kitti64));
+        net.precision = p;
+        let fresh = pass(&net, &third, 2, h, w, &mut Workspace::default(), &mut Tape::default());
+        let (mut ws, mut tape) = (Workspace::default(), Tape::default());
+        pass(&net, &first, 3, h, w, &mut ws, &mut tape);
+        pass(&net, &second, 1, h, w, &mut ws, &mut tape);
+        let reused = pass(&net, &third, 2, h, w, &mut ws, &mut tape);
+        assert!(
+            fresh == reused,
+            "{p:?}: a pass after two others on the same workspace and tape differs from a fresh one"
+        );
+    }
+}

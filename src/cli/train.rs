@@ -639,6 +639,7 @@ fn place_set(
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
+    train::keep_freed_memory();
     let pre = a.pre.preprocess()?;
     let limits = a.pre.limits();
     anyhow::ensure!(a.positives >= 1 && a.negatives >= 1, "--positives and --negatives must be at least 1");

@@ -177,9 +177,11 @@ impl EncoderLayer {
             *p += xi;
         }
         if let Some(t) = tape.as_mut() {
-            t.u1.clone_from(&bufs.proj);
-            t.qkv.clone_from(&bufs.qkv);
-            t.attn.clone_from(&bufs.attn);
+            // qkv and attn are not read again here: the tape takes them (and the next forward
+            // pass overwrites what it gets back); proj goes on through norm1, so it is copied
+            keep_copy(&mut t.u1, &bufs.proj);
+            std::mem::swap(&mut t.qkv, &mut bufs.qkv);
+            std::mem::swap(&mut t.attn, &mut bufs.attn);
         }
         self.norm1.forward(&mut bufs.proj);
         // y = norm2(x1 + linear2(relu(linear1(x1))))
@@ -197,10 +199,9 @@ impl EncoderLayer {
             *yi += p;
         }
         if let Some(t) = tape {
-            t.u2.clear();
-            t.u2.extend_from_slice(&y[..n * D_MODEL]);
-            t.x1.clone_from(&bufs.proj);
-            t.hidden.clone_from(&bufs.hidden);
+            keep_copy(&mut t.u2, &y[..n * D_MODEL]);
+            std::mem::swap(&mut t.x1, &mut bufs.proj);
+            std::mem::swap(&mut t.hidden, &mut bufs.hidden);
         }
         self.norm2.forward(&mut y[..n * D_MODEL]);
     }
@@ -523,9 +524,10 @@ impl Network {
         if let Some(t) = tape.as_mut() {
             t.b = b;
             t.w = w;
-            t.enc.clear();
+            // the tape's buffers are reused from step to step (a fresh one would be faulted in)
+            t.enc.resize_with(self.encoder.len() + 1, Vec::new);
             t.enc_rows.clear();
-            t.enc.push(ws.a[..need.min(h) * n].to_vec());
+            keep_copy(&mut t.enc[0], &ws.a[..need.min(h) * n]);
         }
         for (i, conv) in self.encoder.iter().enumerate() {
             let ho = if tracer.is_some() { conv.out_height(height) } else { rows[i] };
@@ -534,7 +536,7 @@ impl Network {
             std::mem::swap(&mut ws.a, &mut ws.b);
             height = ho;
             if let Some(t) = tape.as_mut() {
-                t.enc.push(ws.a[..ho * conv.spec.cout * n].to_vec());
+                keep_copy(&mut t.enc[i + 1], &ws.a[..ho * conv.spec.cout * n]);
                 t.enc_rows.push(ho);
             }
             if let Some(t) = tracer.as_mut() {
@@ -556,7 +558,7 @@ impl Network {
         let tokens = rm(&ws.a, 128, n).transpose();
         ws.f.resize(n * D_MODEL, 0.0);
         self.conv_last1.forward_view(p, tokens, &mut ws.f, false);
-        kernels::relu(&mut ws.f);
+        relu_par(&mut ws.f);
         trace_tokens(&mut tracer, "act.convLast1", &ws.f, D_MODEL, w);
         drop(stage);
         let stage = tracing::trace_span!(target: STAGE, "transformer").entered();
@@ -586,12 +588,13 @@ impl Network {
             1.0,
             par(),
         );
-        kernels::relu(&mut ws.g);
+        relu_par(&mut ws.g);
         trace_tokens(&mut tracer, "act.convLast2", &ws.g, VLAD_FEATURES, w);
         if let Some(t) = tape.as_mut() {
-            t.f.clone_from(&ws.f);
-            t.t.clone_from(&ws.t);
-            t.g.clone_from(&ws.g);
+            // f and t are not read again in this pass: the tape takes them
+            std::mem::swap(&mut t.f, &mut ws.f);
+            std::mem::swap(&mut t.t, &mut ws.t);
+            keep_copy(&mut t.g, &ws.g);
         }
         kernels::l2_normalize_rows(&mut ws.g, VLAD_FEATURES);
         trace_tokens(&mut tracer, "act.netvlad_in", &ws.g, VLAD_FEATURES, w);
@@ -599,7 +602,7 @@ impl Network {
         let stage = tracing::trace_span!(target: STAGE, "netvlad").entered();
         self.net_vlad.forward_keep(p, &ws.g, b, w, out, &mut ws.vlad, tape.as_deref_mut());
         if let Some(t) = tape.as_mut() {
-            t.gn.clone_from(&ws.g);
+            std::mem::swap(&mut t.gn, &mut ws.g);
             t.out.clear();
             t.out.extend_from_slice(&out[..b * DESC_DIM]);
         }
@@ -622,4 +625,22 @@ fn trace_tokens(tracer: &mut Option<Tracer<'_>>, name: &str, x: &[f32], c: usize
         }
         t(name, vec![c, w], v);
     }
+}
+
+/// Values per task of the element-wise passes below: large enough that a task is not all
+/// scheduling, small enough that both threads share a buffer of a few megabytes.
+const ELEMENTWISE_CHUNK: usize = 1 << 16;
+
+/// `dst = src` for the training tape, in parallel (a sequential copy of the hundreds of megabytes
+/// a batch keeps leaves the other core idle), reusing `dst`'s allocation.
+fn keep_copy(dst: &mut Vec<f32>, src: &[f32]) {
+    dst.resize(src.len(), 0.0);
+    dst.par_chunks_mut(ELEMENTWISE_CHUNK)
+        .zip(src.par_chunks(ELEMENTWISE_CHUNK))
+        .for_each(|(d, s)| d.copy_from_slice(s));
+}
+
+/// ReLU over a whole activation, in parallel.
+fn relu_par(x: &mut [f32]) {
+    x.par_chunks_mut(ELEMENTWISE_CHUNK).for_each(kernels::relu);
 }

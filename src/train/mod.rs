@@ -26,6 +26,7 @@ pub use memory::Memory;
 use crate::error::{Error, Result};
 use crate::model::tape::Tape;
 use crate::model::{Network, Variant, Weights, Workspace, DESC_DIM};
+use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -89,11 +90,31 @@ impl Trainer {
             self.grads.tensors().iter().flat_map(|t| t.iter()).map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
         if let Some(c) = clip.filter(|&c| grad_norm > c && grad_norm.is_finite()) {
             let s = c / grad_norm;
-            self.grads.tensors_mut().into_iter().for_each(|t| t.iter_mut().for_each(|v| *v *= s));
+            for t in self.grads.tensors_mut() {
+                t.par_chunks_mut(1 << 16).for_each(|c| c.iter_mut().for_each(|v| *v *= s));
+            }
         }
         self.adam.update(&mut self.net, &self.grads);
         drop(phase);
         StepStats { loss, grad_norm }
+    }
+}
+
+/// Makes the allocator keep the memory a training step frees for the next step (glibc on Linux;
+/// elsewhere nothing). A step allocates and frees the same few gigabytes of activations and
+/// gradients; by default glibc maps every block above its dynamic threshold afresh and unmaps it
+/// on free, so each step page-faults and zeroes it all again (a tenth of a step's time, measured
+/// 2026-12-20). Blocks up to 32 MiB (glibc's largest threshold) then come from the
+/// heap, and freed heap is kept up to 1 GiB above what is in use; larger blocks are still mapped
+/// (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1` makes those transparent huge pages, as the recipe
+/// does). Only for batch work such as training: the map service returns freed memory instead.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes the allocator's thresholds; it is called before the
+    // training threads allocate, and a refused value leaves glibc's default in place.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
 }
 
