@@ -466,7 +466,7 @@ impl Network {
     /// pass recorded on `tape`, written into `grads` (a [`Network::zeros_like`]; it is zeroed first).
     pub fn backward(&self, tape: &Tape, d_desc: &[f32], grads: &mut Network) {
         for t in grads.tensors_mut() {
-            t.par_chunks_mut(1 << 16).for_each(|c| c.fill(0.0));
+            t.par_chunks_mut(kernels::ELEMENTWISE_CHUNK).for_each(|c| c.fill(0.0));
         }
         let p = self.precision;
         let (b, w) = (tape.b, tape.w);
@@ -504,11 +504,13 @@ impl Network {
         // the transformer's input gradient joins convLast1's output gradient
         let mut dft = vec![0f32; n * D_MODEL];
         self.transformer.backward(p, &tape.f, tape, &dt, &mut grads.transformer, &mut dft);
-        df.par_chunks_mut(1 << 16).zip(dft.par_chunks(1 << 16)).for_each(|(a, b)| {
-            for (a, b) in a.iter_mut().zip(b) {
-                *a += b;
-            }
-        });
+        df.par_chunks_mut(kernels::ELEMENTWISE_CHUNK).zip(dft.par_chunks(kernels::ELEMENTWISE_CHUNK)).for_each(
+            |(a, b)| {
+                for (a, b) in a.iter_mut().zip(b) {
+                    *a += b;
+                }
+            },
+        );
         // f = relu(tokens W1^T), tokens the encoder's 128 x N output seen as N x 128
         relu_back(&mut df, &tape.f);
         let last = tape.enc.last().expect("encoder activations on the tape");

@@ -627,20 +627,16 @@ fn trace_tokens(tracer: &mut Option<Tracer<'_>>, name: &str, x: &[f32], c: usize
     }
 }
 
-/// Values per task of the element-wise passes below: large enough that a task is not all
-/// scheduling, small enough that both threads share a buffer of a few megabytes.
-const ELEMENTWISE_CHUNK: usize = 1 << 16;
-
 /// `dst = src` for the training tape, in parallel (a sequential copy of the hundreds of megabytes
 /// a batch keeps leaves the other core idle), reusing `dst`'s allocation.
 fn keep_copy(dst: &mut Vec<f32>, src: &[f32]) {
     dst.resize(src.len(), 0.0);
-    dst.par_chunks_mut(ELEMENTWISE_CHUNK)
-        .zip(src.par_chunks(ELEMENTWISE_CHUNK))
+    dst.par_chunks_mut(kernels::ELEMENTWISE_CHUNK)
+        .zip(src.par_chunks(kernels::ELEMENTWISE_CHUNK))
         .for_each(|(d, s)| d.copy_from_slice(s));
 }
 
 /// ReLU over a whole activation, in parallel.
 fn relu_par(x: &mut [f32]) {
-    x.par_chunks_mut(ELEMENTWISE_CHUNK).for_each(kernels::relu);
+    x.par_chunks_mut(kernels::ELEMENTWISE_CHUNK).for_each(kernels::relu);
 }

@@ -91,7 +91,8 @@ impl Trainer {
         if let Some(c) = clip.filter(|&c| grad_norm > c && grad_norm.is_finite()) {
             let s = c / grad_norm;
             for t in self.grads.tensors_mut() {
-                t.par_chunks_mut(1 << 16).for_each(|c| c.iter_mut().for_each(|v| *v *= s));
+                t.par_chunks_mut(crate::model::kernels::ELEMENTWISE_CHUNK)
+                    .for_each(|c| c.iter_mut().for_each(|v| *v *= s));
             }
         }
         self.adam.update(&mut self.net, &self.grads);

@@ -8,6 +8,11 @@
 pub mod bf16;
 mod matmul;
 
+/// Values per task of the parallel element-wise passes over whole activations and gradients
+/// (the tape's copies, ReLU, zeroing, clipping): large enough that a task is not all scheduling,
+/// small enough that both threads share a buffer of a few megabytes.
+pub(crate) const ELEMENTWISE_CHUNK: usize = 1 << 16;
+
 pub use matmul::{matmul, par, rm, rm_mut, row_blocks_matmul, SendPtr};
 
 /// The arithmetic of the network's matrix products.
