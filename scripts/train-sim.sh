@@ -70,6 +70,9 @@
 #                             batch's (0: none; the README has what each did)
 #   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
 #                             of the budget (the trainer's --lr-decay)
+#   LR_DECAY_FROM [0]         with LR_DECAY: the rate holds until this fraction of the training
+#                             time, then falls (the trainer's --lr-decay-from: a cool-down;
+#                             0: it falls over the whole run)
 #   PRECISION [auto]          the products' arithmetic in training (the trainer's --precision):
 #                             bf16 (bf16 operands, f32 sums: 1.35x the steps of f32 in the
 #                             budget on an AVX512-BF16 CPU), f32 (the reference's), or auto:
@@ -106,6 +109,7 @@ lr="${LR:-1e-4}"
 seed="${SEED:-1}"
 choose="${WEIGHTS:-last}"
 lr_decay="${LR_DECAY:-none}"
+lr_decay_from="${LR_DECAY_FROM:-0}"
 keep_columns="${KEEP_COLUMNS:-1}"
 keep_columns_until="${KEEP_COLUMNS_UNTIL:-1}"
 batch_places="${BATCH_PLACES:-16}"
@@ -141,6 +145,14 @@ case "$precision" in
     exit 2
     ;;
 esac
+if ! awk -v f="$lr_decay_from" 'BEGIN { exit !(f ~ /^[0-9]*\.?[0-9]+$/ && f < 1) }'; then
+  echo "LR_DECAY_FROM: $lr_decay_from is not a fraction of the training time in [0, 1)" >&2
+  exit 2
+fi
+if [ "$lr_decay" = none ] && awk -v f="$lr_decay_from" 'BEGIN { exit !(f > 0) }'; then
+  echo "LR_DECAY_FROM: $lr_decay_from is where LR_DECAY starts, and LR_DECAY is none: set LR_DECAY=linear or cosine" >&2
+  exit 2
+fi
 case "$vlad_init" in
   kmeans | none) ;;
   *)
@@ -284,7 +296,7 @@ fi
 GLIBC_TUNABLES="${GLIBC_TUNABLES:+$GLIBC_TUNABLES:}glibc.malloc.hugetlb=1" \
 "$bin" train "${loss_args[@]}" --sensor "$sensor" --train "${groups[@]}" \
   --val "$val_db" --val-query "$val_q" --val-every 150 \
-  --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
+  --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --lr-decay-from "$lr_decay_from" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --keep-columns-until "$keep_columns_until" \
   --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" "${memory_args[@]}" --margin 0.5 --lr-gamma 1 \
   --epochs "$epochs" --max-tuples "$epoch_steps" --max-minutes "$minutes" --seed "$seed" --precision "$precision" \

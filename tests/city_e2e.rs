@@ -406,6 +406,21 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     let columns: Vec<u64> = l["steps"].as_array().unwrap().iter().map(|s| s["columns"].as_u64().unwrap()).collect();
     assert_eq!(columns, [225, 225, 225, 450, 450, 450]);
     assert!(json(&full.join("train.json"))["steps"][0].get("columns").is_none(), "whole images: not logged");
+    // a cool-down over the second half of the run (3 of 6 planned steps): the rate holds after
+    // the warm-up, then falls linearly; until it falls, the run's steps are the constant rate's
+    let cool = tmp.path().join("cool");
+    run(train("2", &cool).args(["--lr-decay", "linear", "--lr-decay-from", "0.5"]));
+    let l = json(&cool.join("train.json"));
+    assert_eq!(l["settings"]["lr_decay_from"], 0.5);
+    let lrs: Vec<f64> = l["steps"].as_array().unwrap().iter().map(|s| s["lr"].as_f64().unwrap()).collect();
+    let want = [0.5e-4, 1e-4, 1e-4, 1e-4, 1e-4 * 2.0 / 3.0, 1e-4 / 3.0];
+    assert!(lrs.iter().zip(want).all(|(x, y)| (x - y).abs() < 1e-12), "{lrs:?}");
+    assert_eq!(losses(&l)[..5], losses(&json(&full.join("train.json")))[..5], "the same steps until the decay's first");
+    // no decay to start, or one that starts at the end
+    for (decay, from) in [("none", "0.5"), ("linear", "1")] {
+        let e = fails(train("1", &tmp.path().join("x")).args(["--lr-decay", decay, "--lr-decay-from", from]));
+        assert!(e.contains("--lr-decay-from"), "--lr-decay {decay} --lr-decay-from {from}: {e}");
+    }
     for (flag, v) in [
         ("--keep-columns", "0"),
         ("--keep-columns", "1.5"),

@@ -129,6 +129,13 @@ pub struct Args {
     /// machine and a fast one alike; a resumed run's clock starts again.
     #[arg(long, default_value = "none", value_parser = ["none", "linear", "cosine"])]
     pub lr_decay: String,
+    /// --lr-decay: hold the learning rate until this fraction of the run (measured as --lr-decay
+    /// measures it), then decay it to zero over the rest (0: decay over the whole run). A
+    /// warm-up, a constant rate and a cool-down at the end (Hägele et al., "Scaling Laws and
+    /// Compute-Optimal Training Beyond Fixed Training Durations", NeurIPS 2024: a cool-down over
+    /// the last 20% of a run matches a cosine schedule over all of it).
+    #[arg(long, default_value_t = 0.0)]
+    pub lr_decay_from: f64,
     /// Clip the gradient to this global L2 norm (0: no clipping).
     #[arg(long, default_value_t = 0.0)]
     pub clip_grad: f32,
@@ -684,6 +691,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     anyhow::ensure!(a.clip_grad >= 0.0 && a.clip_grad.is_finite(), "--clip-grad must be 0 or a positive norm");
     anyhow::ensure!(
+        (0.0..1.0).contains(&a.lr_decay_from),
+        "--lr-decay-from must be a fraction of the run in [0, 1), got {}",
+        a.lr_decay_from
+    );
+    anyhow::ensure!(
+        a.lr_decay_from == 0.0 || a.lr_decay != "none",
+        "--lr-decay-from {} is where --lr-decay starts, and --lr-decay is none: give --lr-decay linear or cosine",
+        a.lr_decay_from
+    );
+    anyhow::ensure!(
         a.keep_columns > 0.0 && a.keep_columns <= 1.0,
         "--keep-columns must be a fraction of the columns in (0, 1], got {}",
         a.keep_columns
@@ -821,6 +838,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.lr_decay != "none" {
         settings["lr_decay"] = a.lr_decay.clone().into();
     }
+    if a.lr_decay_from > 0.0 {
+        settings["lr_decay_from"] = a.lr_decay_from.into();
+    }
     if a.vlad_init != "none" {
         settings["vlad_init"] = a.vlad_init.clone().into();
     }
@@ -842,7 +862,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let mut old = pos.settings.clone();
             let mut new = settings.clone();
             // the schedule may change on resume; the data and tuple draws may not
-            for k in ["lr", "lr_step", "lr_gamma", "warmup", "clip_grad", "lr_decay"] {
+            for k in ["lr", "lr_step", "lr_gamma", "warmup", "clip_grad", "lr_decay", "lr_decay_from"] {
                 old.as_object_mut().map(|o| o.remove(k));
                 new.as_object_mut().map(|o| o.remove(k));
             }
@@ -1026,14 +1046,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 // the conventional status of a run stopped by SIGINT
                 std::process::exit(130);
             }
-            // linear warm-up over the first --warmup optimizer steps, then --lr-decay
+            // linear warm-up over the first --warmup optimizer steps, then --lr-decay (from
+            // --lr-decay-from of the run on)
             let progress = schedule::progress(
                 trainer.adam.step,
                 planned_steps,
                 started.elapsed().as_secs_f64(),
                 (a.max_minutes > 0.0).then_some(a.max_minutes * 60.0),
             );
-            let step_lr = schedule::learning_rate(lr, trainer.adam.step, a.warmup, decay, progress);
+            let in_decay = schedule::decay_progress(progress, a.lr_decay_from);
+            let step_lr = schedule::learning_rate(lr, trainer.adam.step, a.warmup, decay, in_decay);
             trainer.adam.lr = step_lr;
             // whole images, or each reduced to `keep` random columns (deterministic per step)
             let columns = if progress < a.keep_columns_until { keep } else { w };

@@ -1,5 +1,8 @@
 //! The learning-rate schedule: the reference trainer's step decay (`--lr-gamma` every
-//! `--lr-step` epochs), a linear warm-up, and an optional decay to zero by the end of the run.
+//! `--lr-step` epochs), a linear warm-up, and an optional decay to zero by the end of the run,
+//! over the whole run or from a fraction of it on (`--lr-decay-from`: warm-up, a constant rate,
+//! then a cool-down; Hägele et al., "Scaling Laws and Compute-Optimal Training Beyond Fixed
+//! Training Durations", NeurIPS 2024).
 //!
 //! The end of a run is its planned steps or, under a time budget (`--max-minutes`), that time,
 //! whichever comes first: a budgeted recipe does not know its step count on a machine it has not
@@ -46,6 +49,15 @@ pub fn progress(step: u64, planned_steps: u64, elapsed_s: f64, budget_s: Option<
     by_steps.max(by_time).clamp(0.0, 1.0)
 }
 
+/// How far into its decay a run at `progress` is, when the decay starts at `from` of the run
+/// (0: the whole run decays): 0 until `from`, then rising linearly to 1 at the end.
+pub fn decay_progress(progress: f64, from: f64) -> f64 {
+    if from <= 0.0 {
+        return progress.clamp(0.0, 1.0);
+    }
+    ((progress - from) / (1.0 - from)).clamp(0.0, 1.0)
+}
+
 /// The learning rate of optimizer step `step` (0-based): `base` (the epoch's, after
 /// `--lr-gamma`), times the warm-up's `(step + 1) / warmup` while below 1, times the decay.
 pub fn learning_rate(base: f64, step: u64, warmup: usize, decay: Decay, progress: f64) -> f64 {
@@ -83,6 +95,24 @@ mod tests {
         assert_eq!(progress(10, 100, 80.0, None), 0.1, "no budget");
         assert_eq!(progress(10, 0, 0.0, None), 0.0);
         assert_eq!(progress(300, 100, 0.0, None), 1.0, "clamped");
+    }
+
+    #[test]
+    fn a_late_decay_holds_the_rate_then_ends_at_zero() {
+        assert_eq!(decay_progress(0.3, 0.0), 0.3, "from 0: the whole run");
+        assert_eq!(decay_progress(0.0, 0.8), 0.0);
+        assert_eq!(decay_progress(0.8, 0.8), 0.0, "held until the decay starts");
+        assert!((decay_progress(0.9, 0.8) - 0.5).abs() < 1e-12, "half way through the cool-down");
+        assert_eq!(decay_progress(1.0, 0.8), 1.0);
+        assert_eq!(decay_progress(1.5, 0.8), 1.0, "clamped");
+        // the rate through a run with a cool-down over its last fifth
+        let lr = |p: f64| learning_rate(1e-4, 1000, 100, Decay::Linear, decay_progress(p, 0.8));
+        assert_eq!(lr(0.5), 1e-4);
+        assert_eq!(lr(0.8), 1e-4);
+        assert!((lr(0.95) - 2.5e-5).abs() < 1e-18);
+        assert_eq!(lr(1.0), 0.0);
+        let f: Vec<f64> = (0..=100).map(|i| lr(i as f64 / 100.0)).collect();
+        assert!(f.windows(2).all(|w| w[1] <= w[0]), "never rises");
     }
 
     #[test]
