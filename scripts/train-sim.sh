@@ -76,7 +76,8 @@
 #   PRECISION [auto]          the products' arithmetic in training (the trainer's --precision):
 #                             bf16 (bf16 operands, f32 sums: 1.35x the steps of f32 in the
 #                             budget on an AVX512-BF16 CPU), f32 (the reference's), or auto:
-#                             bf16 where the CPU has AVX512-BF16, else f32 (the recipe until
+#                             bf16 where the CPU has AVX512-BF16, else f32 (the trainer's
+#                             --precision auto, which checks what bf16 needs; the recipe until
 #                             2026-12-20 was f32 everywhere; the README has what each gave)
 #   EPOCHS [40]  EPOCH_STEPS [375]  at most this many epochs of this many steps (the budget
 #                             ends every run here first; small values make a smoke test)
@@ -132,14 +133,8 @@ case "$loss" in
     ;;
 esac
 case "$precision" in
-  f32 | bf16) ;;
-  auto)
-    # the flags overlapd's bf16 products check for (x86-64 Linux; anything else trains in f32)
-    precision=f32
-    if grep -qw avx512_bf16 /proc/cpuinfo 2>/dev/null && grep -qw avx512bw /proc/cpuinfo && grep -qw avx512dq /proc/cpuinfo; then
-      precision=bf16
-    fi
-    ;;
+  # auto: the trainer picks bf16 where the CPU has AVX512-BF16 and says so; train.json records it
+  auto | f32 | bf16) ;;
   *)
     echo "PRECISION: $precision is not auto, f32 or bf16" >&2
     exit 2
@@ -279,7 +274,7 @@ elapsed=$(( $(date +%s) - start ))
 # the training gets what is left of the budget (whole minutes), less 5 for loading the images,
 # the first and last validations and saving (about 3 for 24 000 images; 4 left a run 4 s over)
 minutes=$(( budget_min - (elapsed + 59) / 60 - 5 ))
-echo "== training for at most $minutes minutes in $precision (simulation took ${elapsed} s)" >&2
+echo "== training for at most $minutes minutes, --precision $precision (simulation took ${elapsed} s)" >&2
 # the budget ends the run: 40 epochs of 375 steps is more than any run here reaches (the 4
 # epochs of earlier versions stopped a run on half of each image's columns after 60 minutes)
 memory_args=(--memory "$memory" --memory-from "$memory_from")

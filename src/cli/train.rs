@@ -114,12 +114,12 @@ pub struct Args {
     /// does (kmeans; the other layers stay as --init has them). Not redone on --resume.
     #[arg(long, default_value = "none", value_parser = ["none", "kmeans"])]
     pub vlad_init: String,
-    /// The products' arithmetic, forward and backward: f32 (the reference's, the default) or
-    /// bf16 (bf16 operands, f32 sums, on AVX512-BF16; the weights, gradients, Adam and every
-    /// elementwise step stay f32, as PyTorch's bf16 autocast trains). The validation runs in it
-    /// too. Part of a checkpoint's settings: a resumed run keeps it.
-    #[arg(long, value_enum, default_value_t = overlapd::model::Precision::F32)]
-    pub precision: overlapd::model::Precision,
+    /// The products' arithmetic, forward and backward: f32 (the reference's, the default), bf16
+    /// (bf16 operands, f32 sums, on AVX512-BF16; the weights, gradients, Adam and every
+    /// elementwise step stay f32, as PyTorch's bf16 autocast trains), or auto (bf16 where this
+    /// CPU has AVX512-BF16, else f32). The validation runs in it too. Part of a checkpoint's settings (the one chosen, under auto): a resumed run keeps it.
+    #[arg(long, value_enum, default_value_t = TrainPrecision::F32)]
+    pub precision: TrainPrecision,
     /// Linear learning-rate warm-up over this many steps (0: none).
     #[arg(long, default_value_t = 0)]
     pub warmup: usize,
@@ -844,10 +844,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.vlad_init != "none" {
         settings["vlad_init"] = a.vlad_init.clone().into();
     }
+    let precision = a.precision.resolve();
+    if a.precision == TrainPrecision::Auto {
+        eprintln!("--precision auto: training in {precision} on this CPU");
+    }
     // only when not f32, so that earlier checkpoints resume unchanged
-    if a.precision != overlapd::model::Precision::F32 {
-        a.precision.check().map_err(|why| anyhow::anyhow!("--precision {}: {why}", a.precision))?;
-        settings["precision"] = a.precision.name().into();
+    if precision != overlapd::model::Precision::F32 {
+        precision.check().map_err(|why| anyhow::anyhow!("--precision {precision}: {why}"))?;
+        settings["precision"] = precision.name().into();
     }
     // the columns a step sees are part of the draws: a resumed run keeps them
     if keep < pre.sensor.width {
@@ -895,7 +899,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             (Trainer::new(net, adam), Position { epoch: 0, tuple: 0, settings: settings.clone() })
         }
     };
-    trainer.net.precision = a.precision;
+    trainer.net.precision = precision;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let log_path = a.out.join("train.json");
     let mut log: TrainLog = match &a.resume {
@@ -1230,6 +1234,29 @@ fn write_log(out: &Path, log: &TrainLog) -> anyhow::Result<()> {
 }
 
 /// An option value's name on the command line, which is also how `train.json` records it.
+/// `--precision`: the model's precisions, or the fastest one this CPU has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum TrainPrecision {
+    /// f32 operands and sums (faer): the reference's arithmetic, and every parity test's
+    F32,
+    /// bf16 operands, f32 sums (AVX512-BF16), as PyTorch's bf16 autocast computes its products;
+    /// everything else (softmax, LayerNorm, the normalizations, NetVLAD's last product) in f32
+    Bf16,
+    /// bf16 where this CPU has AVX512-BF16 (and AVX512F, BW, DQ), f32 elsewhere
+    Auto,
+}
+
+impl TrainPrecision {
+    fn resolve(self) -> overlapd::model::Precision {
+        use overlapd::model::Precision;
+        match self {
+            TrainPrecision::F32 => Precision::F32,
+            TrainPrecision::Bf16 => Precision::Bf16,
+            TrainPrecision::Auto => Precision::fastest(),
+        }
+    }
+}
+
 fn value_name(v: impl clap::ValueEnum) -> String {
     v.to_possible_value().expect("no skipped values").get_name().to_owned()
 }

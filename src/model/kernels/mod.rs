@@ -35,6 +35,15 @@ impl Precision {
         }
     }
 
+    /// The fastest precision this CPU runs: bf16 where it has AVX512-BF16 (`bf16::check`), f32
+    /// elsewhere.
+    pub fn fastest() -> Precision {
+        match bf16::check() {
+            Ok(()) => Precision::Bf16,
+            Err(_) => Precision::F32,
+        }
+    }
+
     /// Whether this CPU runs the precision's products; the error says what it lacks.
     pub fn check(self) -> Result<(), String> {
         match self {
