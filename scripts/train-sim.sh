@@ -68,11 +68,12 @@
 #                             and memory, those farther than its positive (semi-hard) or any
 #                             (hardest); multi-similarity mines and weighs them with the
 #                             batch's (0: none; the README has what each did)
-#   LR_DECAY [none]           none, linear or cosine: the learning rate falls to 0 by the end
-#                             of the budget (the trainer's --lr-decay)
-#   LR_DECAY_FROM [0]         with LR_DECAY: the rate holds until this fraction of the training
-#                             time, then falls (the trainer's --lr-decay-from: a cool-down;
-#                             0: it falls over the whole run)
+#   LR_DECAY [linear]         none, linear or cosine: the learning rate falls to 0 by the end
+#                             of the budget (the trainer's --lr-decay; none until 2026-12-21)
+#   LR_DECAY_FROM [0.8]       with LR_DECAY: the rate holds until this fraction of the training
+#                             time, then falls (the trainer's --lr-decay-from: a cool-down over
+#                             the last fifth; 0: it falls over the whole run; with LR_DECAY=none
+#                             its default is 0)
 #   PRECISION [auto]          the products' arithmetic in training (the trainer's --precision):
 #                             bf16 (bf16 operands, f32 sums: 1.35x the steps of f32 in the
 #                             budget on an AVX512-BF16 CPU), f32 (the reference's), or auto:
@@ -109,8 +110,12 @@ vlad_init="${VLAD_INIT:-kmeans}"
 lr="${LR:-1e-4}"
 seed="${SEED:-1}"
 choose="${WEIGHTS:-last}"
-lr_decay="${LR_DECAY:-none}"
-lr_decay_from="${LR_DECAY_FROM:-0}"
+lr_decay="${LR_DECAY:-linear}"
+if [ "$lr_decay" = none ]; then
+  lr_decay_from="${LR_DECAY_FROM:-0}"
+else
+  lr_decay_from="${LR_DECAY_FROM:-0.8}"
+fi
 keep_columns="${KEEP_COLUMNS:-1}"
 keep_columns_until="${KEEP_COLUMNS_UNTIL:-1}"
 batch_places="${BATCH_PLACES:-16}"
@@ -137,6 +142,13 @@ case "$precision" in
   auto | f32 | bf16) ;;
   *)
     echo "PRECISION: $precision is not auto, f32 or bf16" >&2
+    exit 2
+    ;;
+esac
+case "$lr_decay" in
+  none | linear | cosine) ;;
+  *)
+    echo "LR_DECAY: $lr_decay is not none, linear or cosine" >&2
     exit 2
     ;;
 esac

@@ -579,6 +579,8 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     assert_eq!(log["settings"]["batch_places"], 4);
     assert_eq!(log["settings"]["pos_radius"], 10.0);
     assert_eq!(log["settings"]["vlad_init"], "kmeans");
+    assert_eq!(log["settings"]["lr_decay"], "linear", "a cool-down over the last fifth");
+    assert_eq!(log["settings"]["lr_decay_from"], 0.8);
     // PRECISION=auto: bf16 products where the CPU has AVX512-BF16 (and BW, DQ), else f32 (recorded
     // only when not f32)
     let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
