@@ -117,7 +117,8 @@ pub struct Args {
     /// The products' arithmetic, forward and backward: f32 (the reference's, the default), bf16
     /// (bf16 operands, f32 sums, on AVX512-BF16; the weights, gradients, Adam and every
     /// elementwise step stay f32, as PyTorch's bf16 autocast trains), or auto (bf16 where this
-    /// CPU has AVX512-BF16, else f32). The validation runs in it too. Part of a checkpoint's settings (the one chosen, under auto): a resumed run keeps it.
+    /// CPU has AVX512-BF16, else f32). The validation runs in it too. Part of a checkpoint's
+    /// settings (the one chosen, under auto): a resumed run keeps it.
     #[arg(long, value_enum, default_value_t = TrainPrecision::F32)]
     pub precision: TrainPrecision,
     /// Linear learning-rate warm-up over this many steps (0: none).
@@ -1233,7 +1234,6 @@ fn write_log(out: &Path, log: &TrainLog) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// An option value's name on the command line, which is also how `train.json` records it.
 /// `--precision`: the model's precisions, or the fastest one this CPU has.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum TrainPrecision {
@@ -1257,6 +1257,7 @@ impl TrainPrecision {
     }
 }
 
+/// An option value's name on the command line, which is also how `train.json` records it.
 fn value_name(v: impl clap::ValueEnum) -> String {
     v.to_possible_value().expect("no skipped values").get_name().to_owned()
 }
