@@ -3,7 +3,7 @@
 
 use super::drive::DrivePose;
 use super::rng::Rng;
-use super::scene::{Object, Scene};
+use super::scene::{Object, Scene, Visited};
 use crate::scan::SensorProfile;
 
 /// Sensor model.
@@ -31,6 +31,7 @@ impl Lidar {
         let o = [pose.x, pose.y, town.ground_z(pose.x, pose.y) + self.height];
         let (ch, sh) = (pose.heading.cos(), pose.heading.sin());
         let mut out = Vec::with_capacity(p.height * self.azimuth_steps);
+        let mut visited = Visited::new(town);
         for b in 0..p.height {
             // beams evenly spaced inside the field of view (half a beam from each edge)
             let frac = (b as f64 + 0.5) / p.height as f64;
@@ -40,7 +41,7 @@ impl Lidar {
                 let az = (a as f64 + rng.range(-0.1, 0.1)) / self.azimuth_steps as f64 * std::f64::consts::TAU;
                 let local = [ce * az.cos(), ce * az.sin(), se];
                 let d = [ch * local[0] - sh * local[1], sh * local[0] + ch * local[1], local[2]];
-                let Some((t, intensity)) = town.cast(o, d, self.max_range, moving) else { continue };
+                let Some((t, intensity)) = town.cast(o, d, self.max_range, moving, &mut visited) else { continue };
                 if rng.f64() < self.dropout {
                     continue;
                 }

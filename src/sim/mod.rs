@@ -211,7 +211,10 @@ pub fn write_sequence(dir: &Path, cfg: &SimConfig, progress: &(dyn Fn() + Sync))
         let p = &poses[k];
         let moving = city.as_ref().map(|c| c.moving_objects(k as f64 * 0.1, [p.x, p.y])).unwrap_or_default();
         let pts = cfg.lidar.scan(scene, p, &moving, &mut rng);
-        let bytes: Vec<u8> = pts.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
+        let mut bytes = Vec::with_capacity(pts.len() * 16);
+        for v in pts.iter().flatten() {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
         match cfg.output {
             ScanOutput::Points => {
                 let path = velo.join(format!("{k:06}.bin"));

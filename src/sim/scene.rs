@@ -31,6 +31,54 @@ pub enum Shape {
     },
 }
 
+/// A ray `o + t d` and its inverse direction (`1 / d`, per axis: what every box test divides by).
+#[derive(Clone, Copy, Debug)]
+pub struct Ray {
+    pub o: [f64; 3],
+    pub d: [f64; 3],
+    pub inv: [f64; 3],
+}
+
+impl Ray {
+    pub fn new(o: [f64; 3], d: [f64; 3]) -> Ray {
+        Ray { o, d, inv: [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]] }
+    }
+}
+
+/// Which objects the current ray has been tested against already (an object spans the grid
+/// cells its footprint covers, and a ray crosses many of them): one stamp per object, the ray's
+/// number, so no object is tested twice by one ray. Its nearest hit is the same either way.
+pub struct Visited {
+    stamps: Vec<u32>,
+    ray: u32,
+}
+
+impl Visited {
+    /// For the objects of `scene`.
+    pub fn new(scene: &Scene) -> Visited {
+        Visited { stamps: vec![0; scene.objects.len()], ray: 0 }
+    }
+
+    /// Starts a new ray.
+    fn next_ray(&mut self) {
+        self.ray = self.ray.wrapping_add(1);
+        if self.ray == 0 {
+            // after 2^32 rays: forget every stamp rather than take an old one for this ray's
+            self.stamps.fill(0);
+            self.ray = 1;
+        }
+    }
+
+    /// True the first time object `i` is asked about for this ray.
+    #[inline]
+    fn first(&mut self, i: u32) -> bool {
+        let s = &mut self.stamps[i as usize];
+        let first = *s != self.ray;
+        *s = self.ray;
+        first
+    }
+}
+
 /// A shape and the intensity it returns.
 #[derive(Clone, Copy, Debug)]
 pub struct Object {
@@ -61,15 +109,16 @@ impl Object {
         }
     }
 
-    /// Smallest `t > eps` with `o + t d` on the surface.
+    /// Smallest `t > eps` with `ray.o + t ray.d` on the surface.
     #[inline]
-    pub fn hit(&self, o: [f64; 3], d: [f64; 3]) -> Option<f64> {
+    pub fn hit(&self, ray: &Ray) -> Option<f64> {
         const EPS: f64 = 1e-6;
+        let (o, d) = (ray.o, ray.d);
         match self.shape {
             Shape::Box { min, max } => {
                 let (mut t0, mut t1) = (EPS, f64::INFINITY);
                 for a in 0..3 {
-                    let inv = 1.0 / d[a];
+                    let inv = ray.inv[a];
                     let (mut ta, mut tb) = ((min[a] - o[a]) * inv, (max[a] - o[a]) * inv);
                     if ta > tb {
                         std::mem::swap(&mut ta, &mut tb);
@@ -87,8 +136,10 @@ impl Object {
                 let (dx, dy) = (o[0] - c[0], o[1] - c[1]);
                 let lo = [cs[0] * dx + cs[1] * dy, -cs[1] * dx + cs[0] * dy, o[2] - c[2]];
                 let ld = [cs[0] * d[0] + cs[1] * d[1], -cs[1] * d[0] + cs[0] * d[1], d[2]];
+                // the vertical component (and so its inverse) is the ray's own
+                let local = Ray { o: lo, d: ld, inv: [1.0 / ld[0], 1.0 / ld[1], ray.inv[2]] };
                 Object { shape: Shape::Box { min: [-h[0], -h[1], -h[2]], max: h }, intensity: self.intensity }
-                    .hit(lo, ld)
+                    .hit(&local)
             }
             Shape::Cylinder { c, r, z0, z1 } => {
                 let (ox, oy) = (o[0] - c[0], o[1] - c[1]);
@@ -161,10 +212,21 @@ impl Scene {
 
     /// The nearest hit along `o + t d` (`d` unit) up to `max_t`: distance and intensity;
     /// `moving` are tested by every ray (a few per frame, not indexed).
-    pub fn cast(&self, o: [f64; 3], d: [f64; 3], max_t: f64, moving: &[Object]) -> Option<(f64, f32)> {
+    /// `visited` is one made for this scene ([`Visited::new`]), reused from ray to ray.
+    pub fn cast(
+        &self,
+        o: [f64; 3],
+        d: [f64; 3],
+        max_t: f64,
+        moving: &[Object],
+        visited: &mut Visited,
+    ) -> Option<(f64, f32)> {
+        assert_eq!(visited.stamps.len(), self.objects.len(), "Scene::cast: a Visited made for another scene");
+        visited.next_ray();
+        let ray = Ray::new(o, d);
         let mut best: Option<(f64, f32)> = None;
         for obj in moving {
-            if let Some(t) = obj.hit(o, d) {
+            if let Some(t) = obj.hit(&ray) {
                 if t < best.map_or(max_t, |b| b.0) {
                     best = Some((t, obj.intensity));
                 }
@@ -202,8 +264,11 @@ impl Scene {
             }
             if cell[0] >= 0 && cell[1] >= 0 && cell[0] < n0 && cell[1] < n1 {
                 for &i in &self.cells[(cell[1] * n0 + cell[0]) as usize] {
+                    if !visited.first(i) {
+                        continue;
+                    }
                     let obj = &self.objects[i as usize];
-                    if let Some(t) = obj.hit(o, d) {
+                    if let Some(t) = obj.hit(&ray) {
                         if t < best.map_or(max_t, |b| b.0) {
                             best = Some((t, obj.intensity));
                         }
