@@ -16,6 +16,7 @@ use super::forward::{
     LN_EPS, VLAD_FEATURES,
 };
 use super::kernels::{self, matmul, par, rm, rm_mut, Precision, SendPtr};
+use super::scratch::Scratch;
 use super::tape::Tape;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -125,7 +126,7 @@ impl Conv {
         if let Some(dx) = dx {
             let hin = self.rows_needed(rows);
             assert!(dx.len() >= hin * cin * n);
-            dx[..hin * cin * n].iter_mut().for_each(|v| *v = 0.0);
+            dx[..hin * cin * n].par_chunks_mut(kernels::ELEMENTWISE_CHUNK).for_each(|c| c.fill(0.0));
             let wt = rm(&self.w, cout, kc).transpose();
             let dp = SendPtr(dx.as_mut_ptr());
             (0..blocks).into_par_iter().for_each(|bi| {
@@ -258,8 +259,23 @@ impl EncoderLayer {
                 dpm.resize(w * w, 0.0);
                 matmul(prec, rm_mut(p, w, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
                 kernels::softmax_rows(p, w, 1.0);
-                // dV = P^T dO, dP = dO V^T
-                matmul(prec, block(2 * D_MODEL), Accum::Replace, rm(p, w, w).transpose(), d_o, 1.0, Par::Seq);
+                // dV = P^T dO, dP = dO V^T. In bf16 as dV^T = dO^T P: the same products in the same
+                // order (each output is the same sum of the same bf16 pairs), but the 900 x 900
+                // operand is packed from P's rows rather than gathered down its columns.
+                let transposed = matches!(prec, Precision::Bf16);
+                if transposed {
+                    matmul(
+                        prec,
+                        block(2 * D_MODEL).transpose_mut(),
+                        Accum::Replace,
+                        d_o.transpose(),
+                        rm(p, w, w),
+                        1.0,
+                        Par::Seq,
+                    );
+                } else {
+                    matmul(prec, block(2 * D_MODEL), Accum::Replace, rm(p, w, w).transpose(), d_o, 1.0, Par::Seq);
+                }
                 matmul(prec, rm_mut(dpm, w, w), Accum::Replace, d_o, v.transpose(), 1.0, Par::Seq);
                 // dS = P * (dP - rowsum(dP * P)), in place in dpm
                 for (pr, dr) in p.chunks_exact(w).zip(dpm.chunks_exact_mut(w)) {
@@ -270,7 +286,12 @@ impl EncoderLayer {
                 }
                 let ds = rm(dpm, w, w);
                 matmul(prec, block(0), Accum::Replace, ds, k, scale, Par::Seq);
-                matmul(prec, block(D_MODEL), Accum::Replace, ds.transpose(), q, scale, Par::Seq);
+                // dK = dS^T Q (in bf16 as dK^T = Q^T dS, as dV above)
+                if transposed {
+                    matmul(prec, block(D_MODEL).transpose_mut(), Accum::Replace, q.transpose(), ds, scale, Par::Seq);
+                } else {
+                    matmul(prec, block(D_MODEL), Accum::Replace, ds.transpose(), q, scale, Par::Seq);
+                }
             });
         });
     }
@@ -280,9 +301,10 @@ impl EncoderLayer {
         let (b, w) = (tape.b, tape.w);
         let n = b * w;
         // y = norm2(u2), u2 = x1 + linear2(hidden)
-        let mut du2 = vec![0f32; n * D_MODEL];
+        // every buffer below is written in full before it is read
+        let mut du2 = Scratch::overwritten(n * D_MODEL);
         self.norm2.backward(&tape.u2, dy, &mut du2, &mut g.norm2);
-        let mut dh = vec![0f32; n * self.linear1.out];
+        let mut dh = Scratch::overwritten(n * self.linear1.out);
         self.linear2.backward(
             p,
             rm(&tape.hidden, n, self.linear2.inp),
@@ -302,7 +324,7 @@ impl EncoderLayer {
         );
         drop(dh);
         // x1 = norm1(u1), u1 = x + out_proj(attn)
-        let mut du1 = vec![0f32; n * D_MODEL];
+        let mut du1 = Scratch::overwritten(n * D_MODEL);
         self.norm1.backward(&tape.u1, &dx1, &mut du1, &mut g.norm1);
         let mut dattn = dx1;
         self.out_proj.backward(
@@ -312,7 +334,7 @@ impl EncoderLayer {
             &mut g.out_proj,
             Some((rm_mut(&mut dattn, n, D_MODEL), Accum::Replace)),
         );
-        let mut dqkv = vec![0f32; n * 3 * D_MODEL];
+        let mut dqkv = Scratch::overwritten(n * 3 * D_MODEL);
         self.attention_backward(p, &tape.qkv, &dattn, b, w, &mut dqkv);
         // dx = du1 + dqkv W_in
         dx[..n * D_MODEL].copy_from_slice(&du1);
@@ -481,10 +503,11 @@ impl Network {
             }
             l2_back_rows(&desc, &norms, d_desc, &mut dout, DESC_DIM);
         }
-        let mut dgn = vec![0f32; n * VLAD_FEATURES];
+        // written in full before read, as every gradient buffer below
+        let mut dgn = Scratch::overwritten(n * VLAD_FEATURES);
         self.net_vlad.backward(p, tape, &dout, &mut grads.net_vlad, &mut dgn);
         // gn = g / |g|, g = relu(concat(f, t) W2^T)
-        let mut dg = vec![0f32; n * VLAD_FEATURES];
+        let mut dg = Scratch::overwritten(n * VLAD_FEATURES);
         l2_back_rows(&tape.gn, &row_norms(&tape.g, VLAD_FEATURES), &dgn, &mut dg, VLAD_FEATURES);
         drop(dgn);
         relu_back(&mut dg, &tape.g);
@@ -496,13 +519,13 @@ impl Network {
             mm(p, right, Accum::Add, dgm.transpose(), rm(&tape.t, n, D_MODEL));
         }
         let wl = rm(&self.conv_last2.w, VLAD_FEATURES, 2 * D_MODEL);
-        let mut df = vec![0f32; n * D_MODEL];
-        let mut dt = vec![0f32; n * D_MODEL];
+        let mut df = Scratch::overwritten(n * D_MODEL);
+        let mut dt = Scratch::overwritten(n * D_MODEL);
         mm(p, rm_mut(&mut df, n, D_MODEL), Accum::Replace, dgm, wl.subcols(0, D_MODEL));
         mm(p, rm_mut(&mut dt, n, D_MODEL), Accum::Replace, dgm, wl.subcols(D_MODEL, D_MODEL));
         drop(dg);
         // the transformer's input gradient joins convLast1's output gradient
-        let mut dft = vec![0f32; n * D_MODEL];
+        let mut dft = Scratch::overwritten(n * D_MODEL);
         self.transformer.backward(p, &tape.f, tape, &dt, &mut grads.transformer, &mut dft);
         df.par_chunks_mut(kernels::ELEMENTWISE_CHUNK).zip(dft.par_chunks(kernels::ELEMENTWISE_CHUNK)).for_each(
             |(a, b)| {
@@ -514,7 +537,7 @@ impl Network {
         // f = relu(tokens W1^T), tokens the encoder's 128 x N output seen as N x 128
         relu_back(&mut df, &tape.f);
         let last = tape.enc.last().expect("encoder activations on the tape");
-        let mut denc = vec![0f32; 128 * n];
+        let mut denc = Scratch::overwritten(128 * n);
         self.conv_last1.backward(
             p,
             rm(last, 128, n).transpose(),
@@ -530,7 +553,8 @@ impl Network {
             let rows = tape.enc_rows[i];
             let (gl, _) = grads.encoder.split_at_mut(i + 1);
             if i > 0 {
-                let mut dx = vec![0f32; conv.rows_needed(rows) * conv.spec.cin * n];
+                // zeroed by the layer's backward, which adds into it
+                let mut dx = Scratch::overwritten(conv.rows_needed(rows) * conv.spec.cin * n);
                 conv.backward(p, &tape.enc[i], &tape.enc[i + 1], &mut dy, n, rows, &mut gl[i], Some(&mut dx));
                 dy = dx;
             } else {

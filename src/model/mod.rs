@@ -7,6 +7,7 @@ pub mod forward;
 pub mod kernels;
 pub mod params;
 pub mod pickle;
+pub mod scratch;
 pub mod tape;
 pub mod variant;
 pub mod weights;
