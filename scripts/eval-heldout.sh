@@ -4,8 +4,9 @@
 # queries = every 10th scan of session 2, a query is right when its nearest reference is within
 # 10 m (planar), with Scan Context on the same queries. Prints a Markdown table: Recall@1 per
 # city and weights (in brackets: Recall@1 on reverse revisits, AUC), and the mean; then Recall@1
-# of all cities' queries by how far each is from its nearest true reference (same lane, the next
-# lane, farther), from the evaluations' queries.csv.
+# of all cities' queries by the revisit's direction (same or reverse) and how far each is from
+# its nearest true reference (same lane, the next lane, farther), from the evaluations'
+# queries.csv.
 # Usage: scripts/eval-heldout.sh OUT_DIR [LABEL=]WEIGHTS...
 #   WEIGHTS: a checkpoint file or random:SEED; LABEL names its column [the file name].
 #
@@ -106,10 +107,15 @@ n = len(cities)
 means = ["%.3f (%s, %.3f)" % (s[0] / n, "%.3f" % (s[2] / s[3]) if s[3] else "-", s[1] / n) for s in sums.values()]
 print("| mean | %.3f | " % (sc / n) + " | ".join(means) + " |")
 
-# where the queries fail: Recall@1 of all cities' queries together, by how far each query is
-# from its nearest true reference (the lanes are 3.5 m apart), from each evaluation's queries.csv
+# where the queries fail: Recall@1 of all cities' queries together, by the direction of the
+# revisit (the heading of the nearest true reference: same, or reverse) and how far each query is
+# from that reference (the lanes are 3.5 m apart), from each evaluation's queries.csv
 import csv
-bins = [("same lane, < 2 m", 0, 2), ("next lane, 2-5 m", 2, 5), ("farther, 5-10 m", 5, 10)]
+bins = [
+    ("%s, %s" % (d, lane), d, lo, hi)
+    for d in ("same", "reverse")
+    for lane, lo, hi in (("same lane, < 2 m", 0, 2), ("next lane, 2-5 m", 2, 5), ("farther, 5-10 m", 5, 10))
+]
 def rows(label):
     got = []
     for c in cities:
@@ -120,8 +126,8 @@ def rows(label):
     return got
 def cells(rs, method):
     out_ = []
-    for _, lo, hi in bins:
-        b = [r for r in rs if lo <= float(r["nearest_reference_m"]) < hi]
+    for _, d, lo, hi in bins:
+        b = [r for r in rs if r["direction"] == d and lo <= float(r["nearest_reference_m"]) < hi]
         out_.append("%.3f (%d)" % (sum(r[method + "_correct"] == "true" for r in b) / len(b), len(b)) if b else "-")
     return out_
 table = [(l, rows(l)) for l in labels]
