@@ -123,3 +123,72 @@ fn a_reused_workspace_and_tape_give_the_gradients_of_fresh_ones() {
         );
     }
 }
+
+/// Descriptors and gradients must not depend on the machine: the same pass in pools of 1, 2
+/// and 3 threads gives the same bits, in either precision. Three images of 900 columns make
+/// every split real (NetVLAD's `hidden1` reduction in chunks, a convolution's kernel gradient
+/// over blocks of columns, the products' tiles, the tasks of the attention).
+#[test]
+fn a_pass_has_the_same_bits_on_any_number_of_threads() {
+    let (b, h, w) = (3, 64, 900);
+    let mut s = 13u64;
+    let img: Vec<f32> = (0..b * h * w).map(|_| lcg(&mut s) * 20.0).collect();
+    let mut precisions = vec![overlapd::model::Precision::F32];
+    if overlapd::model::kernels::bf16::check().is_ok() {
+        precisions.push(overlapd::model::Precision::Bf16);
+    }
+    for p in precisions {
+        let mut net = Network::new(&Weights::random(5, Variant::Kitti64));
+        net.precision = p;
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| pass(&net, &img, b, h, w, &mut Workspace::default(), &mut Tape::default()))
+        };
+        let one = on(1);
+        for threads in [2, 3] {
+            let other = on(threads);
+            let names =
+                std::iter::once("descriptors".to_string()).chain(Variant::Kitti64.tensors().into_iter().map(|t| t.0));
+            let differ: Vec<String> =
+                names.zip(one.iter().zip(&other)).filter(|(_, (a, b))| a != b).map(|(n, _)| n).collect();
+            assert!(differ.is_empty(), "{p:?}: {threads} threads against 1 differ in {differ:?}");
+        }
+    }
+}
+
+/// A training step splits its batch into two halves that run side by side (each half's products
+/// on its own thread on two cores, shared out on more): the step's loss, gradient norm and
+/// updated weights have the same bits in pools of 1, 2 and 3 threads.
+#[test]
+fn a_training_step_has_the_same_bits_on_any_number_of_threads() {
+    use overlapd::train::{Adam, Trainer};
+    let (b, h, w) = (5, 64, 96);
+    let mut s = 17u64;
+    let img: Vec<f32> = (0..b * h * w).map(|_| lcg(&mut s) * 20.0).collect();
+    let mut precisions = vec![overlapd::model::Precision::F32];
+    if overlapd::model::kernels::bf16::check().is_ok() {
+        precisions.push(overlapd::model::Precision::Bf16);
+    }
+    for p in precisions {
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let mut net = Network::new(&Weights::random(7, Variant::Kitti64));
+                net.precision = p;
+                let adam = Adam::new(&net, 1e-4, 0.9, 0.999, 1e-8);
+                let mut trainer = Trainer::new(net, adam);
+                // a loss that pulls each descriptor toward a fixed direction of its own
+                let stats = trainer.step_with(&img, b, h, w, Some(10.0), |d| {
+                    let g: Vec<f32> = d.iter().enumerate().map(|(i, v)| v - (i % 5) as f32 * 0.02).collect();
+                    (g.iter().map(|v| v * v).sum::<f32>(), g)
+                });
+                let weights: Vec<Vec<f32>> = trainer.net.tensors().iter().map(|t| t.to_vec()).collect();
+                (stats.loss.to_bits(), stats.grad_norm.to_bits(), weights)
+            })
+        };
+        let one = on(1);
+        for threads in [2, 3] {
+            assert!(one == on(threads), "{p:?}: a step on {threads} threads differs from one on 1");
+        }
+    }
+}

@@ -52,9 +52,20 @@ fn row_norms(x: &[f32], width: usize) -> Vec<f32> {
     x.par_chunks(width).map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12)).collect()
 }
 
+/// The sum of per-block partial sums, added in block order. Parallel partial sums are collected
+/// and added here rather than with rayon's `reduce`, whose grouping follows the work that was
+/// stolen: a gradient must not depend on the threads' timing.
+fn sum_in_order<T: Copy + std::ops::AddAssign>(parts: Vec<Vec<T>>, len: usize, zero: T) -> Vec<T> {
+    let mut total = vec![zero; len];
+    for part in parts {
+        total.iter_mut().zip(&part).for_each(|(t, p)| *t += *p);
+    }
+    total
+}
+
 /// Column sums of a row-major `rows x cols` matrix, added into `acc`.
 fn add_col_sums(acc: &mut [f32], x: &[f32], cols: usize) {
-    let sums = x
+    let parts = x
         .par_chunks(cols * 256)
         .map(|block| {
             let mut s = vec![0f64; cols];
@@ -65,17 +76,15 @@ fn add_col_sums(acc: &mut [f32], x: &[f32], cols: usize) {
             }
             s
         })
-        .reduce(
-            || vec![0f64; cols],
-            |mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                a
-            },
-        );
-    for (a, s) in acc.iter_mut().zip(sums) {
+        .collect();
+    for (a, s) in acc.iter_mut().zip(sum_in_order(parts, cols, 0f64)) {
         *a += s as f32;
     }
 }
+
+/// Output columns per task of a convolution's backward: fixed, so that the kernel gradient's
+/// partial sums (one per block, added in order) are the same on every machine.
+const CONV_GRAD_COLUMNS: usize = 2048;
 
 impl Conv {
     /// Backward of `y = relu(conv(x))` for the `rows` computed output rows. `dy`
@@ -97,31 +106,23 @@ impl Conv {
         let kc = k * cin;
         relu_back(&mut dy[..rows * cout * n], &y[..rows * cout * n]);
         // tasks over column blocks (the products are small: cout x kc outputs reduced over N)
-        let threads = rayon::current_num_threads().max(1);
-        let block = n.div_ceil(4 * threads).max(256).min(n);
+        let block = CONV_GRAD_COLUMNS.min(n);
         let blocks = n.div_ceil(block);
         let dy = &*dy;
-        let gw = (0..blocks)
+        let parts = (0..blocks)
             .into_par_iter()
-            .fold(
-                || vec![0f32; cout * kc],
-                |mut acc, bi| {
-                    let (c0, cols) = (bi * block, block.min(n - bi * block));
-                    for r in 0..rows {
-                        let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n).subcols(c0, cols);
-                        let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n).subcols(c0, cols);
-                        matmul(p, rm_mut(&mut acc, cout, kc), Accum::Add, dyr, xin.transpose(), 1.0, Par::Seq);
-                    }
-                    acc
-                },
-            )
-            .reduce(
-                || vec![0f32; cout * kc],
-                |mut a, b| {
-                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                    a
-                },
-            );
+            .map(|bi| {
+                let mut acc = vec![0f32; cout * kc];
+                let (c0, cols) = (bi * block, block.min(n - bi * block));
+                for r in 0..rows {
+                    let xin = rm(&x[r * stride * cin * n..(r * stride + k) * cin * n], kc, n).subcols(c0, cols);
+                    let dyr = rm(&dy[r * cout * n..(r + 1) * cout * n], cout, n).subcols(c0, cols);
+                    matmul(p, rm_mut(&mut acc, cout, kc), Accum::Add, dyr, xin.transpose(), 1.0, Par::Seq);
+                }
+                acc
+            })
+            .collect();
+        let gw = sum_in_order(parts, cout * kc, 0f32);
         g.w.iter_mut().zip(&gw).for_each(|(a, b)| *a += b);
         if let Some(dx) = dx {
             let hin = self.rows_needed(rows);
@@ -172,7 +173,7 @@ impl LayerNorm {
     /// gradients to `g`.
     pub fn backward(&self, x: &[f32], dy: &[f32], dx: &mut [f32], g: &mut LayerNorm) {
         let d = self.g.len();
-        let (dg, db) = dx
+        let parts: Vec<(Vec<f64>, Vec<f64>)> = dx
             .par_chunks_mut(d * 64)
             .zip(x.par_chunks(d * 64))
             .zip(dy.par_chunks(d * 64))
@@ -201,14 +202,9 @@ impl LayerNorm {
                 }
                 (dg, db)
             })
-            .reduce(
-                || (vec![0f64; d], vec![0f64; d]),
-                |(mut a, mut b), (c, e)| {
-                    a.iter_mut().zip(&c).for_each(|(x, y)| *x += y);
-                    b.iter_mut().zip(&e).for_each(|(x, y)| *x += y);
-                    (a, b)
-                },
-            );
+            .collect();
+        let (dg, db): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
+        let (dg, db) = (sum_in_order(dg, d, 0f64), sum_in_order(db, d, 0f64));
         g.g.iter_mut().zip(dg).for_each(|(a, v)| *a += v as f32);
         g.b.iter_mut().zip(db).for_each(|(a, v)| *a += v as f32);
     }

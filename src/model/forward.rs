@@ -35,6 +35,8 @@ pub(crate) const D_FF: usize = 1024;
 pub(crate) const VLAD_FEATURES: usize = 1024;
 pub(crate) const CLUSTERS: usize = 64;
 pub(crate) const LN_EPS: f32 = 1e-5;
+/// Chunks of NetVLAD's 65 536-long `hidden1` reduction: a fixed number, whatever the threads.
+const HIDDEN1_CHUNKS: usize = 8;
 
 /// A `(k x 1)` convolution without bias, followed by ReLU; weights stored `cout x (k * cin)`
 /// with the kernel row outermost, matching the `H x C x N` activation layout.
@@ -395,11 +397,12 @@ impl NetVlad {
             t.vnorm.copy_from_slice(&vnorm);
         }
         // hidden1: B x 65536 @ 65536 x 256. The 67 MB matrix is read once for the whole batch;
-        // the reduction dimension is split across threads so they stream it in parallel.
+        // the reduction dimension is split into a fixed number of chunks that the threads stream
+        // in parallel, their sums added in chunk order (so a descriptor has the same bits
+        // whatever the number of threads).
         bufs.out.resize(b * DESC_DIM, 0.0);
-        let threads = rayon::current_num_threads().max(1);
-        let chunk = flat.div_ceil(threads);
-        let partials: Vec<Vec<f32>> = (0..threads)
+        let chunk = flat.div_ceil(HIDDEN1_CHUNKS);
+        let partials: Vec<Vec<f32>> = (0..HIDDEN1_CHUNKS)
             .into_par_iter()
             .map(|t| {
                 let k0 = (t * chunk).min(flat);

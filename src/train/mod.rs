@@ -34,10 +34,24 @@ use std::path::Path;
 pub struct Trainer {
     pub net: Network,
     pub adam: Adam,
+    /// The batch's two halves, each with its own activations and gradients; the step's
+    /// gradient is the first half's after the second's is added to it.
+    halves: [Half; 2],
+    desc: Vec<f32>,
+}
+
+/// One half of a batch: its workspace, tape and gradient.
+struct Half {
     ws: Workspace,
     tape: Tape,
     grads: Network,
-    desc: Vec<f32>,
+}
+
+/// How many of a batch of `b` images go to the first half: a fixed rule, so that a step's
+/// result does not depend on the machine (the halves' weight gradients are summed in this
+/// order whatever the thread count).
+fn first_half(b: usize) -> usize {
+    b.div_ceil(2)
 }
 
 /// What one step reports.
@@ -49,8 +63,8 @@ pub struct StepStats {
 
 impl Trainer {
     pub fn new(net: Network, adam: Adam) -> Trainer {
-        let grads = net.zeros_like();
-        Trainer { net, adam, ws: Workspace::default(), tape: Tape::default(), grads, desc: Vec::new() }
+        let half = || Half { ws: Workspace::default(), tape: Tape::default(), grads: net.zeros_like() };
+        Trainer { halves: [half(), half()], net, adam, desc: Vec::new() }
     }
 
     /// The descriptors of the last step's images (before its update), back to back.
@@ -76,26 +90,64 @@ impl Trainer {
         clip: Option<f32>,
         loss: impl FnOnce(&[f32]) -> (f32, Vec<f32>),
     ) -> StepStats {
+        use crate::model::kernels::{self, ELEMENTWISE_CHUNK};
         use crate::profile::PHASE;
+        // The two halves of the batch go through the network side by side (rayon::join), each
+        // on its own tape. On two cores each half's products run on its own thread
+        // (`sequential_products`: no fork and join per product, which left a tenth of the
+        // step's thread time idle), the layers' parallel loops on either; on more, the products
+        // are split as before and the halves share the threads. The descriptors and the input
+        // gradients are per image, so they are the ones one pass over the batch computes; the
+        // weight gradients are the halves' sums added (in this order whatever the threads).
+        let b1 = first_half(b);
+        let split = b > b1;
+        let own_thread = split && rayon::current_num_threads() <= 2;
+        let run = |f: &mut dyn FnMut()| if own_thread { kernels::sequential_products(f) } else { f() };
+        let net = &self.net;
+        let [h1, h2] = &mut self.halves;
         let phase = tracing::trace_span!(target: PHASE, "forward").entered();
         self.desc.resize(b * DESC_DIM, 0.0);
-        self.net.forward_train(images, b, h, w, &mut self.desc, &mut self.ws, &mut self.tape);
+        let (d1, d2) = self.desc.split_at_mut(b1 * DESC_DIM);
+        let (x1, x2) = images.split_at(b1 * h * w);
+        rayon::join(
+            || run(&mut || net.forward_train(x1, b1, h, w, d1, &mut h1.ws, &mut h1.tape)),
+            || {
+                if split {
+                    run(&mut || net.forward_train(x2, b - b1, h, w, d2, &mut h2.ws, &mut h2.tape))
+                }
+            },
+        );
         drop(phase);
         let phase = tracing::trace_span!(target: PHASE, "backward").entered();
         let (loss, d_desc) = loss(&self.desc);
-        self.net.backward(&self.tape, &d_desc, &mut self.grads);
+        let (g1, g2) = d_desc.split_at(b1 * DESC_DIM);
+        rayon::join(
+            || run(&mut || net.backward(&h1.tape, g1, &mut h1.grads)),
+            || {
+                if split {
+                    run(&mut || net.backward(&h2.tape, g2, &mut h2.grads))
+                }
+            },
+        );
+        let grads = &mut h1.grads;
+        if split {
+            for (a, o) in grads.tensors_mut().into_iter().zip(h2.grads.tensors()) {
+                a.par_chunks_mut(ELEMENTWISE_CHUNK).zip(o.par_chunks(ELEMENTWISE_CHUNK)).for_each(|(a, o)| {
+                    a.iter_mut().zip(o).for_each(|(a, o)| *a += o);
+                });
+            }
+        }
         drop(phase);
         let phase = tracing::trace_span!(target: PHASE, "adam").entered();
         let grad_norm =
-            self.grads.tensors().iter().flat_map(|t| t.iter()).map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
+            grads.tensors().iter().flat_map(|t| t.iter()).map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
         if let Some(c) = clip.filter(|&c| grad_norm > c && grad_norm.is_finite()) {
             let s = c / grad_norm;
-            for t in self.grads.tensors_mut() {
-                t.par_chunks_mut(crate::model::kernels::ELEMENTWISE_CHUNK)
-                    .for_each(|c| c.iter_mut().for_each(|v| *v *= s));
+            for t in grads.tensors_mut() {
+                t.par_chunks_mut(ELEMENTWISE_CHUNK).for_each(|c| c.iter_mut().for_each(|v| *v *= s));
             }
         }
-        self.adam.update(&mut self.net, &self.grads);
+        self.adam.update(&mut self.net, &self.halves[0].grads);
         drop(phase);
         StepStats { loss, grad_norm }
     }

@@ -574,8 +574,10 @@ mod simd {
 /// `dst[i0 + r, j0 + c] = (replace ? 0 : dst) + alpha * tile[r][c]` for the tile's `rows x cols`.
 ///
 /// # Safety
-/// The block is inside `dst`'s view and no other thread touches it.
+/// The block is inside `dst`'s view and no other thread touches it; the CPU has FMA (every
+/// CPU with AVX512F does; `check()` passed).
 #[allow(clippy::too_many_arguments)]
+#[cfg_attr(target_arch = "x86_64", target_feature(enable = "fma"))]
 unsafe fn merge(
     d: Dst,
     i0: usize,
@@ -595,14 +597,16 @@ unsafe fn merge(
                     *o = alpha * v;
                 }
             } else {
+                // fused, as the micro-kernel's own merge (`vfmadd`): a value has the same bits
+                // whether its tile was whole or cut at dst's edge
                 for (o, &v) in out.iter_mut().zip(t) {
-                    *o += alpha * v;
+                    *o = alpha.mul_add(v, *o);
                 }
             }
         } else {
             for (c, &v) in t.iter().enumerate().take(cols) {
                 let o = base.offset(c as isize * d.cs);
-                *o = if replace { alpha * v } else { *o + alpha * v };
+                *o = if replace { alpha * v } else { alpha.mul_add(v, *o) };
             }
         }
     }

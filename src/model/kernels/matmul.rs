@@ -36,8 +36,34 @@ pub fn rm_mut(s: &mut [f32], rows: usize, cols: usize) -> MatMut<'_, f32> {
     MatMut::from_row_major_slice_mut(&mut s[..rows * cols], rows, cols)
 }
 
+thread_local! {
+    /// Set inside [`sequential_products`] on this thread.
+    static SEQUENTIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// The products' parallelism: every thread of rayon's pool, or this thread alone inside
+/// [`sequential_products`].
 pub fn par() -> Par {
-    Par::rayon(0)
+    if SEQUENTIAL.get() {
+        Par::Seq
+    } else {
+        Par::rayon(0)
+    }
+}
+
+/// Runs `f` with the products it starts through [`par`] on this thread alone, for work that is
+/// itself one of several run side by side (the training step's two halves of a batch on two
+/// cores: each product then needs no fork and join, the tasks of the layers' own parallel loops
+/// still go to any thread). The bf16 products' sums do not depend on the split.
+pub fn sequential_products<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            SEQUENTIAL.set(self.0);
+        }
+    }
+    let _restore = Restore(SEQUENTIAL.replace(true));
+    f()
 }
 
 /// `y (n x m) (+)= x (n x k) @ wt (k x m)`, then `epilogue` on each finished block of rows of

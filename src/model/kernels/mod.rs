@@ -13,7 +13,7 @@ mod matmul;
 /// small enough that both threads share a buffer of a few megabytes.
 pub(crate) const ELEMENTWISE_CHUNK: usize = 1 << 16;
 
-pub use matmul::{matmul, par, rm, rm_mut, row_blocks_matmul, SendPtr};
+pub use matmul::{matmul, par, rm, rm_mut, row_blocks_matmul, sequential_products, SendPtr};
 
 /// The arithmetic of the network's matrix products.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
