@@ -8,8 +8,9 @@
 //! Adam moments) back into the reference `state_dict` layout and names.
 //!
 //! The encoder's dead-row elimination carries over: only the rows the forward pass computed
-//! reach the output, so only they carry gradient. Attention probabilities are recomputed per
-//! (sequence, head) rather than stored (13 x 4 x 900 x 900 floats would be 170 MB).
+//! reach the output, so only they carry gradient. The attention probabilities are the forward
+//! pass's, kept on the tape (`B x 4 x 900 x 900` floats: 207 MB for the 16 images of half a
+//! training batch), rather than recomputed.
 
 use super::forward::{
     Conv, EncoderLayer, LayerNorm, Linear, NetVlad, Network, Workspace, CLUSTERS, DESC_DIM, D_MODEL, HEADS, HEAD_DIM,
@@ -211,16 +212,19 @@ impl LayerNorm {
 }
 
 thread_local! {
-    static ATT_BUFS: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    static ATT_BUF: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl EncoderLayer {
     /// Backward of the attention block: `dattn` (`N x 256`, heads side by side) to `dqkv`
-    /// (`N x 768`). Probabilities are recomputed exactly as the forward pass computes them.
+    /// (`N x 768`), with the probabilities the forward pass kept (`probs`: `w x w` per sequence
+    /// and head).
+    #[allow(clippy::too_many_arguments)]
     pub fn attention_backward(
         &self,
         prec: Precision,
         qkv: &[f32],
+        probs: &[f32],
         dattn: &[f32],
         b: usize,
         w: usize,
@@ -231,6 +235,7 @@ impl EncoderLayer {
         let dout = rm(dattn, n, D_MODEL);
         let scale = 1.0 / (HEAD_DIM as f32).sqrt();
         assert!(dqkv.len() >= n * 3 * D_MODEL);
+        assert!(probs.len() >= b * HEADS * w * w, "the tape holds no attention probabilities");
         let dp = SendPtr(dqkv.as_mut_ptr());
         (0..b * HEADS).into_par_iter().for_each(|t| {
             let (s, h) = (t / HEADS, t % HEADS);
@@ -238,6 +243,7 @@ impl EncoderLayer {
             let k = qkv.submatrix(s * w, D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
             let v = qkv.submatrix(s * w, 2 * D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
             let d_o = dout.submatrix(s * w, h * HEAD_DIM, w, HEAD_DIM);
+            let p = &probs[t * w * w..(t + 1) * w * w];
             // SAFETY: each task writes the disjoint blocks (rows of sequence s; head h's columns
             // of q, k and v) of dqkv.
             let block = |off: usize| unsafe {
@@ -249,29 +255,11 @@ impl EncoderLayer {
                     1,
                 )
             };
-            ATT_BUFS.with(|bufs| {
-                let (p, dpm) = &mut *bufs.borrow_mut();
-                p.resize(w * w, 0.0);
+            ATT_BUF.with(|dpm| {
+                let dpm = &mut *dpm.borrow_mut();
                 dpm.resize(w * w, 0.0);
-                matmul(prec, rm_mut(p, w, w), Accum::Replace, q, k.transpose(), scale, Par::Seq);
-                kernels::softmax_rows(p, w, 1.0);
-                // dV = P^T dO, dP = dO V^T. In bf16 as dV^T = dO^T P: the same products in the same
-                // order (each output is the same sum of the same bf16 pairs), but the 900 x 900
-                // operand is packed from P's rows rather than gathered down its columns.
-                let transposed = matches!(prec, Precision::Bf16);
-                if transposed {
-                    matmul(
-                        prec,
-                        block(2 * D_MODEL).transpose_mut(),
-                        Accum::Replace,
-                        d_o.transpose(),
-                        rm(p, w, w),
-                        1.0,
-                        Par::Seq,
-                    );
-                } else {
-                    matmul(prec, block(2 * D_MODEL), Accum::Replace, rm(p, w, w).transpose(), d_o, 1.0, Par::Seq);
-                }
+                // dV = P^T dO, dP = dO V^T
+                matmul(prec, block(2 * D_MODEL), Accum::Replace, rm(p, w, w).transpose(), d_o, 1.0, Par::Seq);
                 matmul(prec, rm_mut(dpm, w, w), Accum::Replace, d_o, v.transpose(), 1.0, Par::Seq);
                 // dS = P * (dP - rowsum(dP * P)), in place in dpm
                 for (pr, dr) in p.chunks_exact(w).zip(dpm.chunks_exact_mut(w)) {
@@ -281,13 +269,9 @@ impl EncoderLayer {
                     }
                 }
                 let ds = rm(dpm, w, w);
+                // dQ = dS K, dK = dS^T Q
                 matmul(prec, block(0), Accum::Replace, ds, k, scale, Par::Seq);
-                // dK = dS^T Q (in bf16 as dK^T = Q^T dS, as dV above)
-                if transposed {
-                    matmul(prec, block(D_MODEL).transpose_mut(), Accum::Replace, q.transpose(), ds, scale, Par::Seq);
-                } else {
-                    matmul(prec, block(D_MODEL), Accum::Replace, ds.transpose(), q, scale, Par::Seq);
-                }
+                matmul(prec, block(D_MODEL), Accum::Replace, ds.transpose(), q, scale, Par::Seq);
             });
         });
     }
@@ -331,7 +315,7 @@ impl EncoderLayer {
             Some((rm_mut(&mut dattn, n, D_MODEL), Accum::Replace)),
         );
         let mut dqkv = Scratch::overwritten(n * 3 * D_MODEL);
-        self.attention_backward(p, &tape.qkv, &dattn, b, w, &mut dqkv);
+        self.attention_backward(p, &tape.qkv, &tape.probs, &dattn, b, w, &mut dqkv);
         // dx = du1 + dqkv W_in
         dx[..n * D_MODEL].copy_from_slice(&du1);
         self.in_proj.backward(p, rm(x, n, D_MODEL), &dqkv, &mut g.in_proj, Some((rm_mut(dx, n, D_MODEL), Accum::Add)));

@@ -172,7 +172,11 @@ impl EncoderLayer {
         bufs.proj.resize(n * D_MODEL, 0.0);
         bufs.hidden.resize(n * D_FF, 0.0);
         self.in_proj.forward(p, x, n, &mut bufs.qkv);
-        self.attention(p, &bufs.qkv, b, w, &mut bufs.attn);
+        let probs = tape.as_mut().map(|t| {
+            t.probs.resize(b * HEADS * w * w, 0.0);
+            &mut t.probs[..]
+        });
+        self.attention(p, &bufs.qkv, b, w, &mut bufs.attn, probs);
         // x1 = norm1(x + out_proj(attn)), kept in proj
         self.out_proj.forward(p, &bufs.attn, n, &mut bufs.proj);
         for (p, xi) in bufs.proj.iter_mut().zip(&x[..n * D_MODEL]) {
@@ -213,14 +217,19 @@ impl EncoderLayer {
     /// Tasks are (sequence, head, block of query rows): a block's `QUERY_BLOCK x w` scores stay
     /// in L2 from the `q k^T` product through the softmax to the product with `v`, where a whole
     /// head's `w x w` scores (3.2 MB at w = 900) would not; and there are enough tasks to keep
-    /// every thread busy at batch 1.
-    pub fn attention(&self, p: Precision, qkv: &[f32], b: usize, w: usize, out: &mut [f32]) {
+    /// every thread busy at batch 1. With `probs` (`b x 4 x w x w`), the probabilities are
+    /// written there, each (sequence, head) a `w x w` block, for the backward pass.
+    pub fn attention(&self, p: Precision, qkv: &[f32], b: usize, w: usize, out: &mut [f32], probs: Option<&mut [f32]>) {
         const QUERY_BLOCK: usize = 128;
         let n = b * w;
         let qkv = rm(qkv, n, 3 * D_MODEL);
         let scale = 1.0 / (HEAD_DIM as f32).sqrt();
         let op = SendPtr(out.as_mut_ptr());
         assert!(out.len() >= n * D_MODEL);
+        let kept = probs.map(|pr| {
+            assert!(pr.len() >= b * HEADS * w * w);
+            SendPtr(pr.as_mut_ptr())
+        });
         let blocks = w.div_ceil(QUERY_BLOCK);
         let head = |s: usize, h: usize| {
             let k = qkv.submatrix(s * w, D_MODEL + h * HEAD_DIM, w, HEAD_DIM);
@@ -243,14 +252,24 @@ impl EncoderLayer {
             let (r0, rows) = (blk * QUERY_BLOCK, QUERY_BLOCK.min(w - blk * QUERY_BLOCK));
             let q = qkv.submatrix(s * w + r0, h * HEAD_DIM, rows, HEAD_DIM);
             let (k, v) = head(s, h);
-            SCORES.with(|sc| {
-                let mut sc = sc.borrow_mut();
-                sc.resize(rows * w, 0.0);
+            SCORES.with(|buf| {
+                let mut buf = buf.borrow_mut();
+                let sc: &mut [f32] = match kept {
+                    // SAFETY: each task writes the disjoint rows r0 .. r0 + rows of the block of
+                    // (sequence s, head h) in probs, which holds b x HEADS such blocks.
+                    Some(pp) => unsafe {
+                        std::slice::from_raw_parts_mut(pp.at(((s * HEADS + h) * w + r0) * w), rows * w)
+                    },
+                    None => {
+                        buf.resize(rows * w, 0.0);
+                        &mut buf[..]
+                    }
+                };
                 match packed.get(s * HEADS + h) {
-                    Some((kt, _)) => kt.matmul(rm_mut(&mut sc, rows, w), Accum::Replace, q, scale, Par::Seq),
-                    None => matmul(p, rm_mut(&mut sc, rows, w), Accum::Replace, q, k.transpose(), scale, Par::Seq),
+                    Some((kt, _)) => kt.matmul(rm_mut(sc, rows, w), Accum::Replace, q, scale, Par::Seq),
+                    None => matmul(p, rm_mut(sc, rows, w), Accum::Replace, q, k.transpose(), scale, Par::Seq),
                 }
-                kernels::softmax_rows(&mut sc, w, 1.0);
+                kernels::softmax_rows(sc, w, 1.0);
                 // SAFETY: each task writes the disjoint block (its query rows of sequence s,
                 // the columns of head h).
                 let dst = unsafe {
@@ -263,8 +282,8 @@ impl EncoderLayer {
                     )
                 };
                 match packed.get(s * HEADS + h) {
-                    Some((_, vp)) => vp.matmul(dst, Accum::Replace, rm(&sc, rows, w), 1.0, Par::Seq),
-                    None => matmul(p, dst, Accum::Replace, rm(&sc, rows, w), v, 1.0, Par::Seq),
+                    Some((_, vp)) => vp.matmul(dst, Accum::Replace, rm(sc, rows, w), 1.0, Par::Seq),
+                    None => matmul(p, dst, Accum::Replace, rm(sc, rows, w), v, 1.0, Par::Seq),
                 }
             });
         });

@@ -14,6 +14,8 @@ pub struct Tape {
     /// convLast1 output after ReLU, `N x 256`.
     pub(crate) f: Vec<f32>,
     pub(crate) qkv: Vec<f32>,
+    /// The attention's probabilities, `w x w` per (sequence, head): `B x 4 x w x w`.
+    pub(crate) probs: Vec<f32>,
     pub(crate) attn: Vec<f32>,
     /// `f + out_proj(attn)`, before norm1.
     pub(crate) u1: Vec<f32>,

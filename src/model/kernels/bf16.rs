@@ -107,6 +107,15 @@ pub fn matmul(dst: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef<
     if m == 0 || n == 0 {
         return;
     }
+    // Packing `a` as a transposed view (its columns contiguous) gathers down its columns, eight
+    // rows at a time; packing a row-major `b` interleaves two whole rows, which is faster. When
+    // such an `a` is the larger of the two (more rows than `b` has columns: the attention's
+    // `P^T dO`, the weight gradients `dY^T X` of a layer with more outputs than inputs), the
+    // product is computed as `dst^T = b^T a^T`, which packs the larger one as the row-major `b`.
+    // Each value of dst is the same sum of the same bf16 pairs in the same order either way.
+    if m > n && a.row_stride() == 1 && a.col_stride() != 1 && b.col_stride() == 1 && b.row_stride() != 1 {
+        return matmul(dst.transpose_mut(), accum, b.transpose(), a.transpose(), alpha, par);
+    }
     let d = Dst { ptr: dst.as_ptr_mut(), rs: dst.row_stride(), cs: dst.col_stride() };
     if k == 0 {
         if matches!(accum, Accum::Replace) {
@@ -588,25 +597,25 @@ unsafe fn merge(
     alpha: f32,
     replace: bool,
 ) {
-    for (r, t) in tile.iter().enumerate().take(rows) {
-        let base = d.ptr.offset((i0 + r) as isize * d.rs + j0 as isize * d.cs);
-        if d.cs == 1 {
-            let out = std::slice::from_raw_parts_mut(base, cols);
-            if replace {
-                for (o, &v) in out.iter_mut().zip(t) {
-                    *o = alpha * v;
-                }
-            } else {
-                // fused, as the micro-kernel's own merge (`vfmadd`): a value has the same bits
-                // whether its tile was whole or cut at dst's edge
-                for (o, &v) in out.iter_mut().zip(t) {
-                    *o = alpha.mul_add(v, *o);
-                }
-            }
-        } else {
+    // fused, as the micro-kernel's own merge (`vfmadd`): a value has the same bits whether its
+    // tile was whole or cut at dst's edge, and whichever way `matmul` oriented the product
+    let put = |o: &mut f32, v: f32| *o = if replace { alpha * v } else { alpha.mul_add(v, *o) };
+    let at = |r: usize, c: usize| d.ptr.offset((i0 + r) as isize * d.rs + (j0 + c) as isize * d.cs);
+    if d.cs == 1 {
+        for (r, t) in tile.iter().enumerate().take(rows) {
+            let out = std::slice::from_raw_parts_mut(at(r, 0), cols);
+            out.iter_mut().zip(t).for_each(|(o, &v)| put(o, v));
+        }
+    } else if d.rs == 1 {
+        // the columns contiguous: a transposed dst (`matmul`'s `dst^T = b^T a^T`)
+        for c in 0..cols {
+            let out = std::slice::from_raw_parts_mut(at(0, c), rows);
+            out.iter_mut().zip(tile).for_each(|(o, t)| put(o, t[c]));
+        }
+    } else {
+        for (r, t) in tile.iter().enumerate().take(rows) {
             for (c, &v) in t.iter().enumerate().take(cols) {
-                let o = base.offset(c as isize * d.cs);
-                *o = if replace { alpha * v } else { alpha.mul_add(v, *o) };
+                put(&mut *at(r, c), v);
             }
         }
     }
@@ -748,6 +757,48 @@ mod tests {
                                 .filter(|(x, _)| (x % drs as usize).is_multiple_of(2) && (x % drs as usize) / 2 < n)
                                 .count();
                             assert!(dbuf.iter().filter(|v| v.is_nan()).count() >= dbuf.len() - inside);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Every value is the same sum of the same bf16 pairs in the same order whatever the
+    /// operands' and dst's layouts, the threads, and whether `matmul` computes `dst^T = b^T a^T`
+    /// or cuts a tile at dst's edge: the same bits, which training's reproducibility rests on.
+    #[test]
+    fn every_layout_and_split_gives_the_same_bits() {
+        if let Err(why) = check() {
+            panic!("this test needs the bf16 products: {why}");
+        }
+        let mut rnd = lcg(21);
+        let layouts = [Layout::RowMajor, Layout::ColMajor, Layout::Strided];
+        for &(m, n, k) in &[(130, 40, 1031), (40, 130, 515), (97, 33, 64), (9, 300, 7)] {
+            let av: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
+            let bv: Vec<f32> = (0..k * n).map(|_| rnd()).collect();
+            let start = |i: usize, j: usize| (i as f32 - 2.0 * j as f32) * 0.013;
+            let mut first: Option<Vec<u32>> = None;
+            for la in layouts {
+                for lb in layouts {
+                    for ld in layouts {
+                        let (abuf, ars, acs) = laid_out(m, k, la, |i, j| av[i * k + j]);
+                        let (bbuf, brs, bcs) = laid_out(k, n, lb, |i, j| bv[i * n + j]);
+                        // SAFETY: the buffers hold every (i, j) at i * rs + j * cs.
+                        let a = unsafe { MatRef::from_raw_parts(abuf.as_ptr(), m, k, ars, acs) };
+                        let b = unsafe { MatRef::from_raw_parts(bbuf.as_ptr(), k, n, brs, bcs) };
+                        for par in [Par::Seq, Par::rayon(2)] {
+                            let (mut dbuf, drs, dcs) = laid_out(m, n, ld, start);
+                            // SAFETY: as above, and nothing else holds dbuf.
+                            let dst = unsafe { MatMut::from_raw_parts_mut(dbuf.as_mut_ptr(), m, n, drs, dcs) };
+                            matmul(dst, Accum::Add, a, b, 0.75, par);
+                            let bits: Vec<u32> = (0..m * n)
+                                .map(|x| dbuf[(x / n) * drs as usize + (x % n) * dcs as usize].to_bits())
+                                .collect();
+                            match &first {
+                                None => first = Some(bits),
+                                Some(f) => assert!(*f == bits, "{m}x{n}x{k} {la:?} {lb:?} -> {ld:?} {par:?}"),
+                            }
                         }
                     }
                 }
