@@ -34,8 +34,10 @@
 #                             random:7's own (the recipe until 2026-12-18)
 #   LR [1e-4]                 Adam's learning rate after the 100-step warm-up
 #   SEED [1]                  the trainer's --seed (batches)
+#   VAL_EVERY [300]           steps between validations on VAL_SEED, each with a checkpoint
+#                             (about 20 s each; 150 until 2026-12-21)
 #   WEIGHTS [last]            last: the run's last weights; best: the checkpoint with the best
-#                             validation Recall@1 (one every 150 steps, and the last); average:
+#                             validation Recall@1 (one every VAL_EVERY steps, and the last); average:
 #                             the mean of those at or after half the last step (`overlapd
 #                             average`). The README has what each gave on held-out cities.
 #   KEEP_COLUMNS [1]          each training image keeps a random subset of this fraction of its
@@ -95,6 +97,7 @@ bin="$(overlapd_bin)"
 seeds="${TRAIN_SEEDS:-$(seq -s ' ' 101 120)}"
 val_seed="${VAL_SEED:-900}"
 val_frames="${VAL_FRAMES:-800}"
+val_every="${VAL_EVERY:-300}"
 epochs="${EPOCHS:-40}"
 epoch_steps="${EPOCH_STEPS:-375}"
 frames="${FRAMES:-600}"
@@ -216,6 +219,10 @@ if ! [ "$sim_jobs" -ge 1 ] 2>/dev/null; then
   echo "SIM_JOBS: $sim_jobs is not a positive whole number" >&2
   exit 2
 fi
+if ! [ "$val_every" -ge 1 ] 2>/dev/null; then
+  echo "VAL_EVERY: $val_every is not a positive whole number of steps" >&2
+  exit 2
+fi
 case "$scans" in
   points) ;;
   range-images) tag="$tag-range" ;;
@@ -302,7 +309,7 @@ fi
 # again (2.9 -> 2.4 s a step, measured 2026-12-20 beside the binary without either)
 GLIBC_TUNABLES="${GLIBC_TUNABLES:+$GLIBC_TUNABLES:}glibc.malloc.hugetlb=1" \
 "$bin" train "${loss_args[@]}" --sensor "$sensor" --train "${groups[@]}" \
-  --val "$val_db" --val-query "$val_q" --val-every 150 \
+  --val "$val_db" --val-query "$val_q" --val-every "$val_every" \
   --init random:7 --lr "$lr" --warmup 100 --lr-decay "$lr_decay" --lr-decay-from "$lr_decay_from" --clip-grad 10 --batch-places "$batch_places" --place-views "$place_views" \
   --pos-radius "$pos_radius" --positive-gap "$positive_gap" --positive-min-distance "$positive_min_distance" --vlad-init "$vlad_init" --keep-columns "$keep_columns" --keep-columns-until "$keep_columns_until" \
   --lateral-shift "$lateral_shift" --lateral-shift-probability "$lateral_shift_probability" --neg-radius "$neg_radius" "${memory_args[@]}" --margin 0.5 --lr-gamma 1 \

@@ -613,8 +613,9 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     assert!(std::fs::metadata(&npy).unwrap().len() > 256 * 4);
 
     // (VAL_FRAMES: the validation city is a training city here, whose scans it would overwrite)
-    let bad: [(&str, &str); 10] = [
+    let bad: [(&str, &str); 11] = [
         ("LOSS", "contrastive"),
+        ("VAL_EVERY", "0"),
         ("DISTANCE", "cosine"),
         ("VLAD_INIT", "random"),
         ("TRAIN_SEEDS", "101 1001"),
