@@ -90,7 +90,8 @@ const CONV_GRAD_COLUMNS: usize = 2048;
 impl Conv {
     /// Backward of `y = relu(conv(x))` for the `rows` computed output rows. `dy`
     /// (`rows x cout x n`) is turned into the pre-ReLU gradient in place; the kernel gradient
-    /// is added to `g`; with `dx`, the input gradient (`rows_needed(rows) x cin x n`) is written.
+    /// is added to `g`; with `dx` (`rows_needed(rows) x cin x n`), the input gradient is added to it
+    /// (zeros from the caller: `Scratch::zeroed`).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
@@ -128,7 +129,6 @@ impl Conv {
         if let Some(dx) = dx {
             let hin = self.rows_needed(rows);
             assert!(dx.len() >= hin * cin * n);
-            dx[..hin * cin * n].par_chunks_mut(kernels::ELEMENTWISE_CHUNK).for_each(|c| c.fill(0.0));
             let wt = rm(&self.w, cout, kc).transpose();
             let dp = SendPtr(dx.as_mut_ptr());
             (0..blocks).into_par_iter().for_each(|bi| {
@@ -468,7 +468,7 @@ impl Network {
     /// pass recorded on `tape`, written into `grads` (a [`Network::zeros_like`]; it is zeroed first).
     pub fn backward(&self, tape: &Tape, d_desc: &[f32], grads: &mut Network) {
         for t in grads.tensors_mut() {
-            t.par_chunks_mut(kernels::ELEMENTWISE_CHUNK).for_each(|c| c.fill(0.0));
+            kernels::zero_par(t);
         }
         let p = self.precision;
         let (b, w) = (tape.b, tape.w);
@@ -533,8 +533,8 @@ impl Network {
             let rows = tape.enc_rows[i];
             let (gl, _) = grads.encoder.split_at_mut(i + 1);
             if i > 0 {
-                // zeroed by the layer's backward, which adds into it
-                let mut dx = Scratch::overwritten(conv.rows_needed(rows) * conv.spec.cin * n);
+                // zeros: the layer's backward adds into it
+                let mut dx = Scratch::zeroed(conv.rows_needed(rows) * conv.spec.cin * n);
                 conv.backward(p, &tape.enc[i], &tape.enc[i + 1], &mut dy, n, rows, &mut gl[i], Some(&mut dx));
                 dy = dx;
             } else {

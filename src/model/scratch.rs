@@ -7,7 +7,6 @@
 //! instead and goes back to it when dropped, and the caller says whether it needs zeros
 //! ([`Scratch::zeroed`]) or writes every value itself ([`Scratch::overwritten`]).
 
-use rayon::prelude::*;
 use std::cell::RefCell;
 use std::ops::{Deref, DerefMut};
 
@@ -36,7 +35,7 @@ impl Scratch {
     /// `len` zeros.
     pub fn zeroed(len: usize) -> Scratch {
         let mut s = Scratch::overwritten(len);
-        s.0.par_chunks_mut(super::kernels::ELEMENTWISE_CHUNK).for_each(|c| c.fill(0.0));
+        super::kernels::zero_par(&mut s.0);
         s
     }
 }

@@ -13,6 +13,12 @@ mod matmul;
 /// small enough that both threads share a buffer of a few megabytes.
 pub(crate) const ELEMENTWISE_CHUNK: usize = 1 << 16;
 
+/// `x` set to zeros, in tasks of [`ELEMENTWISE_CHUNK`] values.
+pub(crate) fn zero_par(x: &mut [f32]) {
+    use rayon::prelude::*;
+    x.par_chunks_mut(ELEMENTWISE_CHUNK).for_each(|c| c.fill(0.0));
+}
+
 pub use matmul::{matmul, par, rm, rm_mut, row_blocks_matmul, sequential_products, SendPtr};
 
 /// The arithmetic of the network's matrix products.
