@@ -16,6 +16,15 @@ fn lcg(seed: &mut u64) -> f32 {
     (*seed >> 40) as f32 / (1u64 << 24) as f32
 }
 
+/// f32, and bf16 where this CPU runs its products.
+fn precisions() -> Vec<overlapd::model::Precision> {
+    let mut p = vec![overlapd::model::Precision::F32];
+    if overlapd::model::kernels::bf16::check().is_ok() {
+        p.push(overlapd::model::Precision::Bf16);
+    }
+    p
+}
+
 fn check(variant: Variant, h: usize) {
     let (b, w) = (2, 8);
     let weights = Weights::random(11, variant);
@@ -105,11 +114,7 @@ fn a_reused_workspace_and_tape_give_the_gradients_of_fresh_ones() {
     let mut s = 9u64;
     let mut image = |b: usize| -> Vec<f32> { (0..b * h * w).map(|_| lcg(&mut s)).collect() };
     let (first, second, third) = (image(3), image(1), image(2));
-    let mut precisions = vec![overlapd::model::Precision::F32];
-    if overlapd::model::kernels::bf16::check().is_ok() {
-        precisions.push(overlapd::model::Precision::Bf16);
-    }
-    for p in precisions {
+    for p in precisions() {
         let mut net = Network::new(&Weights::random(3, Variant::Kitti64));
         net.precision = p;
         let fresh = pass(&net, &third, 2, h, w, &mut Workspace::default(), &mut Tape::default());
@@ -133,11 +138,7 @@ fn a_pass_has_the_same_bits_on_any_number_of_threads() {
     let (b, h, w) = (3, 64, 900);
     let mut s = 13u64;
     let img: Vec<f32> = (0..b * h * w).map(|_| lcg(&mut s) * 20.0).collect();
-    let mut precisions = vec![overlapd::model::Precision::F32];
-    if overlapd::model::kernels::bf16::check().is_ok() {
-        precisions.push(overlapd::model::Precision::Bf16);
-    }
-    for p in precisions {
+    for p in precisions() {
         let mut net = Network::new(&Weights::random(5, Variant::Kitti64));
         net.precision = p;
         let on = |threads: usize| {
@@ -165,11 +166,7 @@ fn a_training_step_has_the_same_bits_on_any_number_of_threads() {
     let (b, h, w) = (5, 64, 96);
     let mut s = 17u64;
     let img: Vec<f32> = (0..b * h * w).map(|_| lcg(&mut s) * 20.0).collect();
-    let mut precisions = vec![overlapd::model::Precision::F32];
-    if overlapd::model::kernels::bf16::check().is_ok() {
-        precisions.push(overlapd::model::Precision::Bf16);
-    }
-    for p in precisions {
+    for p in precisions() {
         let on = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             pool.install(|| {
