@@ -129,6 +129,11 @@ fn a_reused_workspace_and_tape_give_the_gradients_of_fresh_ones() {
     }
 }
 
+/// `f` run in a rayon pool of `threads` threads of its own.
+fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(f)
+}
+
 /// Descriptors and gradients must not depend on the machine: the same pass in pools of 1, 2
 /// and 3 threads gives the same bits, in either precision. Three images of 900 columns make
 /// every split real (NetVLAD's `hidden1` reduction in chunks, a convolution's kernel gradient
@@ -142,8 +147,7 @@ fn a_pass_has_the_same_bits_on_any_number_of_threads() {
         let mut net = Network::new(&Weights::random(5, Variant::Kitti64));
         net.precision = p;
         let on = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| pass(&net, &img, b, h, w, &mut Workspace::default(), &mut Tape::default()))
+            on_threads(threads, || pass(&net, &img, b, h, w, &mut Workspace::default(), &mut Tape::default()))
         };
         let one = on(1);
         for threads in [2, 3] {
@@ -168,8 +172,7 @@ fn a_training_step_has_the_same_bits_on_any_number_of_threads() {
     let img: Vec<f32> = (0..b * h * w).map(|_| lcg(&mut s) * 20.0).collect();
     for p in precisions() {
         let on = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| {
+            on_threads(threads, || {
                 let mut net = Network::new(&Weights::random(7, Variant::Kitti64));
                 net.precision = p;
                 let adam = Adam::new(&net, 1e-4, 0.9, 0.999, 1e-8);
