@@ -12,6 +12,8 @@
 #   VAL_SEED [900]            the held-out validation city (session 1 the database, 2 the queries)
 #   VAL_FRAMES [800]          frames per validation session
 #   FRAMES [600]  STEP [2]    frames per training session and metres between them
+#   VAL_STEP [2]              metres between the validation city's frames (the held-out
+#                             protocol's 2 m, whatever STEP the training cities take)
 #   SIM_JOBS [2]              simulations run at a time
 #   SCANS [range-images]      range-images: the cities are written as their range images
 #                             (`overlapd simulate --scans range-images`, velodyne/NNNNNN.npy,
@@ -102,6 +104,7 @@ epochs="${EPOCHS:-40}"
 epoch_steps="${EPOCH_STEPS:-375}"
 frames="${FRAMES:-600}"
 step="${STEP:-2}"
+val_step="${VAL_STEP:-2}"
 sensor="${SENSOR:-kitti64}"
 sim_jobs="${SIM_JOBS:-2}"
 scans="${SCANS:-range-images}"
@@ -211,8 +214,8 @@ val_is_training=0
 for s in $seeds; do
   [ "$s" = "$val_seed" ] && val_is_training=1
 done
-if [ "$val_is_training" = 1 ] && [ "$val_frames" != "$frames" ]; then
-  echo "VAL_SEED: $val_seed is a training city simulated with FRAMES=$frames; VAL_FRAMES=$val_frames would simulate its sessions again over the training scans" >&2
+if [ "$val_is_training" = 1 ] && { [ "$val_frames" != "$frames" ] || [ "$val_step" != "$step" ]; }; then
+  echo "VAL_SEED: $val_seed is a training city simulated with FRAMES=$frames STEP=$step; VAL_FRAMES=$val_frames VAL_STEP=$val_step would simulate its sessions again over the training scans" >&2
   exit 2
 fi
 if ! [ "$sim_jobs" -ge 1 ] 2>/dev/null; then
@@ -243,8 +246,8 @@ sim_dir() { # seed session
 next_lane_dir() { # seed
   echo "$out/data/city$1-s3-route1-left$lane_offset$tag"
 }
-sim() { # seed session frames
-  simulate_cached "$bin" "$1" "$2" "$3" "$step" "$(sim_dir "$1" "$2")" --sensor "$sensor" --scans "$scans"
+sim() { # seed session frames [step]
+  simulate_cached "$bin" "$1" "$2" "$3" "${4:-$step}" "$(sim_dir "$1" "$2")" --sensor "$sensor" --scans "$scans"
 }
 next_lane() { # seed: session 1's route, LANE_OFFSET m to its left, in session 3's world
   simulate_cached "$bin" "$1" 3 "$frames" "$step" "$(next_lane_dir "$1")" \
@@ -280,8 +283,8 @@ for s in $seeds; do
   groups+=("$group")
 done
 if [ "$val_is_training" = 0 ]; then
-  start_sim sim "$val_seed" 1 "$val_frames"
-  start_sim sim "$val_seed" 2 "$val_frames"
+  start_sim sim "$val_seed" 1 "$val_frames" "$val_step"
+  start_sim sim "$val_seed" 2 "$val_frames" "$val_step"
 fi
 while [ "$running" -gt 0 ]; do
   wait -n

@@ -612,8 +612,9 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
         .arg(&scan));
     assert!(std::fs::metadata(&npy).unwrap().len() > 256 * 4);
 
-    // (VAL_FRAMES: the validation city is a training city here, whose scans it would overwrite)
-    let bad: [(&str, &str); 11] = [
+    // (VAL_FRAMES, VAL_STEP: the validation city is a training city here, whose scans they would
+    // overwrite)
+    let bad: [(&str, &str); 12] = [
         ("LOSS", "contrastive"),
         ("VAL_EVERY", "0"),
         ("DISTANCE", "cosine"),
@@ -623,11 +624,55 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
         ("SENSOR", "velodyne128"),
         ("SIM_JOBS", "0"),
         ("VAL_FRAMES", "100"),
+        ("VAL_STEP", "3"),
         ("SCANS", "voxels"),
         ("LATERAL_SHIFT", "4"),
     ];
     for (k, v) in bad {
         let e = fails(&mut recipe(&tmp.path().join("x"), &[(k, v)]));
         assert!(e.contains(k) && e.contains(v.split(' ').next_back().unwrap()), "{k}={v}: {e}");
+    }
+}
+
+/// `scripts/lib.sh`'s `simulate_cached`, which the recipe and the held-out script simulate
+/// through: a folder holding a finished simulation of the same seed, session, frames and step is
+/// reused as it is; one of another step (or session, or frame count) is simulated again, never
+/// taken for the one asked for.
+#[test]
+fn a_cached_simulation_is_reused_only_for_the_same_drive() {
+    common::golden_dir();
+    let tmp = common::tempdir();
+    let sensor = narrow32_sensor(tmp.path());
+    let lib = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/lib.sh");
+    let dir = tmp.path().join("city");
+    let cached = |session: &str, frames: &str, step: &str| {
+        run(std::process::Command::new("bash")
+            .arg("-c")
+            .arg(r#". "$0"; simulate_cached "$1" 5 "$2" "$3" "$4" "$5" --sensor "$6" --scans range-images"#)
+            .arg(&lib)
+            .arg(env!("CARGO_BIN_EXE_overlapd"))
+            .args([session, frames, step])
+            .arg(&dir)
+            .arg(&sensor));
+        let sim = json(&dir.join("simulation.json"));
+        let poses = std::fs::read_to_string(dir.join("poses.txt")).unwrap();
+        let modified = std::fs::metadata(dir.join("velodyne/000000.npy")).unwrap().modified().unwrap();
+        (sim, poses, modified)
+    };
+    let (sim, poses, first) = cached("1", "3", "2");
+    assert_eq!(
+        (sim["session"].as_u64(), sim["frames"].as_u64(), sim["step_m"].as_f64()),
+        (Some(1), Some(3), Some(2.0))
+    );
+    // the same drive again: the same files, not written again
+    let (_, again, modified) = cached("1", "3", "2");
+    assert_eq!((again, modified), (poses.clone(), first));
+    // another step, session or frame count: simulated again, as asked
+    for (session, frames, step) in [("1", "3", "4"), ("2", "3", "4"), ("2", "4", "4")] {
+        let (sim, other, _) = cached(session, frames, step);
+        let want = (session.parse::<u64>().ok(), frames.parse::<u64>().ok(), step.parse::<f64>().ok());
+        assert_eq!((sim["session"].as_u64(), sim["frames"].as_u64(), sim["step_m"].as_f64()), want);
+        assert_ne!(other, poses, "{session} {frames} {step}");
+        assert_eq!(std::fs::read_dir(dir.join("velodyne")).unwrap().count().to_string(), frames);
     }
 }
