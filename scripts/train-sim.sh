@@ -12,8 +12,9 @@
 #   VAL_SEED [900]            the held-out validation city (session 1 the database, 2 the queries)
 #   VAL_FRAMES [800]          frames per validation session
 #   FRAMES [600]  STEP [2]    frames per training session and metres between them
-#   VAL_STEP [2]              metres between the validation city's frames (the held-out
-#                             protocol's 2 m, whatever STEP the training cities take)
+#   VAL_STEP [2]              metres between the validation city's frames: the held-out
+#                             protocol's 2 m, whatever STEP the training cities take (STEP when
+#                             VAL_SEED is a training city, whose sessions it then validates on)
 #   SIM_JOBS [2]              simulations run at a time
 #   SCANS [range-images]      range-images: the cities are written as their range images
 #                             (`overlapd simulate --scans range-images`, velodyne/NNNNNN.npy,
@@ -104,7 +105,6 @@ epochs="${EPOCHS:-40}"
 epoch_steps="${EPOCH_STEPS:-375}"
 frames="${FRAMES:-600}"
 step="${STEP:-2}"
-val_step="${VAL_STEP:-2}"
 sensor="${SENSOR:-kitti64}"
 sim_jobs="${SIM_JOBS:-2}"
 scans="${SCANS:-range-images}"
@@ -214,6 +214,11 @@ val_is_training=0
 for s in $seeds; do
   [ "$s" = "$val_seed" ] && val_is_training=1
 done
+if [ "$val_is_training" = 1 ]; then
+  val_step="${VAL_STEP:-$step}"
+else
+  val_step="${VAL_STEP:-2}"
+fi
 if [ "$val_is_training" = 1 ] && { [ "$val_frames" != "$frames" ] || [ "$val_step" != "$step" ]; }; then
   echo "VAL_SEED: $val_seed is a training city simulated with FRAMES=$frames STEP=$step; VAL_FRAMES=$val_frames VAL_STEP=$val_step would simulate its sessions again over the training scans" >&2
   exit 2
