@@ -7,11 +7,14 @@
 # figures). Usage: scripts/train-sim.sh OUT_DIR
 #
 # Settings can be overridden through the environment (defaults in brackets):
-#   TRAIN_SEEDS [101 .. 120]  cities to train on (seeds below 1000; the checks use others; 101 ..
-#                             110 until 2026-12-18: twenty did better on held-out cities)
+#   TRAIN_SEEDS [101 .. 140]  cities to train on (seeds below 1000; the checks use others; 101 ..
+#                             110 until 2026-12-18, 101 .. 120 until 2026-12-21: more cities did
+#                             better on held-out cities each time)
 #   VAL_SEED [900]            the held-out validation city (session 1 the database, 2 the queries)
 #   VAL_FRAMES [800]          frames per validation session
-#   FRAMES [600]  STEP [2]    frames per training session and metres between them
+#   FRAMES [300]  STEP [4]    frames per training session and metres between them (600 and 2
+#                             until 2026-12-21: the same routes' length, half the frames, so
+#                             forty cities cost about what twenty did)
 #   VAL_STEP [2]              metres between the validation city's frames: the held-out
 #                             protocol's 2 m, whatever STEP the training cities take (STEP when
 #                             VAL_SEED is a training city, whose sessions it then validates on)
@@ -97,14 +100,14 @@ out="$1"
 start=$(date +%s)
 . "$(dirname "$0")/lib.sh"
 bin="$(overlapd_bin)"
-seeds="${TRAIN_SEEDS:-$(seq -s ' ' 101 120)}"
+seeds="${TRAIN_SEEDS:-$(seq -s ' ' 101 140)}"
 val_seed="${VAL_SEED:-900}"
 val_frames="${VAL_FRAMES:-800}"
 val_every="${VAL_EVERY:-300}"
 epochs="${EPOCHS:-40}"
 epoch_steps="${EPOCH_STEPS:-375}"
-frames="${FRAMES:-600}"
-step="${STEP:-2}"
+frames="${FRAMES:-300}"
+step="${STEP:-4}"
 sensor="${SENSOR:-kitti64}"
 sim_jobs="${SIM_JOBS:-2}"
 scans="${SCANS:-range-images}"
