@@ -222,7 +222,21 @@ if [ "$val_is_training" = 1 ]; then
 else
   val_step="${VAL_STEP:-2}"
 fi
-if [ "$val_is_training" = 1 ] && { [ "$val_frames" != "$frames" ] || [ "$val_step" != "$step" ]; }; then
+for setting in "FRAMES=$frames" "VAL_FRAMES=$val_frames"; do
+  if ! [[ "${setting#*=}" =~ ^[0-9]+$ ]] || [ "${setting#*=}" -eq 0 ]; then
+    echo "${setting%%=*}: ${setting#*=} is not a positive whole number of frames" >&2
+    exit 2
+  fi
+done
+for setting in "STEP=$step" "VAL_STEP=$val_step"; do
+  if ! awk -v m="${setting#*=}" 'BEGIN { exit !(m ~ /^[0-9]*\.?[0-9]+$/ && m > 0) }'; then
+    echo "${setting%%=*}: ${setting#*=} is not a positive number of metres" >&2
+    exit 2
+  fi
+done
+# whether two settings are the same number (VAL_STEP=4.0 is STEP=4)
+same_number() { awk -v a="$1" -v b="$2" 'BEGIN { exit !(a + 0 == b + 0) }'; }
+if [ "$val_is_training" = 1 ] && ! { same_number "$val_frames" "$frames" && same_number "$val_step" "$step"; }; then
   echo "VAL_SEED: $val_seed is a training city simulated with FRAMES=$frames STEP=$step; VAL_FRAMES=$val_frames VAL_STEP=$val_step would simulate its sessions again over the training scans" >&2
   exit 2
 fi

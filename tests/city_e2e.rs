@@ -614,7 +614,7 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
 
     // (VAL_FRAMES, VAL_STEP: the validation city is a training city here, whose scans they would
     // overwrite)
-    let bad: [(&str, &str); 12] = [
+    let bad: [(&str, &str); 14] = [
         ("LOSS", "contrastive"),
         ("VAL_EVERY", "0"),
         ("DISTANCE", "cosine"),
@@ -625,6 +625,8 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
         ("SIM_JOBS", "0"),
         ("VAL_FRAMES", "100"),
         ("VAL_STEP", "3"),
+        ("STEP", "0"),
+        ("FRAMES", "1.5"),
         ("SCANS", "voxels"),
         ("LATERAL_SHIFT", "4"),
     ];
