@@ -4,7 +4,7 @@
 #   docker compose -f docker/compose.yaml --profile cluster up postgres node-a node-b
 # Weights: mount a checkpoint and set OVERLAPD_WEIGHTS=/weights/model.pth.tar, or use random:SEED
 # for a dry run (untrained). Without weights only the descriptor endpoints work.
-# OVERLAPD_PRECISION=bf16 computes the network's products in bf16 (a CPU with AVX512-BF16).
+# OVERLAPD_PRECISION=bf16 computes the network's products in bf16 (faster on a CPU with AVX512-BF16, emulated elsewhere).
 #
 # Ports are published on 127.0.0.1 only: overlapd has no authentication or TLS yet, so it is not
 # exposed beyond this machine by default. To serve other machines, put it behind a reverse proxy

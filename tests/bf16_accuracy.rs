@@ -1,7 +1,7 @@
 //! `--precision bf16`'s accuracy contract against the reference's f32 outputs in ../shared/golden:
 //! every golden descriptor within 4e-3 max abs of the f32 one and at cosine >= 0.9999, for random
 //! and checkpoint weights, both variants and batches; and the fingerprint keeps the two apart.
-//! Needs a CPU with AVX512-BF16: elsewhere these tests fail, saying what the CPU lacks.
+//! On every CPU: natively where it has AVX512-BF16, emulated elsewhere (the same sums).
 
 mod common;
 use common::*;
@@ -14,10 +14,7 @@ fn pre(sensor: SensorProfile) -> Preprocess {
 
 fn bf16_model(weights: &str, sensor: SensorProfile) -> Model {
     let m = Model::load(&WeightsSpec::parse(weights).unwrap(), pre(sensor)).unwrap();
-    match m.with_precision(Precision::Bf16) {
-        Ok(m) => m,
-        Err(e) => panic!("bf16 needs AVX512-BF16 on this CPU: {e}"),
-    }
+    m.with_precision(Precision::Bf16)
 }
 
 /// Max abs difference and the smallest cosine over the descriptors (rows of 256).

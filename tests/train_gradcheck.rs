@@ -16,13 +16,10 @@ fn lcg(seed: &mut u64) -> f32 {
     (*seed >> 40) as f32 / (1u64 << 24) as f32
 }
 
-/// f32, and bf16 where this CPU runs its products.
+/// f32 and bf16 (bf16 natively where this CPU has AVX512-BF16, emulated elsewhere).
 fn precisions() -> Vec<overlapd::model::Precision> {
-    let mut p = vec![overlapd::model::Precision::F32];
-    if overlapd::model::kernels::bf16::check().is_ok() {
-        p.push(overlapd::model::Precision::Bf16);
-    }
-    p
+    eprintln!("bf16 on this CPU: {}", overlapd::model::kernels::bf16::Backend::detect().name());
+    vec![overlapd::model::Precision::F32, overlapd::model::Precision::Bf16]
 }
 
 fn check(variant: Variant, h: usize) {

@@ -23,8 +23,8 @@ pub struct Args {
     /// Also time one training step (13 images: forward, backward, Adam), as anchors.py times PyTorch's.
     #[arg(long)]
     pub train: bool,
-    /// The products' arithmetic: f32 (the reference's) or bf16 (bf16 operands, f32 sums; needs
-    /// AVX512-BF16).
+    /// The products' arithmetic: f32 (the reference's) or bf16 (bf16 operands, f32 sums; native
+    /// on AVX512-BF16, emulated elsewhere).
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     pub precision: Precision,
 }
@@ -149,8 +149,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
     let threads = rayon::current_num_threads();
     let pre = Preprocess::default();
-    let model =
-        Model::load(&WeightsSpec::Random { seed: 7, variant: None }, pre.clone())?.with_precision(a.precision)?;
+    let model = Model::load(&WeightsSpec::Random { seed: 7, variant: None }, pre.clone())?.with_precision(a.precision);
     let bytes = synthetic_scan_bytes();
     let limits = scan::DecodeLimits::default();
     let projection_ms = median_ms(a.reps * 2, || {

@@ -12,7 +12,7 @@ pub struct Args {
     #[command(flatten)]
     pub pre: PreprocessArgs,
     /// The products' arithmetic: f32 (the reference's, the default) or bf16 (bf16 operands,
-    /// f32 sums, on AVX512-BF16: faster, descriptors within 4e-3 of f32's). The fingerprint
+    /// f32 sums: faster on AVX512-BF16, emulated elsewhere; descriptors within 4e-3 of f32's). The fingerprint
     /// records it, so a map never mixes the two.
     #[arg(long, value_enum, env = "OVERLAPD_PRECISION", default_value_t = Precision::F32)]
     pub precision: Precision,
@@ -31,7 +31,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
     let pre = a.pre.preprocess()?;
     let limits = a.pre.limits();
-    let model = Model::load(&WeightsSpec::parse(&a.weights)?, pre)?.with_precision(a.precision)?;
+    let model = Model::load(&WeightsSpec::parse(&a.weights)?, pre)?.with_precision(a.precision);
     tracing::info!(fingerprint = %model.fingerprint, "model loaded");
     let pb = super::common::progress(a.scans.len() as u64, "describe");
     let paths: Vec<&std::path::Path> = a.scans.iter().map(|p| p.as_path()).collect();

@@ -23,7 +23,7 @@ pub struct Args {
     #[command(flatten)]
     pub pre: PreprocessArgs,
     /// The products' arithmetic: f32 (the reference's, the default) or bf16 (bf16 operands,
-    /// f32 sums, on AVX512-BF16: faster, descriptors within 4e-3 of f32's). The fingerprint
+    /// f32 sums: faster on AVX512-BF16, emulated elsewhere; descriptors within 4e-3 of f32's). The fingerprint
     /// records it, so a map never mixes the two.
     #[arg(long, value_enum, env = "OVERLAPD_PRECISION", default_value_t = overlapd::model::Precision::F32)]
     pub precision: overlapd::model::Precision,
@@ -268,7 +268,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         (_, Some(_)) if a.query_seq.is_some() && a.weights.is_none() => {
             anyhow::bail!("--query-seq needs --weights to describe the query scans")
         }
-        (Some(w), _) => Some(Model::load(&WeightsSpec::parse(w)?, pre.clone())?.with_precision(a.precision)?),
+        (Some(w), _) => Some(Model::load(&WeightsSpec::parse(w)?, pre.clone())?.with_precision(a.precision)),
         (None, Some(_)) => None,
         (None, None) => {
             anyhow::bail!("give --weights FILE|random:SEED, or --descriptors FILE.npy from `overlapd describe`")

@@ -32,7 +32,7 @@ pub struct Args {
     #[arg(long, env = "OVERLAPD_WEIGHTS")]
     pub weights: Option<String>,
     /// The products' arithmetic: f32 (the reference's) or bf16 (bf16 operands,
-    /// f32 sums, on AVX512-BF16: faster, descriptors within 4e-3 of f32's). The fingerprint
+    /// f32 sums: faster on AVX512-BF16, emulated elsewhere; descriptors within 4e-3 of f32's). The fingerprint
     /// records it, so a map never mixes the two.
     /// [default: f32]
     #[arg(long, value_enum, env = "OVERLAPD_PRECISION")]
@@ -131,7 +131,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let model = match a.weights.clone().or(f.weights).filter(|w| !w.trim().is_empty()) {
         Some(w) => {
             let m = Model::load(&WeightsSpec::parse(&w)?, pre)?
-                .with_precision(a.precision.or(f.precision).unwrap_or_default())?;
+                .with_precision(a.precision.or(f.precision).unwrap_or_default());
             tracing::info!(fingerprint = %m.fingerprint, "model loaded");
             Some(m)
         }

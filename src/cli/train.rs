@@ -115,9 +115,9 @@ pub struct Args {
     #[arg(long, default_value = "none", value_parser = ["none", "kmeans"])]
     pub vlad_init: String,
     /// The products' arithmetic, forward and backward: f32 (the reference's, the default), bf16
-    /// (bf16 operands, f32 sums, on AVX512-BF16; the weights, gradients, Adam and every
-    /// elementwise step stay f32, as PyTorch's bf16 autocast trains), or auto (bf16 where this
-    /// CPU has AVX512-BF16, else f32). The validation runs in it too. Part of a checkpoint's
+    /// (bf16 operands, f32 sums, native on AVX512-BF16 and emulated elsewhere, slower than
+    /// f32 there; the weights, gradients, Adam and every elementwise step stay f32, as
+    /// PyTorch's bf16 autocast trains), or auto (bf16 where this CPU has AVX512-BF16, else f32). The validation runs in it too. Part of a checkpoint's
     /// settings (the one chosen, under auto): a resumed run keeps it.
     #[arg(long, value_enum, default_value_t = TrainPrecision::F32)]
     pub precision: TrainPrecision,
@@ -851,7 +851,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     // only when not f32, so that earlier checkpoints resume unchanged
     if precision != overlapd::model::Precision::F32 {
-        precision.check().map_err(|why| anyhow::anyhow!("--precision {precision}: {why}"))?;
+        if let Err(why) = overlapd::model::kernels::bf16::native() {
+            eprintln!("--precision {precision}: emulated in f32 arithmetic ({why}): the same steps as on a CPU that has them, slower than f32");
+        }
         settings["precision"] = precision.name().into();
     }
     // the columns a step sees are part of the draws: a resumed run keeps them
@@ -1239,8 +1241,9 @@ fn write_log(out: &Path, log: &TrainLog) -> anyhow::Result<()> {
 pub enum TrainPrecision {
     /// f32 operands and sums (faer): the reference's arithmetic, and every parity test's
     F32,
-    /// bf16 operands, f32 sums (AVX512-BF16), as PyTorch's bf16 autocast computes its products;
-    /// everything else (softmax, LayerNorm, the normalizations, NetVLAD's last product) in f32
+    /// bf16 operands, f32 sums (native on AVX512-BF16, emulated elsewhere), as PyTorch's bf16
+    /// autocast computes its products; everything else (softmax, LayerNorm, the normalizations,
+    /// NetVLAD's last product) in f32
     Bf16,
     /// bf16 where this CPU has AVX512-BF16 (and AVX512F, BW, DQ), f32 elsewhere
     Auto,

@@ -79,13 +79,20 @@ impl Model {
     }
 
     /// The model computing its products in `precision`: its fingerprint records it, so maps
-    /// never mix descriptors of two precisions. Fails, naming what is missing, on a CPU that
-    /// cannot run it.
-    pub fn with_precision(mut self, precision: Precision) -> Result<Model> {
-        precision.check().map_err(|why| Error::invalid(format!("--precision {precision}"), why))?;
+    /// never mix descriptors of two precisions. bf16 runs on every CPU, with the same
+    /// descriptors; where the CPU lacks AVX512-BF16 it is emulated, slower than f32, and a
+    /// warning says so.
+    pub fn with_precision(mut self, precision: Precision) -> Model {
+        if precision == Precision::Bf16 {
+            if let Err(why) = kernels::bf16::native() {
+                tracing::warn!(
+                    "bf16 products emulated in f32 arithmetic: {why}; the same descriptors as on a CPU that has them, slower than f32"
+                );
+            }
+        }
         self.network.precision = precision;
         self.fingerprint.precision = precision;
-        Ok(self)
+        self
     }
 
     /// Descriptors of preprocessed images (each `sensor.height x sensor.width`), in order,

@@ -1,18 +1,21 @@
 //! The bf16 matrix product: `dst (+)= alpha * a @ b` with bf16 operands and f32 accumulation,
-//! as PyTorch's bf16 autocast computes its products, on AVX512-BF16 (`vdpbf16ps`: 16 lanes, each
-//! the sum of two bf16 products added to an f32). Operands are f32 views of any strides; they are
-//! rounded to bf16 (nearest, ties to even) while they are packed.
+//! as PyTorch's bf16 autocast computes its products. Operands are f32 views of any strides; they
+//! are rounded to bf16 (nearest, ties to even) while they are packed.
+//!
+//! On AVX512-BF16 the sums are `vdpbf16ps`'s (16 lanes, each the sum of two bf16 products added
+//! to an f32, the odd one first, rounded after each). Every other CPU runs the same arithmetic
+//! in f32 ([`Backend`]): a product of two bf16 is exact in f32, so a fused multiply-add of it is
+//! `vdpbf16ps`'s step, and the pair's two are added in its order; the same bits, denormals aside
+//! (`vdpbf16ps` flushes them to zero, the emulation keeps them). So a map's bf16 descriptors do
+//! not depend on which CPU computed them; only the speed does.
 //!
 //! The layout is BLIS's: `b` is packed once into panels of [`NR`] columns in which each lane holds
 //! the pair of rows `2p, 2p + 1` of one column (`vdpbf16ps`'s pairs), blocks of `a` of [`MC`] rows
 //! and [`KC`] row pairs are packed per task into micro-panels of [`MR`] rows, and an `MR x NR`
-//! micro-kernel keeps its tile of `dst` in 16 registers over a block's pairs. Tasks are blocks of
-//! `MC` rows of `dst` (tiles of `MC` rows by [`NC`] columns when there are too few blocks for the
-//! threads) that share the packed `b`, run on rayon with `Par::Rayon`; [`PackedB`] keeps a
-//! packed `b` for several products.
-//!
-//! The CPU must have AVX512F, BW, DQ and AVX512-BF16 ([`check`] names what it lacks); every
-//! entry point checks before it runs any of their instructions.
+//! micro-kernel keeps its tile of `dst` in 16 registers over a block's pairs (the AVX2 one in
+//! four passes of `4 x 16`). Tasks are blocks of `MC` rows of `dst` (tiles of `MC` rows by [`NC`]
+//! columns when there are too few blocks for the threads) that share the packed `b`, run on rayon
+//! with `Par::Rayon`; [`PackedB`] keeps a packed `b` for several products.
 
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -28,8 +31,51 @@ pub const MC: usize = 96;
 /// Columns of a task's tile of `dst`.
 pub const NC: usize = 256;
 
-/// Why this CPU cannot run the bf16 products, or `Ok` when it can.
-pub fn check() -> Result<(), String> {
+/// How this CPU runs the products: every backend computes the same sums ([the module](self)).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    /// `vdpbf16ps` (AVX512-BF16; AVX512F, BW and DQ for the packing).
+    Native,
+    /// The sums in f32 fused multiply-adds on AVX2 and FMA.
+    Avx2,
+    /// The same in portable code (`f32::mul_add`), for any other CPU.
+    Portable,
+}
+
+impl Backend {
+    /// The fastest this CPU runs.
+    pub fn detect() -> Backend {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if native().is_ok() {
+                return Backend::Native;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                return Backend::Avx2;
+            }
+        }
+        Backend::Portable
+    }
+
+    /// Every backend this CPU runs, the fastest first.
+    pub fn available() -> Vec<Backend> {
+        let all = [Backend::Native, Backend::Avx2, Backend::Portable];
+        let first = all.iter().position(|&b| b == Backend::detect()).expect("detect() is one of them");
+        all[first..].to_vec()
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Native => "avx512-bf16",
+            Backend::Avx2 => "avx2 (emulated)",
+            Backend::Portable => "portable (emulated)",
+        }
+    }
+}
+
+/// Whether this CPU has the bf16 instructions (`Ok`), or what it lacks: elsewhere the products are
+/// emulated in f32 arithmetic, the same sums, slower than f32's products.
+pub fn native() -> Result<(), String> {
     #[cfg(target_arch = "x86_64")]
     {
         let mut missing = Vec::new();
@@ -49,14 +95,14 @@ pub fn check() -> Result<(), String> {
             Ok(())
         } else {
             Err(format!(
-                "this CPU lacks {} (bf16 products need AVX512F, BW, DQ and AVX512-BF16; AMX tiles are not used)",
+                "this CPU lacks {} (native bf16 products need AVX512F, BW, DQ and AVX512-BF16; AMX tiles are not used)",
                 missing.join(", ")
             ))
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        Err("bf16 products need an x86-64 CPU with AVX512-BF16".into())
+        Err("native bf16 products need an x86-64 CPU with AVX512-BF16".into())
     }
 }
 
@@ -88,10 +134,27 @@ unsafe impl Sync for Dst {}
 
 /// `dst (+)= alpha * a @ b` in bf16 products with f32 sums: `Accum::Replace` overwrites `dst`,
 /// `Accum::Add` adds to it, as faer's `matmul`. `par` as faer's (`Par::Seq`: this thread only).
+/// On this CPU's fastest [`Backend`].
 ///
 /// # Panics
-/// When the shapes do not agree, or when the CPU cannot run the products ([`check`]).
+/// When the shapes do not agree.
 pub fn matmul(dst: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>, alpha: f32, par: Par) {
+    matmul_on(Backend::detect(), dst, accum, a, b, alpha, par)
+}
+
+/// [`matmul`] on `backend` (the backends' sums are the same: tests compare them).
+///
+/// # Panics
+/// When the shapes do not agree, or when this CPU cannot run `backend` ([`Backend::available`]).
+pub fn matmul_on(
+    backend: Backend,
+    dst: MatMut<'_, f32>,
+    accum: Accum,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    alpha: f32,
+    par: Par,
+) {
     let (m, n, k) = (dst.nrows(), dst.ncols(), a.ncols());
     assert!(
         a.nrows() == m && b.nrows() == k && b.ncols() == n,
@@ -101,9 +164,11 @@ pub fn matmul(dst: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef<
         b.nrows(),
         b.ncols()
     );
-    if let Err(why) = check() {
-        panic!("bf16 matmul: {why}");
-    }
+    assert!(
+        Backend::available().contains(&backend),
+        "bf16 matmul: this CPU cannot run the {} products",
+        backend.name()
+    );
     if m == 0 || n == 0 {
         return;
     }
@@ -114,7 +179,7 @@ pub fn matmul(dst: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef<
     // product is computed as `dst^T = b^T a^T`, which packs the larger one as the row-major `b`.
     // Each value of dst is the same sum of the same bf16 pairs in the same order either way.
     if m > n && a.row_stride() == 1 && a.col_stride() != 1 && b.col_stride() == 1 && b.row_stride() != 1 {
-        return matmul(dst.transpose_mut(), accum, b.transpose(), a.transpose(), alpha, par);
+        return matmul_on(backend, dst.transpose_mut(), accum, b.transpose(), a.transpose(), alpha, par);
     }
     let d = Dst { ptr: dst.as_ptr_mut(), rs: dst.row_stride(), cs: dst.col_stride() };
     if k == 0 {
@@ -132,8 +197,8 @@ pub fn matmul(dst: MatMut<'_, f32>, accum: Accum, a: MatRef<'_, f32>, b: MatRef<
     let threads = threads_of(par);
     // b packed once: panel j, then row pair p, then NR columns of two bf16 each
     with_buffer(&PACKED_B, n.div_ceil(NR) * kp * NR, |bp| {
-        pack_b(b, kp, threads, bp);
-        products(d, accum, a, bp, (m, n, kp), alpha, threads);
+        pack_b(backend, b, kp, threads, bp);
+        products(backend, d, accum, a, bp, (m, n, kp), alpha, threads);
     });
 }
 
@@ -146,8 +211,8 @@ fn threads_of(par: Par) -> usize {
 }
 
 /// Packs all of `b` into `bp` (`panels * kp * NR` values).
-fn pack_b(b: MatRef<'_, f32>, kp: usize, threads: usize, bp: &mut [u32]) {
-    let pack_panel = |(jp, out): (usize, &mut [u32])| pack_b_panel(b, jp * NR, kp, out);
+fn pack_b(be: Backend, b: MatRef<'_, f32>, kp: usize, threads: usize, bp: &mut [u32]) {
+    let pack_panel = |(jp, out): (usize, &mut [u32])| pack_b_panel(be, b, jp * NR, kp, out);
     if threads > 1 && (b.nrows() * b.ncols()) >= 1 << 16 {
         bp.par_chunks_mut(kp * NR).enumerate().for_each(pack_panel);
     } else {
@@ -161,24 +226,20 @@ pub struct PackedB {
     data: Vec<u32>,
     k: usize,
     n: usize,
+    backend: Backend,
 }
 
 impl PackedB {
-    /// Packs `b` on this thread.
-    ///
-    /// # Panics
-    /// When the CPU cannot run the products ([`check`]).
+    /// Packs `b` on this thread, for this CPU's fastest [`Backend`].
     pub fn new(b: MatRef<'_, f32>) -> PackedB {
-        if let Err(why) = check() {
-            panic!("bf16 PackedB: {why}");
-        }
+        let backend = Backend::detect();
         let (k, n) = (b.nrows(), b.ncols());
         let kp = k.div_ceil(2);
         let mut data = vec![0u32; n.div_ceil(NR) * kp * NR];
         if k > 0 {
-            pack_b(b, kp, 1, &mut data);
+            pack_b(backend, b, kp, 1, &mut data);
         }
-        PackedB { data, k, n }
+        PackedB { data, k, n, backend }
     }
 
     /// `dst (+)= alpha * a @ self`, as [`matmul`] with this `b`.
@@ -193,10 +254,10 @@ impl PackedB {
         );
         if m == 0 || n == 0 || k == 0 {
             // the empty and k = 0 cases as matmul has them
-            return matmul(dst, accum, a, MatRef::from_row_major_slice(&[], k, n), alpha, par);
+            return matmul_on(self.backend, dst, accum, a, MatRef::from_row_major_slice(&[], k, n), alpha, par);
         }
         let d = Dst { ptr: dst.as_ptr_mut(), rs: dst.row_stride(), cs: dst.col_stride() };
-        products(d, accum, a, &self.data, (m, n, k.div_ceil(2)), alpha, threads_of(par));
+        products(self.backend, d, accum, a, &self.data, (m, n, k.div_ceil(2)), alpha, threads_of(par));
     }
 }
 
@@ -231,7 +292,9 @@ fn with_buffer<R>(
 
 /// The products over the packed `b` (`bp`): tasks of `MC` rows (and, when there are too few
 /// for the threads, `NC` columns), each packing its own blocks of `a`.
+#[allow(clippy::too_many_arguments)]
 fn products(
+    be: Backend,
     d: Dst,
     accum: Accum,
     a: MatRef<'_, f32>,
@@ -249,7 +312,7 @@ fn products(
         let (i0, j0) = (ib * MC, jb * nc_task);
         let (mc, nc) = ((m - i0).min(MC), (n - j0).min(nc_task));
         with_buffer(&PACKED_A, mc.div_ceil(MR) * MR * KC.min(kp), |ap| {
-            block_products(d, accum, a, bp, ap, (i0, j0, mc, nc, kp), alpha)
+            block_products(be, d, accum, a, bp, ap, (i0, j0, mc, nc, kp), alpha)
         });
     };
     let tasks = row_blocks * col_blocks;
@@ -261,7 +324,9 @@ fn products(
 }
 
 /// One task: rows `i0 .. i0 + mc` by columns `j0 .. j0 + nc` of `dst`, over every row pair.
+#[allow(clippy::too_many_arguments)]
 fn block_products(
+    be: Backend,
     d: Dst,
     accum: Accum,
     a: MatRef<'_, f32>,
@@ -273,7 +338,7 @@ fn block_products(
     let mut pc = 0;
     while pc < kp {
         let kc = (kp - pc).min(KC);
-        let (ars, aps) = pack_a_block(a, i0, mc, pc, kc, ap);
+        let (ars, aps) = pack_a_block(be, a, i0, mc, pc, kc, ap);
         let first = pc == 0;
         let replace = first && matches!(accum, Accum::Replace);
         for jr in (0..nc).step_by(NR) {
@@ -284,20 +349,14 @@ fn block_products(
                 let apanel = &ap[(ir / MR) * MR * kc..(ir / MR + 1) * MR * kc];
                 let rows = (mc - ir).min(MR);
                 if rows == MR && cols == NR && d.cs == 1 {
-                    // SAFETY: check() passed in matmul; the panels hold kc pairs of MR rows
-                    // and NR columns, (ars, aps) address pair (r, p) inside the A panel, and
-                    // the full tile at (i0 + ir, j0 + jr) is inside dst, written by this
-                    // task alone.
+                    // SAFETY: matmul_on checked that this CPU runs `be`; the panels hold kc
+                    // pairs of MR rows and NR columns, (ars, aps) address pair (r, p) inside the
+                    // A panel, and the full tile at (i0 + ir, j0 + jr) is inside dst, written by
+                    // this task alone.
                     unsafe {
                         let out = d.ptr.offset((i0 + ir) as isize * d.rs + (j0 + jr) as isize);
-                        kernel(
-                            kc,
-                            apanel.as_ptr(),
-                            ars,
-                            aps,
-                            bpanel.as_ptr(),
-                            Out { ptr: out, rs: d.rs, alpha, replace },
-                        )
+                        let out = Out { ptr: out, rs: d.rs, alpha, replace };
+                        kernel(be, kc, apanel.as_ptr(), ars, aps, bpanel.as_ptr(), out)
                     };
                 } else {
                     let mut tile = [[0f32; NR]; MR];
@@ -305,10 +364,10 @@ fn block_products(
                     unsafe {
                         let out =
                             Out { ptr: tile.as_mut_ptr() as *mut f32, rs: NR as isize, alpha: 1.0, replace: true };
-                        kernel(kc, apanel.as_ptr(), ars, aps, bpanel.as_ptr(), out)
+                        kernel(be, kc, apanel.as_ptr(), ars, aps, bpanel.as_ptr(), out)
                     };
                     // SAFETY: the tile's rows and columns are inside dst, and no other task writes them.
-                    unsafe { merge(d, i0 + ir, j0 + jr, rows, cols, &tile, alpha, replace) };
+                    unsafe { merge(be, d, i0 + ir, j0 + jr, rows, cols, &tile, alpha, replace) };
                 }
             }
         }
@@ -318,19 +377,19 @@ fn block_products(
 
 /// Packs columns `j0 .. j0 + NR` of `b` (zero past its end): for each row pair `p`, `NR` lanes
 /// `(b[2p, j], b[2p + 1, j])`, the low half the even row.
-fn pack_b_panel(b: MatRef<'_, f32>, j0: usize, kp: usize, out: &mut [u32]) {
+fn pack_b_panel(be: Backend, b: MatRef<'_, f32>, j0: usize, kp: usize, out: &mut [u32]) {
     let (k, n) = (b.nrows(), b.ncols());
     let cols = (n - j0).min(NR);
     let (ptr, rs, cs) = (b.as_ptr(), b.row_stride(), b.col_stride());
     if cs == 1 && cols == NR {
         for p in 0..kp {
             let (i0, i1) = (2 * p, 2 * p + 1);
-            // SAFETY: NR values from (i, j0) on are inside row i < k of b's view; both callers
-            // (matmul, PackedB::new) passed check(); out holds kp * NR values.
+            // SAFETY: NR values from (i, j0) on are inside row i < k of b's view; out holds
+            // kp * NR values; both callers (matmul_on, PackedB::new) run a backend this CPU has.
             unsafe {
                 let r0 = ptr.offset(i0 as isize * rs + j0 as isize);
                 let r1 = if i1 < k { Some(ptr.offset(i1 as isize * rs + j0 as isize)) } else { None };
-                simd::interleave_rows(r0, r1, out.as_mut_ptr().add(p * NR));
+                simd::interleave_rows(be, r0, r1, out.as_mut_ptr().add(p * NR));
             }
         }
         return;
@@ -341,7 +400,7 @@ fn pack_b_panel(b: MatRef<'_, f32>, j0: usize, kp: usize, out: &mut [u32]) {
         for j in 0..cols {
             // SAFETY: k values down column j0 + j < n are inside b's view.
             let col = unsafe { std::slice::from_raw_parts(ptr.offset((j0 + j) as isize * cs), k) };
-            simd::pairs(col, &mut pairs);
+            simd::pairs(be, col, &mut pairs);
             for (p, &v) in pairs.iter().enumerate() {
                 out[p * NR + j] = v;
             }
@@ -369,7 +428,15 @@ fn pack_b_panel(b: MatRef<'_, f32>, j0: usize, kp: usize, out: &mut [u32]) {
 /// rows (zero past `a`'s end) of pairs `(a[i, 2p], a[i, 2p + 1])`, and returns where pair
 /// `(r, p)` of a panel is, `r * ars + p * aps`: row by row when `a`'s rows are contiguous
 /// (`(kc, 1)`), else pair by pair (`(1, MR)`).
-fn pack_a_block(a: MatRef<'_, f32>, i0: usize, mc: usize, pc: usize, kc: usize, out: &mut [u32]) -> (usize, usize) {
+fn pack_a_block(
+    be: Backend,
+    a: MatRef<'_, f32>,
+    i0: usize,
+    mc: usize,
+    pc: usize,
+    kc: usize,
+    out: &mut [u32],
+) -> (usize, usize) {
     let (m, k) = (a.nrows(), a.ncols());
     let (ptr, rs, cs) = (a.as_ptr(), a.row_stride(), a.col_stride());
     let (k0, k1) = (2 * pc, (2 * (pc + kc)).min(k));
@@ -389,7 +456,7 @@ fn pack_a_block(a: MatRef<'_, f32>, i0: usize, mc: usize, pc: usize, kc: usize, 
                         // SAFETY: values k0 .. k1 of row i are inside a's view.
                         let row =
                             unsafe { std::slice::from_raw_parts(ptr.offset(i as isize * rs + k0 as isize), k1 - k0) };
-                        simd::pairs(row, dst);
+                        simd::pairs(be, row, dst);
                     }
                     None => dst.fill(0),
                 }
@@ -404,10 +471,10 @@ fn pack_a_block(a: MatRef<'_, f32>, i0: usize, mc: usize, pc: usize, kc: usize, 
             let mut p = 0;
             while p + 2 <= kc && k0 + 2 * p + 4 <= k1 {
                 // SAFETY: columns k0 + 2p .. + 4 < k of rows first .. first + MR are inside a's
-                // view; the panel holds kc * MR values; check() passed in matmul.
+                // view; the panel holds kc * MR values; matmul_on checked the backend.
                 unsafe {
                     let col = |c: usize| ptr.offset(first as isize + (k0 + 2 * p + c) as isize * cs);
-                    simd::interleave_cols8([col(0), col(1), col(2), col(3)], panel.as_mut_ptr().add(p * MR));
+                    simd::interleave_cols8(be, [col(0), col(1), col(2), col(3)], panel.as_mut_ptr().add(p * MR));
                 }
                 p += 2;
             }
@@ -444,15 +511,31 @@ struct Out {
     replace: bool,
 }
 
-/// The `MR x NR` micro-kernel: `a_panel @ b_panel` over `kc` row pairs, pair `(r, p)` of the A
-/// panel at `a[r * ars + p * aps]`, merged into `out`.
+/// The `MR x NR` micro-kernel on backend `be`: `a_panel @ b_panel` over `kc` row pairs, pair
+/// `(r, p)` of the A panel at `a[r * ars + p * aps]`, merged into `out`.
 ///
 /// # Safety
-/// The CPU has AVX512F and AVX512-BF16; `a` holds every pair `(r, p)` for `r < MR`, `p < kc`,
-/// `b` points at `kc * NR` values, and `out` at `MR` rows of `NR` values no one else touches.
+/// This CPU runs `be`; `a` holds every pair `(r, p)` for `r < MR`, `p < kc`, `b` points at
+/// `kc * NR` values, and `out` at `MR` rows of `NR` values no one else touches.
+unsafe fn kernel(be: Backend, kc: usize, a: *const u32, ars: usize, aps: usize, b: *const u32, out: Out) {
+    match be {
+        #[cfg(target_arch = "x86_64")]
+        Backend::Native => kernel_native(kc, a, ars, aps, b, out),
+        #[cfg(target_arch = "x86_64")]
+        Backend::Avx2 => kernel_avx2(kc, a, ars, aps, b, out),
+        _ => kernel_portable(kc, a, ars, aps, b, out),
+    }
+}
+
+/// The odd (high) and even (low) bf16 of a packed pair, as f32.
+#[inline(always)]
+fn unpair(v: u32) -> (f32, f32) {
+    (f32::from_bits(v & 0xffff_0000), f32::from_bits(v << 16))
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn kernel(kc: usize, a: *const u32, ars: usize, aps: usize, b: *const u32, out: Out) {
+unsafe fn kernel_native(kc: usize, a: *const u32, ars: usize, aps: usize, b: *const u32, out: Out) {
     use std::arch::x86_64::*;
     let mut c = [[_mm512_setzero_ps(); 2]; MR];
     let rows: [*const u32; MR] = std::array::from_fn(|r| a.add(r * ars));
@@ -481,24 +564,88 @@ unsafe fn kernel(kc: usize, a: *const u32, ars: usize, aps: usize, b: *const u32
     }
 }
 
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel(_: usize, _: *const u32, _: usize, _: usize, _: *const u32, _: Out) {
-    unreachable!("check() refuses every CPU but x86-64 with AVX512-BF16")
+/// `vdpbf16ps`'s sums on AVX2: per lane and pair, `c = fma(a_odd, b_odd, c)` then
+/// `c = fma(a_even, b_even, c)` (each product exact in f32: `vdpbf16ps`'s two roundings). Sixteen
+/// registers hold a `4 x 16` quarter of the tile, so the tile takes four passes over the pairs.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_avx2(kc: usize, a: *const u32, ars: usize, aps: usize, b: *const u32, out: Out) {
+    use std::arch::x86_64::*;
+    let high = _mm256_set1_epi32(0xffff_0000u32 as i32);
+    let al = _mm256_set1_ps(out.alpha);
+    for r0 in [0, 4] {
+        let rows: [*const u32; 4] = std::array::from_fn(|r| a.add((r0 + r) * ars));
+        for j0 in [0, 16] {
+            let mut c = [[_mm256_setzero_ps(); 2]; 4];
+            for p in 0..kc {
+                let w0 = _mm256_loadu_si256(b.add(p * NR + j0) as *const __m256i);
+                let w1 = _mm256_loadu_si256(b.add(p * NR + j0 + 8) as *const __m256i);
+                let odd =
+                    [_mm256_castsi256_ps(_mm256_and_si256(w0, high)), _mm256_castsi256_ps(_mm256_and_si256(w1, high))];
+                let even = [
+                    _mm256_castsi256_ps(_mm256_slli_epi32::<16>(w0)),
+                    _mm256_castsi256_ps(_mm256_slli_epi32::<16>(w1)),
+                ];
+                let off = p * aps;
+                for (cr, row) in c.iter_mut().zip(&rows) {
+                    let (ao, ae) = unpair(*row.add(off));
+                    let (ao, ae) = (_mm256_set1_ps(ao), _mm256_set1_ps(ae));
+                    cr[0] = _mm256_fmadd_ps(ao, odd[0], cr[0]);
+                    cr[1] = _mm256_fmadd_ps(ao, odd[1], cr[1]);
+                    cr[0] = _mm256_fmadd_ps(ae, even[0], cr[0]);
+                    cr[1] = _mm256_fmadd_ps(ae, even[1], cr[1]);
+                }
+            }
+            for (r, cr) in c.iter().enumerate() {
+                let row = out.ptr.offset((r0 + r) as isize * out.rs).add(j0);
+                for (h, &v) in cr.iter().enumerate() {
+                    let o = if out.replace {
+                        _mm256_mul_ps(al, v)
+                    } else {
+                        _mm256_fmadd_ps(al, v, _mm256_loadu_ps(row.add(8 * h)))
+                    };
+                    _mm256_storeu_ps(row.add(8 * h), o);
+                }
+            }
+        }
+    }
 }
 
-/// The conversions the packing does in bulk.
+/// The same sums as [`kernel_avx2`], in portable code.
+unsafe fn kernel_portable(kc: usize, a: *const u32, ars: usize, aps: usize, b: *const u32, out: Out) {
+    let mut c = [[0f32; NR]; MR];
+    for p in 0..kc {
+        let bp: [(f32, f32); NR] = std::array::from_fn(|j| unpair(*b.add(p * NR + j)));
+        for (r, cr) in c.iter_mut().enumerate() {
+            let (ao, ae) = unpair(*a.add(r * ars + p * aps));
+            for (v, &(bo, be)) in cr.iter_mut().zip(&bp) {
+                *v = ae.mul_add(be, ao.mul_add(bo, *v));
+            }
+        }
+    }
+    for (r, cr) in c.iter().enumerate() {
+        let row = std::slice::from_raw_parts_mut(out.ptr.offset(r as isize * out.rs), NR);
+        for (o, &v) in row.iter_mut().zip(cr) {
+            *o = if out.replace { out.alpha * v } else { out.alpha.mul_add(v, *o) };
+        }
+    }
+}
+
+/// The conversions the packing does in bulk: AVX-512 on the native backend, scalar code (the
+/// same roundings) on the others.
 mod simd {
-    use super::to_bf16_bits;
+    use super::{to_bf16_bits, Backend};
 
     /// `out[p] = (x[2p], x[2p + 1])` as bf16 pairs (the low half the even value), zero past
-    /// `x`'s end. Callers have passed `check()`.
-    pub fn pairs(x: &[f32], out: &mut [u32]) {
+    /// `x`'s end. Callers run a backend this CPU has.
+    pub fn pairs(be: Backend, x: &[f32], out: &mut [u32]) {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: check() passed (the callers are matmul and PackedB::new, through the packing).
-        unsafe {
-            pairs_avx512(x, out)
+        if be == Backend::Native {
+            // SAFETY: the CPU has the native backend's instructions (the callers' contract).
+            unsafe { pairs_avx512(x, out) };
+            return;
         }
-        #[cfg(not(target_arch = "x86_64"))]
+        let _ = be;
         pairs_scalar(x, out)
     }
 
@@ -528,10 +675,22 @@ mod simd {
     /// Lane `j` of `out[0 .. 32]` = `(r0[j], r1[j])` (zero for a missing `r1`).
     ///
     /// # Safety
-    /// `r0` (and `r1`) point at 32 values, `out` at 32; the CPU has AVX512F, BW and BF16.
+    /// `r0` (and `r1`) point at 32 values, `out` at 32; the CPU runs `be`.
+    pub unsafe fn interleave_rows(be: Backend, r0: *const f32, r1: Option<*const f32>, out: *mut u32) {
+        #[cfg(target_arch = "x86_64")]
+        if be == Backend::Native {
+            return interleave_rows_avx512(r0, r1, out);
+        }
+        let _ = be;
+        for j in 0..32 {
+            let hi = r1.map_or(0, |r1| to_bf16_bits(*r1.add(j)) as u32);
+            *out.add(j) = to_bf16_bits(*r0.add(j)) as u32 | hi << 16;
+        }
+    }
+
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-    pub unsafe fn interleave_rows(r0: *const f32, r1: Option<*const f32>, out: *mut u32) {
+    unsafe fn interleave_rows_avx512(r0: *const f32, r1: Option<*const f32>, out: *mut u32) {
         use std::arch::x86_64::*;
         // words 0, 16, 1, 17, ...: even row's value, then the odd row's, per column
         let idx = _mm512_set_epi16(
@@ -553,10 +712,24 @@ mod simd {
     /// two row pairs of eight rows of a matrix stored by columns.
     ///
     /// # Safety
-    /// Each `c[i]` points at 8 values, `out` at 16; the CPU has AVX512F, DQ, BW and BF16.
+    /// Each `c[i]` points at 8 values, `out` at 16; the CPU runs `be`.
+    pub unsafe fn interleave_cols8(be: Backend, c: [*const f32; 4], out: *mut u32) {
+        #[cfg(target_arch = "x86_64")]
+        if be == Backend::Native {
+            return interleave_cols8_avx512(c, out);
+        }
+        let _ = be;
+        for h in 0..2 {
+            for r in 0..8 {
+                let (lo, hi) = (to_bf16_bits(*c[2 * h].add(r)) as u32, to_bf16_bits(*c[2 * h + 1].add(r)) as u32);
+                *out.add(8 * h + r) = lo | hi << 16;
+            }
+        }
+    }
+
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512dq,avx512bw,avx512bf16")]
-    pub unsafe fn interleave_cols8(c: [*const f32; 4], out: *mut u32) {
+    unsafe fn interleave_cols8_avx512(c: [*const f32; 4], out: *mut u32) {
         use std::arch::x86_64::*;
         let idx = _mm512_set_epi16(
             31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4, 19, 3, 18, 2, 17,
@@ -568,26 +741,17 @@ mod simd {
         let v = std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(hi, lo));
         _mm512_storeu_si512(out as *mut _, _mm512_permutexvar_epi16(idx, v));
     }
-
-    #[cfg(not(target_arch = "x86_64"))]
-    pub unsafe fn interleave_cols8(_: [*const f32; 4], _: *mut u32) {
-        unreachable!("check() refuses every CPU but x86-64 with AVX512-BF16")
-    }
-
-    #[cfg(not(target_arch = "x86_64"))]
-    pub unsafe fn interleave_rows(_: *const f32, _: Option<*const f32>, _: *mut u32) {
-        unreachable!("check() refuses every CPU but x86-64 with AVX512-BF16")
-    }
 }
 
-/// `dst[i0 + r, j0 + c] = (replace ? 0 : dst) + alpha * tile[r][c]` for the tile's `rows x cols`.
+/// `dst[i0 + r, j0 + c] = (replace ? 0 : dst) + alpha * tile[r][c]` for the tile's `rows x cols`,
+/// fused, as the micro-kernels' own merge (`vfmadd`): a value has the same bits whether its tile
+/// was whole or cut at dst's edge, and whichever way `matmul` oriented the product.
 ///
 /// # Safety
-/// The block is inside `dst`'s view and no other thread touches it; the CPU has FMA (every
-/// CPU with AVX512F does; `check()` passed).
+/// The block is inside `dst`'s view and no other thread touches it; this CPU runs `be`.
 #[allow(clippy::too_many_arguments)]
-#[cfg_attr(target_arch = "x86_64", target_feature(enable = "fma"))]
 unsafe fn merge(
+    be: Backend,
     d: Dst,
     i0: usize,
     j0: usize,
@@ -597,8 +761,43 @@ unsafe fn merge(
     alpha: f32,
     replace: bool,
 ) {
-    // fused, as the micro-kernel's own merge (`vfmadd`): a value has the same bits whether its
-    // tile was whole or cut at dst's edge, and whichever way `matmul` oriented the product
+    #[cfg(target_arch = "x86_64")]
+    if be != Backend::Portable {
+        // both have FMA (every CPU with AVX512F does), so `mul_add` is one instruction
+        return merge_fma(d, i0, j0, rows, cols, tile, alpha, replace);
+    }
+    let _ = be;
+    merge_any(d, i0, j0, rows, cols, tile, alpha, replace)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "fma")]
+unsafe fn merge_fma(
+    d: Dst,
+    i0: usize,
+    j0: usize,
+    rows: usize,
+    cols: usize,
+    tile: &[[f32; NR]; MR],
+    alpha: f32,
+    replace: bool,
+) {
+    merge_any(d, i0, j0, rows, cols, tile, alpha, replace)
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn merge_any(
+    d: Dst,
+    i0: usize,
+    j0: usize,
+    rows: usize,
+    cols: usize,
+    tile: &[[f32; NR]; MR],
+    alpha: f32,
+    replace: bool,
+) {
     let put = |o: &mut f32, v: f32| *o = if replace { alpha * v } else { alpha.mul_add(v, *o) };
     let at = |r: usize, c: usize| d.ptr.offset((i0 + r) as isize * d.rs + (j0 + c) as isize * d.cs);
     if d.cs == 1 {
@@ -693,9 +892,6 @@ mod tests {
 
     #[test]
     fn products_match_an_f64_reference_on_odd_shapes_and_layouts() {
-        if let Err(why) = check() {
-            panic!("this test needs the bf16 products: {why}");
-        }
         let mut rnd = lcg(3);
         let layouts = [Layout::RowMajor, Layout::ColMajor, Layout::Strided];
         for &(m, n, k) in &[
@@ -729,13 +925,13 @@ mod tests {
                 // SAFETY: the buffers hold every (i, j) at i * rs + j * cs.
                 let a = unsafe { MatRef::from_raw_parts(abuf.as_ptr(), m, k, ars, acs) };
                 let b = unsafe { MatRef::from_raw_parts(bbuf.as_ptr(), k, n, brs, bcs) };
-                for par in [Par::Seq, Par::rayon(2)] {
+                for (be, par) in Backend::available().into_iter().flat_map(|be| [(be, Par::Seq), (be, Par::rayon(2))]) {
                     for accum in [Accum::Replace, Accum::Add] {
                         let start = |i: usize, j: usize| (i + 2 * j) as f32 * 0.01;
                         let (mut dbuf, drs, dcs) = laid_out(m, n, ld, start);
                         // SAFETY: as above, and nothing else holds dbuf.
                         let dst = unsafe { MatMut::from_raw_parts_mut(dbuf.as_mut_ptr(), m, n, drs, dcs) };
-                        matmul(dst, accum, a, b, 0.5, par);
+                        matmul_on(be, dst, accum, a, b, 0.5, par);
                         for i in 0..m {
                             for j in 0..n {
                                 let base = if matches!(accum, Accum::Add) { start(i, j) as f64 } else { 0.0 };
@@ -745,7 +941,7 @@ mod tests {
                                 let tol = 4e-6 * (k as f64).sqrt().max(1.0) + 1e-6 * w.abs();
                                 assert!(
                                     (got - w).abs() <= tol,
-                                    "{m}x{n}x{k} {la:?} {lb:?} -> {ld:?} {par:?} {accum:?} ({i},{j}): {got} vs {w}"
+                                    "{m}x{n}x{k} {be:?} {la:?} {lb:?} -> {ld:?} {par:?} {accum:?} ({i},{j}): {got} vs {w}"
                                 );
                             }
                         }
@@ -765,15 +961,15 @@ mod tests {
     }
 
     /// Every value is the same sum of the same bf16 pairs in the same order whatever the
-    /// operands' and dst's layouts, the threads, and whether `matmul` computes `dst^T = b^T a^T`
-    /// or cuts a tile at dst's edge: the same bits, which training's reproducibility rests on.
+    /// operands' and dst's layouts, the threads, whether `matmul` computes `dst^T = b^T a^T` or
+    /// cuts a tile at dst's edge, and the backend (`vdpbf16ps` or its emulation: every one this
+    /// CPU runs): the same bits, which training's reproducibility and a map's descriptors rest on.
     #[test]
     fn every_layout_and_split_gives_the_same_bits() {
-        if let Err(why) = check() {
-            panic!("this test needs the bf16 products: {why}");
-        }
         let mut rnd = lcg(21);
         let layouts = [Layout::RowMajor, Layout::ColMajor, Layout::Strided];
+        let backends = Backend::available();
+        eprintln!("bf16 backends on this CPU: {backends:?}");
         for &(m, n, k) in &[(130, 40, 1031), (40, 130, 515), (97, 33, 64), (9, 300, 7)] {
             let av: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
             let bv: Vec<f32> = (0..k * n).map(|_| rnd()).collect();
@@ -787,17 +983,17 @@ mod tests {
                         // SAFETY: the buffers hold every (i, j) at i * rs + j * cs.
                         let a = unsafe { MatRef::from_raw_parts(abuf.as_ptr(), m, k, ars, acs) };
                         let b = unsafe { MatRef::from_raw_parts(bbuf.as_ptr(), k, n, brs, bcs) };
-                        for par in [Par::Seq, Par::rayon(2)] {
+                        for (be, par) in backends.iter().flat_map(|&be| [(be, Par::Seq), (be, Par::rayon(2))]) {
                             let (mut dbuf, drs, dcs) = laid_out(m, n, ld, start);
                             // SAFETY: as above, and nothing else holds dbuf.
                             let dst = unsafe { MatMut::from_raw_parts_mut(dbuf.as_mut_ptr(), m, n, drs, dcs) };
-                            matmul(dst, Accum::Add, a, b, 0.75, par);
+                            matmul_on(be, dst, Accum::Add, a, b, 0.75, par);
                             let bits: Vec<u32> = (0..m * n)
                                 .map(|x| dbuf[(x / n) * drs as usize + (x % n) * dcs as usize].to_bits())
                                 .collect();
                             match &first {
                                 None => first = Some(bits),
-                                Some(f) => assert!(*f == bits, "{m}x{n}x{k} {la:?} {lb:?} -> {ld:?} {par:?}"),
+                                Some(f) => assert!(*f == bits, "{m}x{n}x{k} {be:?} {la:?} {lb:?} -> {ld:?} {par:?}"),
                             }
                         }
                     }
@@ -808,9 +1004,6 @@ mod tests {
 
     #[test]
     fn a_packed_operand_gives_the_products_of_the_unpacked_one() {
-        if let Err(why) = check() {
-            panic!("this test needs the bf16 products: {why}");
-        }
         let mut rnd = lcg(9);
         for &(m, n, k) in &[(128, 900, 64), (37, 64, 901), (5, 3, 1), (4, 7, 0)] {
             let a = Mat::<f32>::from_fn(m, k, |_, _| rnd());
@@ -828,9 +1021,6 @@ mod tests {
 
     #[test]
     fn a_transposed_view_and_a_strided_destination() {
-        if let Err(why) = check() {
-            panic!("this test needs the bf16 products: {why}");
-        }
         let mut rnd = lcg(5);
         let (m, n, k) = (45, 70, 99);
         let at = Mat::<f32>::from_fn(k, m, |_, _| rnd());

@@ -28,8 +28,9 @@ pub enum Precision {
     /// f32 operands and sums (faer): the reference's arithmetic, and every parity test's.
     #[default]
     F32,
-    /// bf16 operands, f32 sums (AVX512-BF16), as PyTorch's bf16 autocast computes its products;
-    /// everything else (softmax, LayerNorm, the normalizations, NetVLAD's last product) in f32.
+    /// bf16 operands, f32 sums, as PyTorch's bf16 autocast computes its products; everything
+    /// else (softmax, LayerNorm, the normalizations, NetVLAD's last product) in f32. Native on
+    /// AVX512-BF16, emulated elsewhere with the same sums.
     Bf16,
 }
 
@@ -41,20 +42,12 @@ impl Precision {
         }
     }
 
-    /// The fastest precision this CPU runs: bf16 where it has AVX512-BF16 (`bf16::check`), f32
-    /// elsewhere.
+    /// The fastest precision this CPU runs: bf16 where it has AVX512-BF16 ([`bf16::native`]),
+    /// f32 elsewhere (bf16's emulation is slower than f32).
     pub fn fastest() -> Precision {
-        match bf16::check() {
+        match bf16::native() {
             Ok(()) => Precision::Bf16,
             Err(_) => Precision::F32,
-        }
-    }
-
-    /// Whether this CPU runs the precision's products; the error says what it lacks.
-    pub fn check(self) -> Result<(), String> {
-        match self {
-            Precision::F32 => Ok(()),
-            Precision::Bf16 => bf16::check(),
         }
     }
 }
