@@ -32,8 +32,10 @@
 #   POS_RADIUS [10]           metres within which another scan is a positive
 #   NEG_RADIUS [20]           metres beyond which another scan of the city is a negative (the
 #                             trainer's --neg-radius; between POS_RADIUS and this, neither)
-#   POSITIVE_GAP [20]         an anchor's paired positive is a revisit: another session's scan,
-#                             or one at least this many frames away in its own (0: any)
+#   POSITIVE_GAP [80 m]       an anchor's paired positive is a revisit: another session's scan,
+#                             or one at least this many frames away in its own (0: any); by
+#                             default the frames of 80 m at STEP, rounded up (20 at STEP=4, 10
+#                             at STEP=8; 20 frames whatever STEP until 2026-12-21)
 #   VLAD_INIT [kmeans]        kmeans: NetVLAD clusters from k-means over the training images'
 #                             features before the first step (the trainer's --vlad-init), which
 #                             keeps the run from sitting at random:7's collapsed start; none:
@@ -114,7 +116,6 @@ scans="${SCANS:-range-images}"
 budget_min="${BUDGET_MIN:-75}"
 pos_radius="${POS_RADIUS:-10}"
 neg_radius="${NEG_RADIUS:-20}"
-positive_gap="${POSITIVE_GAP:-20}"
 vlad_init="${VLAD_INIT:-kmeans}"
 lr="${LR:-1e-4}"
 seed="${SEED:-1}"
@@ -234,6 +235,12 @@ for setting in "STEP=$step" "VAL_STEP=$val_step"; do
     exit 2
   fi
 done
+# the in-session revisit gap: 80 m of frames unless given
+positive_gap="${POSITIVE_GAP:-$(awk -v s="$step" 'BEGIN { g = 80 / s; print (g == int(g)) ? g : int(g) + 1 }')}"
+if ! [[ "$positive_gap" =~ ^[0-9]+$ ]]; then
+  echo "POSITIVE_GAP: $positive_gap is not a whole number of frames" >&2
+  exit 2
+fi
 # whether two settings are the same number (VAL_STEP=4.0 is STEP=4)
 same_number() { awk -v a="$1" -v b="$2" 'BEGIN { exit !(a + 0 == b + 0) }'; }
 if [ "$val_is_training" = 1 ] && ! { same_number "$val_frames" "$frames" && same_number "$val_step" "$step"; }; then

@@ -578,6 +578,7 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     assert_eq!(log["settings"]["loss"], "batch-hard");
     assert_eq!(log["settings"]["batch_places"], 4);
     assert_eq!(log["settings"]["pos_radius"], 10.0);
+    assert_eq!(log["settings"]["positive_gap"], 20, "80 m of frames 4 m apart");
     assert_eq!(log["settings"]["vlad_init"], "kmeans");
     assert_eq!(log["settings"]["lr_decay"], "linear", "a cool-down over the last fifth");
     assert_eq!(log["settings"]["lr_decay_from"], 0.8);
@@ -614,7 +615,7 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
 
     // (VAL_FRAMES, VAL_STEP: the validation city is a training city here, whose scans they would
     // overwrite)
-    let bad: [(&str, &str); 14] = [
+    let bad: [(&str, &str); 15] = [
         ("LOSS", "contrastive"),
         ("VAL_EVERY", "0"),
         ("DISTANCE", "cosine"),
@@ -627,6 +628,7 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
         ("VAL_STEP", "3"),
         ("STEP", "0"),
         ("FRAMES", "1.5"),
+        ("POSITIVE_GAP", "x"),
         ("SCANS", "voxels"),
         ("LATERAL_SHIFT", "4"),
     ];
