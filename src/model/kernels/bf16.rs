@@ -43,25 +43,40 @@ pub enum Backend {
 }
 
 impl Backend {
-    /// The fastest this CPU runs.
+    /// The fastest this CPU runs (found once).
     pub fn detect() -> Backend {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if native().is_ok() {
-                return Backend::Native;
+        static FASTEST: std::sync::OnceLock<Backend> = std::sync::OnceLock::new();
+        *FASTEST.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if native().is_ok() {
+                    return Backend::Native;
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    return Backend::Avx2;
+                }
             }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                return Backend::Avx2;
-            }
+            Backend::Portable
+        })
+    }
+
+    /// Whether this CPU runs this backend: [`Backend::detect`]'s and every slower one (a CPU
+    /// with AVX512F has AVX2 and FMA).
+    pub fn runs(self) -> bool {
+        self.rank() >= Backend::detect().rank()
+    }
+
+    fn rank(self) -> u8 {
+        match self {
+            Backend::Native => 0,
+            Backend::Avx2 => 1,
+            Backend::Portable => 2,
         }
-        Backend::Portable
     }
 
     /// Every backend this CPU runs, the fastest first.
     pub fn available() -> Vec<Backend> {
-        let all = [Backend::Native, Backend::Avx2, Backend::Portable];
-        let first = all.iter().position(|&b| b == Backend::detect()).expect("detect() is one of them");
-        all[first..].to_vec()
+        [Backend::Native, Backend::Avx2, Backend::Portable].into_iter().filter(|b| b.runs()).collect()
     }
 
     pub fn name(self) -> &'static str {
@@ -164,11 +179,7 @@ pub fn matmul_on(
         b.nrows(),
         b.ncols()
     );
-    assert!(
-        Backend::available().contains(&backend),
-        "bf16 matmul: this CPU cannot run the {} products",
-        backend.name()
-    );
+    assert!(backend.runs(), "bf16 matmul: this CPU cannot run the {} products", backend.name());
     if m == 0 || n == 0 {
         return;
     }
