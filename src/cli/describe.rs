@@ -12,8 +12,8 @@ pub struct Args {
     #[command(flatten)]
     pub pre: PreprocessArgs,
     /// The products' arithmetic: f32 (the reference's, the default) or bf16 (bf16 operands,
-    /// f32 sums: faster on AVX512-BF16, emulated elsewhere; descriptors within 4e-3 of f32's). The fingerprint
-    /// records it, so a map never mixes the two.
+    /// f32 sums: faster on AVX512-BF16, emulated elsewhere; descriptors within 4e-3 of f32's).
+    /// The fingerprint records it, so a map never mixes the two.
     #[arg(long, value_enum, env = "OVERLAPD_PRECISION", default_value_t = Precision::F32)]
     pub precision: Precision,
     /// Output `.npy`: N x 256 float32, rows in argument order.

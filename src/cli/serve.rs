@@ -32,8 +32,8 @@ pub struct Args {
     #[arg(long, env = "OVERLAPD_WEIGHTS")]
     pub weights: Option<String>,
     /// The products' arithmetic: f32 (the reference's) or bf16 (bf16 operands,
-    /// f32 sums: faster on AVX512-BF16, emulated elsewhere; descriptors within 4e-3 of f32's). The fingerprint
-    /// records it, so a map never mixes the two.
+    /// f32 sums: faster on AVX512-BF16, emulated elsewhere; descriptors within 4e-3 of f32's).
+    /// The fingerprint records it, so a map never mixes the two.
     /// [default: f32]
     #[arg(long, value_enum, env = "OVERLAPD_PRECISION")]
     pub precision: Option<overlapd::model::Precision>,

@@ -117,8 +117,9 @@ pub struct Args {
     /// The products' arithmetic, forward and backward: f32 (the reference's, the default), bf16
     /// (bf16 operands, f32 sums, native on AVX512-BF16 and emulated elsewhere, slower than
     /// f32 there; the weights, gradients, Adam and every elementwise step stay f32, as
-    /// PyTorch's bf16 autocast trains), or auto (bf16 where this CPU has AVX512-BF16, else f32). The validation runs in it too. Part of a checkpoint's
-    /// settings (the one chosen, under auto): a resumed run keeps it.
+    /// PyTorch's bf16 autocast trains), or auto (bf16 where this CPU has AVX512-BF16, else
+    /// f32). The validation runs in it too. Part of a checkpoint's settings (the one chosen,
+    /// under auto): a resumed run keeps it.
     #[arg(long, value_enum, default_value_t = TrainPrecision::F32)]
     pub precision: TrainPrecision,
     /// Linear learning-rate warm-up over this many steps (0: none).
@@ -851,8 +852,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     // only when not f32, so that earlier checkpoints resume unchanged
     if precision != overlapd::model::Precision::F32 {
-        if let Err(why) = overlapd::model::kernels::bf16::native() {
-            eprintln!("--precision {precision}: emulated in f32 arithmetic ({why}): the same steps as on a CPU that has them, slower than f32");
+        if let Some(warning) = precision.emulation_warning() {
+            eprintln!("--precision {precision}: {warning}");
         }
         settings["precision"] = precision.name().into();
     }

@@ -83,12 +83,8 @@ impl Model {
     /// descriptors; where the CPU lacks AVX512-BF16 it is emulated, slower than f32, and a
     /// warning says so.
     pub fn with_precision(mut self, precision: Precision) -> Model {
-        if precision == Precision::Bf16 {
-            if let Err(why) = kernels::bf16::native() {
-                tracing::warn!(
-                    "bf16 products emulated in f32 arithmetic: {why}; the same descriptors as on a CPU that has them, slower than f32"
-                );
-            }
+        if let Some(warning) = precision.emulation_warning() {
+            tracing::warn!("{warning}");
         }
         self.network.precision = precision;
         self.fingerprint.precision = precision;

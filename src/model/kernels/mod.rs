@@ -50,6 +50,19 @@ impl Precision {
             Err(_) => Precision::F32,
         }
     }
+
+    /// What a user should hear when this precision runs emulated on this CPU (bf16 without
+    /// AVX512-BF16), or `None`.
+    pub fn emulation_warning(self) -> Option<String> {
+        match self {
+            Precision::F32 => None,
+            Precision::Bf16 => bf16::native().err().map(|why| {
+                format!(
+                    "bf16 products emulated in f32 arithmetic: {why}; the same results as on a CPU that has them, slower than f32"
+                )
+            }),
+        }
+    }
 }
 
 impl std::fmt::Display for Precision {
