@@ -137,6 +137,13 @@ pub fn round_bf16(x: f32) -> f32 {
     f32::from_bits((to_bf16_bits(x) as u32) << 16)
 }
 
+/// `lo` and `hi` rounded to bf16 as one packed pair, the low half `lo` (the even row or column):
+/// the lanes `vdpbf16ps` multiplies.
+#[inline(always)]
+fn pair(lo: f32, hi: f32) -> u32 {
+    to_bf16_bits(lo) as u32 | (to_bf16_bits(hi) as u32) << 16
+}
+
 /// A pointer that tasks use for disjoint tiles of `dst`.
 #[derive(Clone, Copy)]
 struct Dst {
@@ -427,9 +434,7 @@ fn pack_b_panel(be: Backend, b: MatRef<'_, f32>, j0: usize, kp: usize, out: &mut
         let row = &mut out[p * NR..(p + 1) * NR];
         let (i0, i1) = (2 * p, 2 * p + 1);
         for (j, v) in row.iter_mut().enumerate().take(cols) {
-            let lo = to_bf16_bits(at(i0, j0 + j)) as u32;
-            let hi = if i1 < k { to_bf16_bits(at(i1, j0 + j)) as u32 } else { 0 };
-            *v = lo | hi << 16;
+            *v = pair(at(i0, j0 + j), if i1 < k { at(i1, j0 + j) } else { 0.0 });
         }
         row[cols..].fill(0);
     }
@@ -452,10 +457,10 @@ fn pack_a_block(
     let (ptr, rs, cs) = (a.as_ptr(), a.row_stride(), a.col_stride());
     let (k0, k1) = (2 * pc, (2 * (pc + kc)).min(k));
     // the bf16 pair (a[i, c], a[i, c + 1]), zero past column k1, read one value at a time
-    let pair = |i: usize, c: usize| {
+    let pair_at = |i: usize, c: usize| {
         // SAFETY: row i < m and columns below k1 <= k are inside a's view.
         let at = |c: usize| if c < k1 { unsafe { *ptr.offset(i as isize * rs + c as isize * cs) } } else { 0.0 };
-        to_bf16_bits(at(c)) as u32 | (to_bf16_bits(at(c + 1)) as u32) << 16
+        pair(at(c), at(c + 1))
     };
     let rows_of = |r: usize| (0..MR).map(move |ii| i0 + r * MR + ii).map(move |i| (i < m && i < i0 + mc).then_some(i));
     if cs == 1 {
@@ -492,7 +497,7 @@ fn pack_a_block(
             for p in p..kc {
                 for ii in 0..MR {
                     let i = first + ii;
-                    panel[p * MR + ii] = pair(i, k0 + 2 * p);
+                    panel[p * MR + ii] = pair_at(i, k0 + 2 * p);
                 }
             }
             continue;
@@ -505,7 +510,7 @@ fn pack_a_block(
                 continue;
             };
             for p in 0..kc {
-                panel[p * MR + ii] = pair(i, k0 + 2 * p);
+                panel[p * MR + ii] = pair_at(i, k0 + 2 * p);
             }
         }
     }
@@ -645,7 +650,7 @@ unsafe fn kernel_portable(kc: usize, a: *const u32, ars: usize, aps: usize, b: *
 /// The conversions the packing does in bulk: AVX-512 on the native backend, scalar code (the
 /// same roundings) on the others.
 mod simd {
-    use super::{to_bf16_bits, Backend};
+    use super::{pair, Backend};
 
     /// `out[p] = (x[2p], x[2p + 1])` as bf16 pairs (the low half the even value), zero past
     /// `x`'s end. Callers run a backend this CPU has.
@@ -662,9 +667,7 @@ mod simd {
 
     fn pairs_scalar(x: &[f32], out: &mut [u32]) {
         for (p, o) in out.iter_mut().enumerate() {
-            let lo = x.get(2 * p).map_or(0, |&v| to_bf16_bits(v) as u32);
-            let hi = x.get(2 * p + 1).map_or(0, |&v| to_bf16_bits(v) as u32);
-            *o = lo | hi << 16;
+            *o = pair(x.get(2 * p).copied().unwrap_or(0.0), x.get(2 * p + 1).copied().unwrap_or(0.0));
         }
     }
 
@@ -694,8 +697,7 @@ mod simd {
         }
         let _ = be;
         for j in 0..32 {
-            let hi = r1.map_or(0, |r1| to_bf16_bits(*r1.add(j)) as u32);
-            *out.add(j) = to_bf16_bits(*r0.add(j)) as u32 | hi << 16;
+            *out.add(j) = pair(*r0.add(j), r1.map_or(0.0, |r1| *r1.add(j)));
         }
     }
 
@@ -732,8 +734,7 @@ mod simd {
         let _ = be;
         for h in 0..2 {
             for r in 0..8 {
-                let (lo, hi) = (to_bf16_bits(*c[2 * h].add(r)) as u32, to_bf16_bits(*c[2 * h + 1].add(r)) as u32);
-                *out.add(8 * h + r) = lo | hi << 16;
+                *out.add(8 * h + r) = pair(*c[2 * h].add(r), *c[2 * h + 1].add(r));
             }
         }
     }
