@@ -680,3 +680,106 @@ fn a_cached_simulation_is_reused_only_for_the_same_drive() {
         assert_eq!(std::fs::read_dir(dir.join("velodyne")).unwrap().count().to_string(), frames);
     }
 }
+
+/// `scripts/eval-heldout.sh`, the held-out check, on one small city of the narrow sensor: its
+/// tables (place recognition beside Scan Context, the failures by direction and lane, loop
+/// closure within session 1, the recognition targets) agree with the evaluations' report.json
+/// files; a rerun reuses them; and it refuses settings it cannot use, naming them.
+#[test]
+fn the_held_out_check_tables_every_target_from_its_reports() {
+    common::golden_dir();
+    let tmp = common::tempdir();
+    let sensor = narrow32_sensor(tmp.path());
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/eval-heldout.sh");
+    let out = tmp.path().join("heldout");
+    let check = |env: &[(&str, &str)], weights: &[&str]| {
+        let mut c = std::process::Command::new("bash");
+        c.arg(&script).arg(&out).args(weights).env("OVERLAPD", env!("CARGO_BIN_EXE_overlapd")).env("SENSOR", &sensor);
+        for (k, v) in [("CITIES", "1001"), ("FRAMES", "200")].iter().chain(env) {
+            c.env(k, v);
+        }
+        c
+    };
+    let weights = ["r7=random:7", "r8=random:8"];
+    let first = check(&[], &weights).output().unwrap();
+    let stderr = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "{stderr}");
+    let table = String::from_utf8_lossy(&first.stdout).into_owned();
+    assert!(stderr.contains("== r8 on city 1001: loop closure within session 1"), "{stderr}");
+
+    // every number in the tables is a report's, read back here
+    let report = |label: &str, what: &str| json(&out.join(format!("eval/{label}/city1001-narrow32{what}/report.json")));
+    let (r7, r8) = (report("r7", ""), report("r8", ""));
+    let (l7, l8) = (report("r7", "-loop"), report("r8", "-loop"));
+    assert_eq!(r7["protocol"], "place recognition");
+    assert_eq!(l7["protocol"], "loop closure");
+    assert_eq!(r7["baseline"]["recall_at_1"], r8["baseline"]["recall_at_1"], "one Scan Context for both");
+    let rows: Vec<Vec<&str>> = table
+        .lines()
+        .filter(|l| l.starts_with("| "))
+        .map(|l| l.trim_matches('|').split(" | ").map(str::trim).collect())
+        .collect();
+    let row = |first: &str, after: &str| {
+        let at = rows.iter().position(|r| r[0].starts_with(after)).unwrap_or_else(|| panic!("{after}: {table}"));
+        rows[at..].iter().find(|r| r[0].starts_with(first)).unwrap_or_else(|| panic!("{first}: {table}")).clone()
+    };
+    let f = |v: &serde_json::Value| format!("{:.3}", v.as_f64().unwrap());
+    let city = row("1001 (", "city");
+    assert_eq!(city[1], f(&r7["baseline"]["recall_at_1"]), "{table}");
+    for (cell, r) in [(&city[2], &r7), (&city[3], &r8)] {
+        let d = &r["by_direction"];
+        assert_eq!(*cell, format!("{} ({}, {})", f(&r["recall_at_1"]), f(&d["recall_at_1_reverse"]), f(&r["auc"])));
+    }
+    let lc = row("1001 (", "loop closure");
+    assert_eq!(lc[0], format!("1001 ({})", l7["num_queries"]));
+    assert_eq!(lc[1], format!("AUC {}, Recall@1 {}", f(&l7["auc"]), f(&l7["recall_at_1"])));
+    assert_eq!(lc[2], format!("AUC {}, Recall@1 {}", f(&l8["auc"]), f(&l8["recall_at_1"])));
+    let header = row("targets", "targets");
+    assert_eq!(
+        header[1..6],
+        [
+            "Recall@1 >= Scan Context",
+            "Recall@1 >= 0.90",
+            "Recall@1 >= random:7 + 0.15",
+            "reverse Recall@1 >= 0.80",
+            "loop closure AUC >= 0.90"
+        ]
+    );
+    let x = |v: &serde_json::Value| v.as_f64().unwrap();
+    for (label, r, l) in [("r7", &r7, &l7), ("r8", &r8, &l8)] {
+        let held = [
+            x(&r["recall_at_1"]) >= x(&r["baseline"]["recall_at_1"]),
+            x(&r["recall_at_1"]) >= 0.90,
+            x(&r["recall_at_1"]) >= x(&r7["recall_at_1"]) + 0.15,
+            x(&r["by_direction"]["recall_at_1_reverse"]) >= 0.80,
+            x(&l["auc"]) >= 0.90,
+        ];
+        let want: Vec<String> = held.iter().map(|h| format!("{} / 1", *h as u8)).collect();
+        let got = row(label, "targets");
+        assert_eq!(got[1..6], want[..], "{label}: {table}");
+        assert_eq!(got[6], if held.iter().all(|h| *h) { "1001" } else { "none" }, "{label}: {table}");
+    }
+
+    // a rerun evaluates nothing again and prints the same tables
+    let again = check(&[], &weights).output().unwrap();
+    assert!(again.status.success());
+    assert!(!String::from_utf8_lossy(&again.stderr).contains("=="), "{}", String::from_utf8_lossy(&again.stderr));
+    assert_eq!(String::from_utf8_lossy(&again.stdout), table);
+
+    let bad: [(&str, &str); 6] = [
+        ("CITIES", "1001 999"),
+        ("FRAMES", "0"),
+        ("STEP", "-2"),
+        ("SENSOR", "velodyne128"),
+        ("LOOP_CLOSURE", "yes"),
+        ("CITIES", "2001x"),
+    ];
+    for (k, v) in bad {
+        let e = fails(&mut check(&[(k, v)], &weights));
+        assert!(e.contains(k) && e.contains(v.split(' ').next_back().unwrap()), "{k}={v}: {e}");
+    }
+    let e = fails(&mut check(&[], &["r7=random:7", "r7=random:8"]));
+    assert!(e.contains("r7") && e.contains("twice"), "{e}");
+    let e = fails(&mut check(&[], &["gone=no-such.safetensors"]));
+    assert!(e.contains("no-such.safetensors"), "{e}");
+}
