@@ -56,17 +56,7 @@ case "$loop_closure" in
     ;;
 esac
 # the simulations' and evaluations' folders say the sensor (none for kitti64), as the recipe's
-case "$sensor" in
-  kitti64) tag="" ;;
-  haomo32) tag="-haomo32" ;;
-  *)
-    if [ ! -f "$sensor" ]; then
-      echo "SENSOR: $sensor is not kitti64, haomo32 or a TOML file" >&2
-      exit 2
-    fi
-    tag="-$(basename "${sensor%.*}")"
-    ;;
-esac
+tag="$(sensor_tag "$sensor")" || exit 2
 for c in $cities; do
   if ! [ "$c" -ge 1000 ] 2>/dev/null; then
     echo "CITIES: $c is not a held-out seed (seeds below 1000 are the training recipe's)" >&2

@@ -11,6 +11,23 @@ overlapd_bin() {
   echo "$bin"
 }
 
+# sensor_tag SENSOR: what the folders of a sensor's simulations and evaluations end in: nothing
+# for kitti64, -haomo32, or -NAME for a profile NAME.toml; fails, naming SENSOR, for anything else.
+sensor_tag() {
+  case "$1" in
+    kitti64) echo "" ;;
+    haomo32) echo "-haomo32" ;;
+    *)
+      if [ ! -f "$1" ]; then
+        echo "SENSOR: $1 is not kitti64, haomo32 or a TOML file" >&2
+        return 2
+      fi
+      local name="${1##*/}"
+      echo "-${name%.*}"
+      ;;
+  esac
+}
+
 # simulate_cached BIN SEED SESSION FRAMES STEP DIR [SIMULATE ARGS...]: `overlapd simulate` into
 # DIR (with any further arguments), unless DIR already holds a finished simulation of this seed,
 # session, FRAMES scans and STEP metres (its simulation.json says so, and velodyne/ holds FRAMES

@@ -203,17 +203,7 @@ case "$choose" in
     exit 2
     ;;
 esac
-case "$sensor" in
-  kitti64) tag="" ;;
-  haomo32) tag="-haomo32" ;;
-  *)
-    if [ ! -f "$sensor" ]; then
-      echo "SENSOR: $sensor is not kitti64, haomo32 or a TOML file" >&2
-      exit 2
-    fi
-    tag="-$(basename "${sensor%.*}")"
-    ;;
-esac
+tag="$(sensor_tag "$sensor")" || exit 2
 val_is_training=0
 for s in $seeds; do
   [ "$s" = "$val_seed" ] && val_is_training=1
