@@ -207,9 +207,9 @@ print("| targets held, of the cities | " + " | ".join(t[0] for t in targets) + "
 print("| --- " * (len(targets) + 2) + "|")
 for l in labels:
     held = [[t[1](l, c) for c in cities] for t in targets]
-    cells = ["%d / %d" % (sum(h is True for h in hs), sum(h is not None for h in hs)) for hs in held]
+    counts = ["%d / %d" % (sum(h is True for h in hs), sum(h is not None for h in hs)) for hs in held]
     every = [c for i, c in enumerate(cities) if all(hs[i] is not False for hs in held)]
-    print("| %s | " % l + " | ".join(cells) + " | %s |" % (" ".join(every) or "none"))
+    print("| %s | " % l + " | ".join(counts) + " | %s |" % (" ".join(every) or "none"))
 if not random7:
     print()
     print("(give random:7 as one of the weights for the target Recall@1 >= random:7 + 0.15)")
