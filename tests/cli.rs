@@ -203,6 +203,15 @@ fn bad_inputs_fail_with_the_input_named() {
             ],
             "random:SEED (for example random:7)",
         ),
+        // a negative number is an option's value, checked by the option's own rule
+        (
+            vec!["simulate".into(), "--out".into(), dir.path().join("sim").into(), "--step".into(), "-1".into()],
+            "--step: must be a positive distance, got -1",
+        ),
+        (
+            vec!["simulate".into(), "--out".into(), dir.path().join("sim").into(), "--frames".into(), "-3".into()],
+            "invalid value '-3' for '--frames <FRAMES>'",
+        ),
     ];
     for (args, want) in cases.into_iter().chain(more) {
         let out = overlapd().args(&args).output().unwrap();

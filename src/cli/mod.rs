@@ -11,7 +11,7 @@ pub mod serve;
 pub mod simulate;
 pub mod train;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 /// overlapd: LiDAR place recognition with OverlapTransformer.
 #[derive(Parser, Debug)]
@@ -19,6 +19,25 @@ use clap::{Parser, Subcommand};
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+}
+
+impl Cli {
+    /// The command line with every option that takes a value also taking a negative number:
+    /// `--step -1` then reaches the option's own check, which names it and the problem
+    /// ("--step: must be a positive distance"), where clap alone would take `-1` for an
+    /// unknown flag and suggest `--step=-1`.
+    pub fn command_line() -> clap::Command {
+        Self::command().mut_subcommands(|s| {
+            s.mut_args(|a| if a.get_action().takes_values() { a.allow_negative_numbers(true) } else { a })
+        })
+    }
+
+    /// Parses the process's arguments ([`Cli::command_line`]); exits with clap's usage
+    /// message on a malformed command line, as `Parser::parse` does.
+    pub fn parse_args() -> Self {
+        let m = Self::command_line().get_matches();
+        Self::from_arg_matches(&m).unwrap_or_else(|e| e.exit())
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -37,7 +56,7 @@ pub enum Command {
     Ingest(client::IngestArgs),
     /// Localize a scan against a server's map.
     Localize(client::LocalizeArgs),
-    /// Simulate a drive through a procedural town, in the KITTI layout.
+    /// Simulate a drive through a procedural city (or the small town), in the KITTI layout.
     Simulate(simulate::Args),
     /// Train (fine-tune) the network on drives with the paper's overlap-supervised triplet loss.
     Train(Box<train::Args>),
