@@ -112,9 +112,10 @@ for i in "${!labels[@]}"; do
   done
 done
 python3 - "$out" "$cities" "$tag" "$loop_closure" "${#labels[@]}" "${labels[@]}" "${weights[@]}" <<'PY'
-import json, os, sys
+import functools, json, os, sys
 out, cities, tag, loop_closure, n_labels = sys.argv[1], sys.argv[2].split(), sys.argv[3], sys.argv[4] == "1", int(sys.argv[5])
 labels, weights = sys.argv[6 : 6 + n_labels], sys.argv[6 + n_labels :]
+@functools.lru_cache(maxsize=None)  # the targets' table asks for each report several times
 def report(label, c, what=""):
     return json.load(open(os.path.join(out, "eval", label, "city" + c + tag + what, "report.json")))
 cell = lambda r: "%.3f (%s, %.3f)" % (

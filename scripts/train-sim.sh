@@ -48,10 +48,14 @@
 #                             validation Recall@1 (one every VAL_EVERY steps, and the last); average:
 #                             the mean of those at or after half the last step (`overlapd
 #                             average`). The README has what each gave on held-out cities.
-#   KEEP_COLUMNS [1]          each training image keeps a random subset of this fraction of its
-#                             columns (the trainer's --keep-columns; whole images are validated)
-#   KEEP_COLUMNS_UNTIL [1]    with KEEP_COLUMNS: subsample only for this fraction of the training
-#                             time, then whole images (the trainer's --keep-columns-until)
+#   KEEP_COLUMNS [0.5]        each training image keeps a random subset of this fraction of its
+#                             columns (the trainer's --keep-columns; whole images are validated):
+#                             a step on half the columns costs 0.46 of a whole one, so the budget
+#                             holds about twice the steps (1 until 2026-12-21)
+#   KEEP_COLUMNS_UNTIL [0.8]  with KEEP_COLUMNS: subsample only for this fraction of the training
+#                             time, then whole images (the trainer's --keep-columns-until; with
+#                             LR_DECAY's default the whole images come with the cool-down; 1
+#                             until 2026-12-21)
 #   BATCH_PLACES [16]         places per batch (the trainer's --batch-places)
 #   PLACE_VIEWS [2]           images per place in a batch, an anchor and its positives (the
 #                             trainer's --place-views; a batch holds BATCH_PLACES x this many)
@@ -60,9 +64,10 @@
 #   LOSS [batch-hard]         batch-hard (the triplet over each anchor's hardest pair, margin 0.5)
 #                             or multi-similarity (every mined pair of the batch; the trainer's
 #                             defaults for its constants)
-#   DISTANCE [squared]        batch-hard's margin on squared distances or on euclidean ones (the
+#   DISTANCE [euclidean]      batch-hard's margin on squared distances or on euclidean ones (the
 #                             trainer's --distance; euclidean's gradient does not vanish at the
-#                             collapsed start)
+#                             collapsed start, which half-column images fell back to with squared
+#                             ones; squared until 2026-12-21; LOSS=multi-similarity has none)
 #   LATERAL_SHIFT [0]         train on views from beside the scans: this share of the images
 #   LATERAL_SHIFT_PROBABILITY [0.5]  is its cloud seen from up to LATERAL_SHIFT metres to the
 #                             left or right (the trainer's --lateral-shift; 0: scans as taken)
@@ -126,12 +131,14 @@ if [ "$lr_decay" = none ]; then
 else
   lr_decay_from="${LR_DECAY_FROM:-0.8}"
 fi
-keep_columns="${KEEP_COLUMNS:-1}"
-keep_columns_until="${KEEP_COLUMNS_UNTIL:-1}"
+keep_columns="${KEEP_COLUMNS:-0.5}"
+keep_columns_until="${KEEP_COLUMNS_UNTIL:-0.8}"
 batch_places="${BATCH_PLACES:-16}"
 place_views="${PLACE_VIEWS:-2}"
 loss="${LOSS:-batch-hard}"
-distance="${DISTANCE:-squared}"
+# batch-hard's margin on euclidean distances unless DISTANCE says otherwise; multi-similarity has
+# none (an explicit DISTANCE with it is refused below)
+distance="${DISTANCE:-}"
 positive_min_distance="${POSITIVE_MIN_DISTANCE:-0}"
 lateral_shift="${LATERAL_SHIFT:-0}"
 lateral_shift_probability="${LATERAL_SHIFT_PROBABILITY:-0.5}"
@@ -178,6 +185,9 @@ case "$vlad_init" in
     ;;
 esac
 case "$distance" in
+  "")
+    if [ "$loss" = batch-hard ]; then distance=euclidean; fi
+    ;;
   squared) ;;
   euclidean)
     if [ "$loss" != batch-hard ]; then

@@ -582,6 +582,10 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     assert_eq!(log["settings"]["vlad_init"], "kmeans");
     assert_eq!(log["settings"]["lr_decay"], "linear", "a cool-down over the last fifth");
     assert_eq!(log["settings"]["lr_decay_from"], 0.8);
+    // half of each image's columns for the first 80% of the time, on euclidean distances
+    assert_eq!(log["settings"]["distance"], "euclidean");
+    assert_eq!(log["settings"]["keep_columns"], 225, "half of the narrow sensor's 450 columns");
+    assert_eq!(log["settings"]["keep_columns_until"], 0.8);
     // PRECISION=auto: bf16 products where the CPU has AVX512-BF16 (and BW, DQ), else f32 (recorded
     // only when not f32)
     let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
