@@ -137,7 +137,7 @@ batch_places="${BATCH_PLACES:-16}"
 place_views="${PLACE_VIEWS:-2}"
 loss="${LOSS:-batch-hard}"
 # batch-hard's margin on euclidean distances unless DISTANCE says otherwise; multi-similarity has
-# none (an explicit DISTANCE with it is refused below)
+# none (DISTANCE=euclidean with it is refused below)
 distance="${DISTANCE:-}"
 positive_min_distance="${POSITIVE_MIN_DISTANCE:-0}"
 lateral_shift="${LATERAL_SHIFT:-0}"
