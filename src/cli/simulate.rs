@@ -44,7 +44,7 @@ pub struct Args {
     /// right), at most 10.4 either way: the same drive in the next lane (3.4-3.6 m is one lane
     /// over, or the other direction's near lane). Frames stay `--step` apart on straights;
     /// on curves the offset path is longer or shorter by the offset times the turn.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, value_name = "METRES")]
+    #[arg(long, default_value_t = 0.0, value_name = "METRES")]
     pub lane_offset: f64,
     /// points: KITTI `velodyne/NNNNNN.bin`; range-images: `velodyne/NNNNNN.npy`, each the range
     /// image overlapd's readers make of that `.bin` (before png8), about a seventh of the bytes:
