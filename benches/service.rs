@@ -59,6 +59,7 @@ fn entries(range: std::ops::Range<u64>) -> Vec<pb::DescriptorEntry> {
         .map(|i| pb::DescriptorEntry {
             meta: Some(pb::PlaceMeta { session: "s".into(), sequence: i, pose: pose(), ..Default::default() }),
             descriptor: unit(i),
+            ..Default::default()
         })
         .collect()
 }
@@ -82,7 +83,13 @@ fn suite(
     let s = Server::with_args(&flags(&[]));
     let (desc_per_s, latencies) = rt.block_on(async {
         let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
-        maps.create_map(pb::CreateMapRequest { name: "bench".into(), fingerprint: "bench".into() }).await.unwrap();
+        maps.create_map(pb::CreateMapRequest {
+            name: "bench".into(),
+            fingerprint: "bench".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
         let mut c =
             pb::places_client::PlacesClient::connect(s.grpc_url()).await.unwrap().max_encoding_message_size(64 << 20);
         let t = Instant::now();
@@ -164,7 +171,13 @@ fn suite(
     let scans = 64u64;
     let scan_per_s = rt.block_on(async {
         let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
-        maps.create_map(pb::CreateMapRequest { name: "scans".into(), fingerprint: String::new() }).await.unwrap();
+        maps.create_map(pb::CreateMapRequest {
+            name: "scans".into(),
+            fingerprint: String::new(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
         let mut c = pb::places_client::PlacesClient::connect(s.grpc_url()).await.unwrap();
         let msgs: Vec<pb::ScanUpload> = (0..scans)
             .map(|i| pb::ScanUpload {

@@ -12,6 +12,7 @@ pub mod eval;
 pub mod fuzzing;
 pub mod index;
 pub mod model;
+pub mod pose;
 pub mod profile;
 pub mod scan;
 pub mod sim;

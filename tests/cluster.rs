@@ -295,6 +295,7 @@ fn database_restart_mid_ingest_fails_retryably_and_the_nodes_catch_up() {
                         ..Default::default()
                     }),
                     descriptor: unit(1),
+                    ..Default::default()
                 }],
             })
             .await

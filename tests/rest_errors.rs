@@ -31,6 +31,9 @@ async fn router(dir: &std::path::Path) -> axum::Router {
         stream_idle: Duration::from_secs(30),
         max_streams: 4,
         search_threads: 1,
+        pose: overlapd::pose::PoseParams::default(),
+        pose_candidates: 5,
+        geometry_cache: 16,
     })
     .await
     .unwrap();

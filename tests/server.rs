@@ -317,7 +317,9 @@ fn kill9_during_streamed_upload_keeps_every_acknowledged_place(b: &Backend) {
     // a first upload is acknowledged
     let acked: Vec<u64> = rt.block_on(async {
         let mut maps = pb::maps_client::MapsClient::connect(server.clone()).await.unwrap();
-        maps.create_map(pb::CreateMapRequest { name: "m".into(), fingerprint: String::new() }).await.unwrap();
+        maps.create_map(pb::CreateMapRequest { name: "m".into(), fingerprint: String::new(), ..Default::default() })
+            .await
+            .unwrap();
         let mut places = pb::places_client::PlacesClient::connect(server.clone()).await.unwrap();
         let msgs: Vec<pb::ScanUpload> = (0..4)
             .map(|i| pb::ScanUpload {

@@ -18,13 +18,20 @@ fn place(session: &str, seq: u64) -> NewPlace {
     NewPlace {
         meta: PlaceMeta { session: session.into(), vehicle: "v".into(), sequence: seq, timestamp_ms: 7, pose },
         descriptor: unit(seq + 1),
+        geometry: geometry(seq),
     }
+}
+
+/// Every even sequence number carries a geometry (bytes the store keeps as given).
+fn geometry(seq: u64) -> Option<Vec<u8>> {
+    (seq % 2 == 0).then(|| (0..600 + seq as usize).map(|i| (i as u64 * 31 + seq) as u8).collect())
 }
 
 /// Writes and reads on a fresh store; returns the map for [`after_reopen`].
 async fn contract(store: &dyn Store) -> overlapd::store::MapRecord {
-    let m = store.create_map("m", 1, "fp", "id").await.unwrap();
-    assert!(matches!(store.create_map("m", 1, "fp", "id").await, Err(Error::AlreadyExists { .. })));
+    let m = store.create_map("m", 1, "fp", "id", true).await.unwrap();
+    assert!(m.keep_geometry);
+    assert!(matches!(store.create_map("m", 1, "fp", "id", false).await, Err(Error::AlreadyExists { .. })));
     let ins = store.insert_places(&m, 5, (0..25).map(|i| place("a", i)).collect()).await.unwrap();
     let ids: Vec<u64> = ins.ids.iter().map(|i| i.unwrap()).collect();
     assert!(ids.windows(2).all(|w| w[0] < w[1]), "ids increase in request order: {ids:?}");
@@ -41,6 +48,10 @@ async fn contract(store: &dyn Store) -> overlapd::store::MapRecord {
     assert_eq!(p.meta, place("a", 4).meta);
     assert_eq!(p.descriptor, unit(5));
     assert_eq!((p.map_id, p.created_ms), (m.id, 5));
+    // geometry comes back as written, and a place without one has none
+    assert_eq!(store.geometry(ids[4]).await.unwrap(), geometry(4));
+    assert_eq!(store.geometry(ids[5]).await.unwrap(), None);
+    assert_eq!(store.geometry(u64::MAX >> 1).await.unwrap(), None);
     // pages in id order
     let page = store.list_places(&m, 0, 10).await.unwrap();
     assert_eq!(page.iter().map(|p| p.id).collect::<Vec<_>>(), ids[..10]);
@@ -49,6 +60,7 @@ async fn contract(store: &dyn Store) -> overlapd::store::MapRecord {
     // deletes, and a second delete is NotFound
     store.delete_place(&p).await.unwrap();
     assert!(store.place(ids[4]).await.unwrap().is_none());
+    assert_eq!(store.geometry(ids[4]).await.unwrap(), None, "the geometry goes with its place");
     assert!(matches!(store.delete_place(&p).await, Err(Error::NotFound { .. })));
     m
 }
@@ -60,7 +72,17 @@ async fn after_reopen(store: &dyn Store, m: overlapd::store::MapRecord) {
     assert_eq!(snap.places.len(), 25);
     assert!(snap.places.windows(2).all(|w| w[0].id < w[1].id));
     assert_eq!(snap.places[3].descriptor, unit(4));
+    // geometry survives the reopen, and goes with its map
+    let with_geometry: Vec<u64> = snap.places.iter().filter(|p| p.meta.sequence % 2 == 0).map(|p| p.id).collect();
+    assert_eq!(store.geometry(with_geometry[1]).await.unwrap(), geometry(snap.places[2].meta.sequence));
     assert_eq!(store.delete_map(&m).await.unwrap(), 25);
+    for id in &with_geometry {
+        assert_eq!(store.geometry(*id).await.unwrap(), None, "place {id}'s geometry went with the map");
+    }
+    let kept_none = store.create_map("none", 1, "fp", "id", false).await.unwrap();
+    assert!(!kept_none.keep_geometry);
+    assert!(!store.load().await.unwrap().maps.iter().find(|r| r.name == "none").unwrap().keep_geometry);
+    store.delete_map(&kept_none).await.unwrap();
     assert!(matches!(store.delete_map(&m).await, Err(Error::NotFound { .. })));
     // inserting into a deleted map is refused
     assert!(matches!(store.insert_places(&m, 5, vec![place("c", 1)]).await, Err(Error::NotFound { .. })));
@@ -117,7 +139,7 @@ fn postgres_keeps_the_store_contract_and_its_feed_pages_in_commit_order() {
         assert_eq!(places, 0, "every place went with its map");
         assert!(matches!(events.last(), Some(Event::MapDeleted { .. })), "{events:?}");
         // a live map: b pages through 30 new places in id order, then sees nothing more
-        let m = a.create_map("live", 2, "fp", "id").await.unwrap();
+        let m = a.create_map("live", 2, "fp", "id", true).await.unwrap();
         a.insert_places(&m, 5, (0..30).map(|i| place("z", i)).collect()).await.unwrap();
         let mut got = Vec::new();
         let mut created = false;

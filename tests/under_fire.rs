@@ -57,7 +57,9 @@ async fn places_client(s: &Server, gzip: bool) -> pb::places_client::PlacesClien
 
 async fn create_map(s: &Server, name: &str) {
     let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
-    maps.create_map(pb::CreateMapRequest { name: name.into(), fingerprint: String::new() }).await.unwrap();
+    maps.create_map(pb::CreateMapRequest { name: name.into(), fingerprint: String::new(), ..Default::default() })
+        .await
+        .unwrap();
 }
 
 /// Streams of 30 scans of 50 MB (plain and gzip) are held one scan at a time: peak memory stays
@@ -236,7 +238,9 @@ fn grpc_bad_requests_get_invalid_argument_and_streams_go_on() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         let mut maps = pb::maps_client::MapsClient::connect(s.grpc_url()).await.unwrap();
-        maps.create_map(pb::CreateMapRequest { name: "m".into(), fingerprint: "fp".into() }).await.unwrap();
+        maps.create_map(pb::CreateMapRequest { name: "m".into(), fingerprint: "fp".into(), ..Default::default() })
+            .await
+            .unwrap();
         let mut c = places_client(&s, false).await;
         let d = unit(5);
         c.add_descriptors(pb::AddDescriptorsRequest {
@@ -245,6 +249,7 @@ fn grpc_bad_requests_get_invalid_argument_and_streams_go_on() {
             entries: vec![pb::DescriptorEntry {
                 meta: Some(pb::PlaceMeta { session: "s".into(), sequence: 1, pose: identity(), ..Default::default() }),
                 descriptor: d.clone(),
+                ..Default::default()
             }],
         })
         .await

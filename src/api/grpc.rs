@@ -2,7 +2,7 @@
 
 use super::grpc_status;
 use super::pb::{self, maps_server::Maps, places_server::Places};
-use crate::engine::{Admitted, Candidate, Engine, LocalizeOptions};
+use crate::engine::{Admitted, Engine, LocalizeOptions, Localized};
 use crate::error::Error;
 use crate::store::{MapRecord, PlaceMeta, PlaceRecord};
 use std::pin::Pin;
@@ -23,6 +23,7 @@ fn map_pb(m: &MapRecord, places: u64) -> pb::Map {
         fingerprint: m.fingerprint.clone(),
         fingerprint_id: m.fingerprint_id.clone(),
         places,
+        keep_geometry: m.keep_geometry,
     }
 }
 
@@ -53,12 +54,47 @@ fn place_pb(map: String, p: PlaceRecord, with_descriptor: bool) -> pb::Place {
     }
 }
 
-fn candidates_pb(c: Vec<Candidate>) -> pb::LocalizeResponse {
+fn pose_check_pb(p: &crate::engine::PoseCheck) -> pb::PoseCheck {
+    let r = p.registration.as_ref();
+    pb::PoseCheck {
+        registered: r.is_some(),
+        verified: p.verified,
+        reason: p.reason.clone().unwrap_or_default(),
+        pose: p.map_pose.map(|m| m.to_vec()).unwrap_or_default(),
+        relative_pose: r.map(|r| crate::pose::se3::to_rows(&r.relative).to_vec()).unwrap_or_default(),
+        fitness: r.map_or(0.0, |r| r.fitness),
+        rmse: r.map_or(0.0, |r| r.rmse),
+        converged: r.is_some_and(|r| r.converged),
+        iterations: r.map_or(0, |r| r.iterations),
+        inliers: r.map_or(0, |r| r.inliers as u32),
+        yaw_guess_deg: r.map_or(0.0, |r| r.yaw_guess_deg),
+        constraint: r.map_or(0.0, |r| r.constraint),
+        information: r.map(|r| r.information.to_vec()).unwrap_or_default(),
+    }
+}
+
+fn localized_pb(l: Localized) -> pb::LocalizeResponse {
+    let estimate = l.estimate().and_then(|c| {
+        let p = c.pose.as_ref()?;
+        Some(pb::PoseEstimate {
+            place_id: c.place_id,
+            pose: p.map_pose?.to_vec(),
+            fitness: p.registration.as_ref()?.fitness,
+            verified: p.verified,
+        })
+    });
     pb::LocalizeResponse {
         error: None,
-        candidates: c
+        estimate,
+        candidates: l
+            .candidates
             .into_iter()
-            .map(|c| pb::Candidate { place_id: c.place_id, distance: c.distance, meta: Some(meta_pb(&c.meta)) })
+            .map(|c| pb::Candidate {
+                place_id: c.place_id,
+                distance: c.distance,
+                meta: Some(meta_pb(&c.meta)),
+                pose: c.pose.as_ref().map(pose_check_pb),
+            })
             .collect(),
     }
 }
@@ -67,7 +103,11 @@ fn candidates_pb(c: Vec<Candidate>) -> pb::LocalizeResponse {
 impl Maps for Service {
     async fn create_map(&self, r: Request<pb::CreateMapRequest>) -> Result<Response<pb::Map>, Status> {
         let r = r.into_inner();
-        let (m, n) = self.engine.create_map(&r.name, &r.fingerprint).await.map_err(|e| grpc_status(&e))?;
+        let (m, n) = self
+            .engine
+            .create_map(&r.name, &r.fingerprint, r.keep_geometry.unwrap_or(true))
+            .await
+            .map_err(|e| grpc_status(&e))?;
         Ok(Response::new(map_pb(&m, n)))
     }
 
@@ -100,6 +140,7 @@ fn options(r: &pb::LocalizeRequest) -> LocalizeOptions {
             sequence: l.sequence,
             within: l.within,
         }),
+        pose: r.estimate_pose,
     }
 }
 
@@ -116,7 +157,29 @@ async fn localize_one(
         }
         None => return Err(Error::invalid("localize", "needs a scan or a descriptor")),
     }?;
-    Ok(candidates_pb(c))
+    Ok(localized_pb(c))
+}
+
+/// Closures as the gRPC reply.
+pub fn closures_pb(c: Vec<crate::engine::Closure>, st: &crate::engine::ClosureStats) -> pb::ClosuresResponse {
+    pb::ClosuresResponse {
+        g2o: crate::engine::g2o_edges(&c),
+        places: st.places as u64,
+        registered: st.registered as u64,
+        without_geometry: st.without_geometry as u64,
+        closures: c
+            .into_iter()
+            .map(|c| pb::Closure {
+                from_place: c.from,
+                to_place: c.to,
+                relative_pose: c.relative.to_vec(),
+                information: c.information.to_vec(),
+                fitness: c.fitness,
+                rmse: c.rmse,
+                distance: c.distance,
+            })
+            .collect(),
+    }
 }
 
 type LocalizeStream = Pin<Box<dyn Stream<Item = Result<pb::LocalizeResponse, Status>> + Send>>;
@@ -188,7 +251,10 @@ impl Places for Service {
             .entries
             .into_iter()
             .enumerate()
-            .map(|(i, e)| Ok((meta_from(e.meta, &format!("entry {i}"))?, e.descriptor)))
+            .map(|(i, e)| {
+                let cloud = (!e.cloud.is_empty()).then_some(e.cloud);
+                Ok((meta_from(e.meta, &format!("entry {i}"))?, e.descriptor, cloud))
+            })
             .collect::<Result<Vec<_>, Status>>()?;
         let got = self.engine.add_descriptors(&r.map, &r.fingerprint, entries).await.map_err(|e| grpc_status(&e))?;
         let skipped = got.iter().filter(|i| i.is_none()).count() as u64;
@@ -218,6 +284,7 @@ impl Places for Service {
                         let status = grpc_status(&e);
                         pb::LocalizeResponse {
                             candidates: Vec::new(),
+                            estimate: None,
                             error: Some(pb::LocalizeError {
                                 code: super::error_code(&e).to_string(),
                                 message: status.message().to_string(),
@@ -259,6 +326,18 @@ impl Places for Service {
         let id = r.into_inner().id;
         self.engine.delete_place(id).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(pb::DeletePlaceResponse {}))
+    }
+
+    async fn closures(&self, r: Request<pb::ClosuresRequest>) -> Result<Response<pb::ClosuresResponse>, Status> {
+        let r = r.into_inner();
+        let d = crate::engine::ClosureParams::default();
+        let p = crate::engine::ClosureParams {
+            k: r.k.map_or(d.k, |k| k as usize),
+            min_gap: r.min_gap.unwrap_or(d.min_gap),
+            max_distance: r.max_distance.unwrap_or(d.max_distance),
+        };
+        let (c, st) = self.engine.closures(&r.map, &p, &|_, _| {}).await.map_err(|e| grpc_status(&e))?;
+        Ok(Response::new(closures_pb(c, &st)))
     }
 }
 

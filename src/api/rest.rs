@@ -2,7 +2,7 @@
 //! `/openapi.json`. `app(state)` builds the router so tests can call it without a socket.
 
 use super::{error_code, http_status};
-use crate::engine::{self, Candidate, Engine, LocalizeOptions};
+use crate::engine::{self, Engine, LocalizeOptions};
 use crate::error::Error;
 use crate::store::{MapRecord, PlaceMeta, PlaceRecord};
 use axum::body::Bytes;
@@ -143,6 +143,8 @@ pub struct MapOut {
     pub fingerprint: String,
     pub fingerprint_id: String,
     pub places: u64,
+    /// Whether places keep a compact geometry for pose estimation.
+    pub keep_geometry: bool,
 }
 
 impl MapOut {
@@ -153,6 +155,7 @@ impl MapOut {
             fingerprint: m.fingerprint.clone(),
             fingerprint_id: m.fingerprint_id.clone(),
             places,
+            keep_geometry: m.keep_geometry,
         }
     }
 }
@@ -201,7 +204,7 @@ pub struct PlacesPage {
     pub next_cursor: u64,
 }
 
-/// A candidate place, nearest first.
+/// A candidate place, nearest first (with `pose=true`: verified candidates first).
 #[derive(Serialize, ToSchema)]
 pub struct CandidateOut {
     pub place_id: u64,
@@ -211,25 +214,110 @@ pub struct CandidateOut {
     pub vehicle: String,
     pub sequence: u64,
     pub timestamp_ms: i64,
+    /// The place's own pose, 4x4 row-major.
     pub pose: Vec<f64>,
+    /// With `pose=true`: whether the registration against this place is verified.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub verified: Option<bool>,
+    /// With `pose=true`: why it is not verified or was not registered (null when verified).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<String>)]
+    pub reason: Option<Option<String>>,
+    /// With `pose=true`: the registration, null when the candidate was not registered.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<RegistrationOut>)]
+    pub registration: Option<Option<RegistrationOut>>,
+}
+
+/// The registration of the query onto one candidate's stored geometry.
+#[derive(Serialize, ToSchema)]
+pub struct RegistrationOut {
+    /// The query's LiDAR pose in the map frame: the place's pose times `relative_pose`, 4x4 row-major.
+    pub estimated_pose: Vec<f64>,
+    /// The query's pose in the place's sensor frame, 4x4 row-major.
+    pub relative_pose: Vec<f64>,
+    /// Fraction of the query's points with a place point within the fitness distance after alignment.
+    pub fitness: f64,
+    /// Point-to-plane RMSE of the correspondences, metres.
+    pub rmse: f64,
+    pub converged: bool,
+    pub iterations: u32,
+    pub inliers: usize,
+    /// The relative yaw guess registration started from, degrees.
+    pub yaw_guess_deg: f64,
+    /// The weakest translation direction's share of the constraint (0 in a corridor, 1/3 at best).
+    pub constraint: f64,
+    /// 6 x 6 information matrix of `relative_pose`, row-major, order x y z rx ry rz.
+    pub information: Vec<f64>,
+}
+
+/// The pose estimate: the first verified candidate, else the best registered one.
+#[derive(Serialize, ToSchema)]
+pub struct EstimateOut {
+    /// The query's LiDAR pose in the map frame, 4x4 row-major.
+    pub pose: Vec<f64>,
+    pub place_id: u64,
+    pub fitness: f64,
+    pub rmse: f64,
+    pub verified: bool,
+    /// Why it is not verified (null when it is).
+    pub reason: Option<String>,
 }
 
 #[derive(Serialize, ToSchema)]
 pub struct LocalizeOut {
     /// Always "L2".
     pub distance: &'static str,
+    /// With `pose=true`: the pose estimate, null when no candidate could be registered.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<EstimateOut>)]
+    pub estimate: Option<Option<EstimateOut>>,
     pub candidates: Vec<CandidateOut>,
 }
 
+fn registration_out(p: &engine::PoseCheck) -> Option<RegistrationOut> {
+    let r = p.registration.as_ref()?;
+    Some(RegistrationOut {
+        estimated_pose: p.map_pose?.to_vec(),
+        relative_pose: crate::pose::se3::to_rows(&r.relative).to_vec(),
+        fitness: r.fitness,
+        rmse: r.rmse,
+        converged: r.converged,
+        iterations: r.iterations,
+        inliers: r.inliers,
+        yaw_guess_deg: r.yaw_guess_deg,
+        constraint: r.constraint,
+        information: r.information.to_vec(),
+    })
+}
+
 impl LocalizeOut {
-    fn new(c: Vec<Candidate>) -> LocalizeOut {
+    fn new(l: engine::Localized, pose: bool) -> LocalizeOut {
+        let estimate = pose.then(|| {
+            let c = l.estimate()?;
+            let p = c.pose.as_ref()?;
+            let r = p.registration.as_ref()?;
+            Some(EstimateOut {
+                pose: p.map_pose?.to_vec(),
+                place_id: c.place_id,
+                fitness: r.fitness,
+                rmse: r.rmse,
+                verified: p.verified,
+                reason: p.reason.clone(),
+            })
+        });
         LocalizeOut {
             distance: "L2",
-            candidates: c
+            estimate,
+            candidates: l
+                .candidates
                 .into_iter()
                 .map(|c| CandidateOut {
                     place_id: c.place_id,
                     distance: c.distance,
+                    verified: c.pose.as_ref().map(|p| p.verified),
+                    reason: c.pose.as_ref().map(|p| p.reason.clone()),
+                    registration: c.pose.as_ref().map(registration_out),
                     session: c.meta.session,
                     vehicle: c.meta.vehicle,
                     sequence: c.meta.sequence,
@@ -286,6 +374,9 @@ struct CreateMap {
     name: String,
     #[serde(default)]
     fingerprint: String,
+    /// Keep each place's compact geometry for pose estimation (default true).
+    #[serde(default)]
+    keep_geometry: Option<bool>,
 }
 
 #[utoipa::path(post, path = "/v1/maps", request_body = CreateMap, responses(
@@ -294,7 +385,7 @@ async fn create_map(
     State(s): State<AppState>,
     ApiJson(r): ApiJson<CreateMap>,
 ) -> ApiResult<(StatusCode, Json<MapOut>)> {
-    let (m, n) = s.engine.create_map(&r.name, &r.fingerprint).await?;
+    let (m, n) = s.engine.create_map(&r.name, &r.fingerprint, r.keep_geometry.unwrap_or(true)).await?;
     Ok((StatusCode::CREATED, Json(MapOut::new(&m, n))))
 }
 
@@ -399,6 +490,10 @@ struct Entry {
     #[serde(flatten)]
     meta: MetaJson,
     descriptor: Vec<f32>,
+    /// Optional: the vehicle's own downsampled cloud, `[x, y, z]` points in the sensor frame
+    /// (metres); kept as the place's geometry for pose estimation.
+    #[serde(default)]
+    cloud: Option<Vec<[f32; 3]>>,
 }
 
 #[derive(Deserialize, ToSchema)]
@@ -421,7 +516,10 @@ async fn add_descriptors(
         .entries
         .into_iter()
         .enumerate()
-        .map(|(i, e)| Ok((e.meta.into_meta(&format!("entry {i}"))?, e.descriptor)))
+        .map(|(i, e)| {
+            let cloud = e.cloud.map(|c| c.iter().flatten().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>());
+            Ok((e.meta.into_meta(&format!("entry {i}"))?, e.descriptor, cloud))
+        })
         .collect::<crate::Result<Vec<_>>>()?;
     let got = s.engine.add_descriptors(&map, &r.fingerprint, entries).await?;
     let skipped = got.iter().filter(|i| i.is_none()).count() as u64;
@@ -452,6 +550,8 @@ struct LocalizeParams {
     y: Option<f64>,
     radius_m: Option<f64>,
     exclude_session: Option<String>,
+    /// Estimate and verify the query's 6-DoF pose against the best candidates' geometry.
+    pose: Option<bool>,
 }
 
 impl LocalizeParams {
@@ -461,6 +561,7 @@ impl LocalizeParams {
             && self.y.is_none()
             && self.radius_m.is_none()
             && self.exclude_session.is_none()
+            && self.pose.is_none()
     }
 }
 
@@ -607,9 +708,10 @@ async fn localize(
         let pre = declared.filter(|n| *n <= s.body_limit).map(|n| s.engine.try_admit(n)).transpose()?;
         let idle = pre.as_ref().map(|_| s.engine.stream_idle());
         let body = read_body(req.into_body(), s.body_limit, idle).await?;
-        let opts = LocalizeOptions { k: q.k, prior, exclude_session: q.exclude_session, loop_exclusion: None };
+        let pose = q.pose.unwrap_or(false);
+        let opts = LocalizeOptions { k: q.k, prior, exclude_session: q.exclude_session, loop_exclusion: None, pose };
         let c = s.engine.localize_scan(&map, body, &opts, pre).await?;
-        return Ok(Json(LocalizeOut::new(c)));
+        return Ok(Json(LocalizeOut::new(c, pose)));
     }
     if !q.is_empty() {
         return Err(Error::invalid(
@@ -628,9 +730,83 @@ async fn localize(
             sequence: l.sequence,
             within: l.within,
         }),
+        pose: false,
     };
     let c = s.engine.localize_descriptor(&map, r.descriptor, r.fingerprint, opts).await?;
-    Ok(Json(LocalizeOut::new(c)))
+    Ok(Json(LocalizeOut::new(c, false)))
+}
+
+/// Options of a closure search; any other parameter is refused.
+#[derive(Deserialize, Default, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct ClosureQuery {
+    /// Descriptor neighbours of each place that are registered (default 3).
+    k: Option<usize>,
+    /// Within one session, places at most this many sequence numbers apart are not a loop (default 50).
+    min_gap: Option<u64>,
+    /// Only neighbours within this descriptor distance are registered (default 1.0).
+    max_distance: Option<f32>,
+}
+
+/// A verified loop closure: a pose-graph edge between two places.
+#[derive(Serialize, ToSchema)]
+pub struct ClosureOut {
+    pub from: u64,
+    pub to: u64,
+    /// `to`'s LiDAR pose in `from`'s LiDAR frame, 4x4 row-major.
+    pub relative_pose: Vec<f64>,
+    /// 6 x 6 information matrix, row-major, order x y z rx ry rz (g2o's).
+    pub information: Vec<f64>,
+    pub fitness: f64,
+    pub rmse: f64,
+    /// Descriptor distance between the two places.
+    pub distance: f32,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct ClosuresOut {
+    pub closures: Vec<ClosureOut>,
+    pub places: usize,
+    /// Neighbour pairs registered, and pairs skipped because a place has no geometry.
+    pub registered: usize,
+    pub without_geometry: usize,
+    /// The closures as g2o `EDGE_SE3:QUAT` lines (vertex ids are place ids).
+    pub g2o: String,
+}
+
+#[utoipa::path(get, path = "/v1/maps/{map}/closures", params(("map" = String, Path), ClosureQuery),
+    responses((status = 200, body = ClosuresOut), (status = 400, body = ErrorOut), (status = 404, body = ErrorOut)))]
+async fn closures(
+    State(s): State<AppState>,
+    ApiPath(map): ApiPath<String>,
+    ApiQuery(q): ApiQuery<ClosureQuery>,
+) -> ApiResult<Json<ClosuresOut>> {
+    let d = engine::ClosureParams::default();
+    let p = engine::ClosureParams {
+        k: q.k.unwrap_or(d.k),
+        min_gap: q.min_gap.unwrap_or(d.min_gap),
+        max_distance: q.max_distance.unwrap_or(d.max_distance),
+    };
+    let (c, st) = s.engine.closures(&map, &p, &|_, _| {}).await?;
+    Ok(Json(ClosuresOut {
+        g2o: engine::g2o_edges(&c),
+        places: st.places,
+        registered: st.registered,
+        without_geometry: st.without_geometry,
+        closures: c
+            .into_iter()
+            .map(|c| ClosureOut {
+                from: c.from,
+                to: c.to,
+                relative_pose: c.relative.to_vec(),
+                information: c.information.to_vec(),
+                fitness: c.fitness,
+                rmse: c.rmse,
+                distance: c.distance,
+            })
+            .collect(),
+    }))
 }
 
 #[utoipa::path(get, path = "/healthz", responses((status = 200, body = String, description = "the process is up")))]
@@ -682,6 +858,7 @@ fn routes() -> OpenApiRouter<AppState> {
         .routes(routes!(add_descriptors))
         .routes(routes!(add_scan))
         .routes(routes!(localize))
+        .routes(routes!(closures))
         .routes(routes!(get_place, delete_place))
         .routes(routes!(healthz))
         .routes(routes!(readyz))

@@ -65,8 +65,33 @@ pub struct LocalizeArgs {
     /// One JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Estimate and verify the scan's 6-DoF pose against the best candidates' stored geometry.
+    #[arg(long)]
+    pub pose: bool,
     /// The scan: KITTI .bin or .pcd.
     pub scan: PathBuf,
+}
+
+/// `overlapd closures`: verified loop closures of a map, for a pose-graph optimizer.
+#[derive(clap::Args, Debug)]
+pub struct ClosuresArgs {
+    /// The server's gRPC address.
+    #[arg(long, env = "OVERLAPD_SERVER", default_value = "http://127.0.0.1:50051")]
+    pub server: String,
+    #[arg(long)]
+    pub map: String,
+    /// Descriptor neighbours of each place that are registered.
+    #[arg(long, default_value_t = 3)]
+    pub k: u32,
+    /// Within one session, places at most this many sequence numbers apart are not a loop.
+    #[arg(long, default_value_t = 50)]
+    pub min_gap: u64,
+    /// Only neighbours within this descriptor (L2) distance are registered.
+    #[arg(long, default_value_t = 1.0)]
+    pub max_distance: f32,
+    /// Print g2o EDGE_SE3:QUAT lines (vertex ids are place ids) instead of JSON.
+    #[arg(long)]
+    pub g2o: bool,
 }
 
 async fn connect(server: &str) -> anyhow::Result<Channel> {
@@ -141,7 +166,7 @@ pub fn ingest(a: IngestArgs) -> anyhow::Result<()> {
             Ok(_) => {}
             Err(s) if s.code() == tonic::Code::NotFound => {
                 let m = maps
-                    .create_map(pb::CreateMapRequest { name: a.map.clone(), fingerprint: String::new() })
+                    .create_map(pb::CreateMapRequest { name: a.map.clone(), ..Default::default() })
                     .await
                     .map_err(status)?
                     .into_inner();
@@ -212,7 +237,7 @@ pub fn localize(a: LocalizeArgs) -> anyhow::Result<()> {
         let ch = connect(&a.server).await?;
         let mut places = pb::places_client::PlacesClient::new(ch).send_compressed(CompressionEncoding::Gzip).max_encoding_message_size(64 << 20);
         let r = places
-            .localize(pb::LocalizeRequest { map: a.map.clone(), query: Some(pb::localize_request::Query::Scan(bytes)), k: Some(a.k), ..Default::default() })
+            .localize(pb::LocalizeRequest { map: a.map.clone(), query: Some(pb::localize_request::Query::Scan(bytes)), k: Some(a.k), estimate_pose: a.pose, ..Default::default() })
             .await
             .map_err(status)?
             .into_inner();
@@ -222,10 +247,48 @@ pub fn localize(a: LocalizeArgs) -> anyhow::Result<()> {
                 .iter()
                 .map(|c| {
                     let m = c.meta.clone().unwrap_or_default();
-                    serde_json::json!({"place_id": c.place_id, "distance": c.distance, "session": m.session, "vehicle": m.vehicle, "sequence": m.sequence, "timestamp": m.timestamp_ms, "pose": m.pose})
+                    let mut j = serde_json::json!({"place_id": c.place_id, "distance": c.distance, "session": m.session, "vehicle": m.vehicle, "sequence": m.sequence, "timestamp": m.timestamp_ms, "pose": m.pose});
+                    if let Some(p) = &c.pose {
+                        j["verified"] = p.verified.into();
+                        j["reason"] = if p.reason.is_empty() { serde_json::Value::Null } else { p.reason.clone().into() };
+                        j["registration"] = if p.registered {
+                            serde_json::json!({"estimated_pose": p.pose, "relative_pose": p.relative_pose, "fitness": p.fitness, "rmse": p.rmse, "converged": p.converged, "iterations": p.iterations, "inliers": p.inliers, "yaw_guess_deg": p.yaw_guess_deg, "constraint": p.constraint, "information": p.information})
+                        } else {
+                            serde_json::Value::Null
+                        };
+                    }
+                    j
                 })
                 .collect();
-            println!("{}", serde_json::json!({ "candidates": c }));
+            let mut out = serde_json::json!({ "candidates": c });
+            if a.pose {
+                out["estimate"] = match &r.estimate {
+                    Some(e) => serde_json::json!({"place_id": e.place_id, "pose": e.pose, "fitness": e.fitness, "verified": e.verified}),
+                    None => serde_json::Value::Null,
+                };
+            }
+            println!("{out}");
+        } else if a.pose {
+            match &r.estimate {
+                Some(e) => {
+                    let p = &e.pose;
+                    let yaw = p[4].atan2(p[0]).to_degrees();
+                    println!(
+                        "estimate: place {} {}: x {:.3} y {:.3} z {:.3} yaw {:.2} deg, fitness {:.3}",
+                        e.place_id,
+                        if e.verified { "verified" } else { "NOT verified" },
+                        p[3], p[7], p[11], yaw, e.fitness
+                    );
+                }
+                None => println!("estimate: none (no candidate could be registered)"),
+            }
+            println!("{:>4} {:>10} {:>12} {:<16} {:>10} {:>9} {:>8} {:>9}  {}", "rank", "place", "L2 distance", "session", "sequence", "verified", "fitness", "rmse (m)", "reason");
+            for (i, c) in r.candidates.iter().enumerate() {
+                let m = c.meta.clone().unwrap_or_default();
+                let p = c.pose.clone().unwrap_or_default();
+                let (fit, rmse) = if p.registered { (format!("{:.3}", p.fitness), format!("{:.3}", p.rmse)) } else { ("-".into(), "-".into()) };
+                println!("{:>4} {:>10} {:>12.6} {:<16} {:>10} {:>9} {:>8} {:>9}  {}", i + 1, c.place_id, c.distance, m.session, m.sequence, if p.verified { "yes" } else { "no" }, fit, rmse, p.reason);
+            }
         } else {
             println!("{:>4} {:>10} {:>12} {:<16} {:<10} {:>10} {:>10} {:>10}", "rank", "place", "L2 distance", "session", "vehicle", "sequence", "x", "y");
             for (i, c) in r.candidates.iter().enumerate() {
@@ -233,6 +296,41 @@ pub fn localize(a: LocalizeArgs) -> anyhow::Result<()> {
                 let (x, y) = (m.pose.get(3).copied().unwrap_or(0.0), m.pose.get(7).copied().unwrap_or(0.0));
                 println!("{:>4} {:>10} {:>12.6} {:<16} {:<10} {:>10} {:>10.2} {:>10.2}", i + 1, c.place_id, c.distance, m.session, m.vehicle, m.sequence, x, y);
             }
+        }
+        Ok(())
+    })
+}
+
+pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
+    rt()?.block_on(async move {
+        let ch = connect(&a.server).await?;
+        let mut places = pb::places_client::PlacesClient::new(ch).max_decoding_message_size(256 << 20);
+        let r = places
+            .closures(pb::ClosuresRequest {
+                map: a.map.clone(),
+                k: Some(a.k),
+                min_gap: Some(a.min_gap),
+                max_distance: Some(a.max_distance),
+            })
+            .await
+            .map_err(status)?
+            .into_inner();
+        eprintln!(
+            "{} verified closures among {} places ({} neighbour pairs registered, {} without geometry)",
+            r.closures.len(),
+            r.places,
+            r.registered,
+            r.without_geometry
+        );
+        if a.g2o {
+            print!("{}", r.g2o);
+        } else {
+            let c: Vec<serde_json::Value> = r
+                .closures
+                .iter()
+                .map(|c| serde_json::json!({"from": c.from_place, "to": c.to_place, "relative_pose": c.relative_pose, "information": c.information, "fitness": c.fitness, "rmse": c.rmse, "distance": c.distance}))
+                .collect();
+            println!("{}", serde_json::json!({"closures": c, "places": r.places, "registered": r.registered, "without_geometry": r.without_geometry}));
         }
         Ok(())
     })

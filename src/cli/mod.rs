@@ -54,8 +54,10 @@ pub enum Command {
     Serve(serve::Args),
     /// Stream a KITTI-layout sequence to a server's map (skips what is already stored).
     Ingest(client::IngestArgs),
-    /// Localize a scan against a server's map.
+    /// Localize a scan against a server's map (with --pose: its verified 6-DoF pose).
     Localize(client::LocalizeArgs),
+    /// Verified loop closures of a server's map (JSON, or g2o edges) for a pose-graph optimizer.
+    Closures(client::ClosuresArgs),
     /// Simulate a drive through a procedural city (or the small town), in the KITTI layout.
     Simulate(simulate::Args),
     /// Train (fine-tune) the network on drives with the paper's overlap-supervised triplet loss.
@@ -75,6 +77,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(a) => serve::run(a),
         Command::Ingest(a) => client::ingest(a),
         Command::Localize(a) => client::localize(a),
+        Command::Closures(a) => client::closures(a),
         Command::Train(a) => train::run(*a),
         Command::Average(a) => average::run(a),
     }

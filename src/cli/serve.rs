@@ -75,6 +75,14 @@ pub struct Args {
     /// Worker threads for inference and search (0: one per core) [default: 0].
     #[arg(long, env = "OVERLAPD_THREADS")]
     pub threads: Option<usize>,
+    /// Candidates (best by descriptor distance) registered against their stored geometry when
+    /// a localize asks for a pose [default: 5].
+    #[arg(long, env = "OVERLAPD_POSE_CANDIDATES")]
+    pub pose_candidates: Option<usize>,
+    /// Places whose prepared geometry (points, normals, k-d tree; about 1.5 MB each) stays in
+    /// memory for registration [default: 256].
+    #[arg(long, env = "OVERLAPD_GEOMETRY_CACHE")]
+    pub geometry_cache: Option<usize>,
     /// A TOML file with any of the settings above.
     #[arg(long, env = "OVERLAPD_CONFIG")]
     pub config: Option<PathBuf>,
@@ -100,6 +108,8 @@ struct FileConfig {
     max_streams: Option<usize>,
     max_points: Option<usize>,
     threads: Option<usize>,
+    pose_candidates: Option<usize>,
+    geometry_cache: Option<usize>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -166,6 +176,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             stream_idle,
             max_streams: a.max_streams.or(f.max_streams).unwrap_or(4),
             search_threads: threads,
+            pose: overlapd::pose::PoseParams::default(),
+            pose_candidates: a.pose_candidates.or(f.pose_candidates).unwrap_or(5).max(1),
+            geometry_cache: a.geometry_cache.or(f.geometry_cache).unwrap_or(256).max(1),
         })
         .await?;
         serve(engine, grpc_addr, http_addr, max_message, body_limit).await

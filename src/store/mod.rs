@@ -23,6 +23,8 @@ use std::time::Duration;
 pub struct NewPlace {
     pub meta: PlaceMeta,
     pub descriptor: Vec<f32>,
+    /// The encoded geometry (`pose::Geometry::encode`), written in the same durable write.
+    pub geometry: Option<Vec<u8>>,
 }
 
 /// What a batch insert did: new ids in request order (None where the map already held the
@@ -95,6 +97,7 @@ pub trait Store: Send + Sync + 'static {
         created_ms: i64,
         fingerprint: &str,
         fingerprint_id: &str,
+        keep_geometry: bool,
     ) -> Result<MapRecord>;
     /// Deletes a map and its places at once; returns how many places went.
     async fn delete_map(&self, map: &MapRecord) -> Result<u64>;
@@ -104,6 +107,8 @@ pub trait Store: Send + Sync + 'static {
     async fn has_session_sequence(&self, map: &MapRecord, session: &str, sequence: u64) -> Result<bool>;
     /// A place by id.
     async fn place(&self, id: u64) -> Result<Option<PlaceRecord>>;
+    /// A place's encoded geometry (None when it has none or is gone).
+    async fn geometry(&self, id: u64) -> Result<Option<Vec<u8>>>;
     /// A page of a map's places with ids after `cursor`, in id order.
     async fn list_places(&self, map: &MapRecord, cursor: u64, limit: usize) -> Result<Vec<PlaceRecord>>;
     /// Deletes one place; [`Error::NotFound`] if it is gone already.

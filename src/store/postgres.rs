@@ -24,11 +24,13 @@ use tokio_postgres::error::SqlState;
 use tokio_postgres::{AsyncMessage, IsolationLevel, NoTls, Row};
 
 /// Schema version this build writes and reads.
-pub const SCHEMA_VERSION: i32 = 1;
+pub const SCHEMA_VERSION: i32 = 2;
 
 /// The numbered migrations, in order.
-const MIGRATIONS: &[(i32, &str, &str)] =
-    &[(1, "initial: maps, places, events", include_str!("../../migrations/0001_initial.sql"))];
+const MIGRATIONS: &[(i32, &str, &str)] = &[
+    (1, "initial: maps, places, events", include_str!("../../migrations/0001_initial.sql")),
+    (2, "geometry: places.geometry, maps.keep_geometry", include_str!("../../migrations/0002_geometry.sql")),
+];
 
 /// Advisory lock keys ("ovlp" + a number): one for migrations, one for writes.
 const MIGRATION_LOCK: i64 = 0x6f76_6c70_0001;
@@ -152,6 +154,7 @@ fn map_from_row(r: &Row, at: usize) -> MapRecord {
         created_ms: r.get(at + 2),
         fingerprint: r.get(at + 3),
         fingerprint_id: r.get(at + 4),
+        keep_geometry: r.get(at + 5),
     }
 }
 
@@ -337,7 +340,7 @@ impl Store for PgStore {
             .map_err(self.err("reading the event log"))?
             .get(0);
         let maps = tx
-            .query("SELECT id, name, created_ms, fingerprint, fingerprint_id FROM maps ORDER BY id", &[])
+            .query("SELECT id, name, created_ms, fingerprint, fingerprint_id, keep_geometry FROM maps ORDER BY id", &[])
             .await
             .map_err(self.err("loading maps"))?
             .iter()
@@ -364,7 +367,7 @@ impl Store for PgStore {
         let tx = self.snapshot_tx(&mut c, "beginning a catch-up").await?;
         let ev = tx
             .prepare_cached(
-                "SELECT e.seq, e.kind, e.map_id, e.place_id, m.id, m.name, m.created_ms, m.fingerprint, m.fingerprint_id
+                "SELECT e.seq, e.kind, e.map_id, e.place_id, m.id, m.name, m.created_ms, m.fingerprint, m.fingerprint_id, m.keep_geometry
                  FROM events e LEFT JOIN maps m ON m.id = e.map_id AND e.kind = 'map_created'
                  WHERE e.seq > $1 ORDER BY e.seq",
             )
@@ -419,14 +422,15 @@ impl Store for PgStore {
         created_ms: i64,
         fingerprint: &str,
         fingerprint_id: &str,
+        keep_geometry: bool,
     ) -> Result<MapRecord> {
         let mut c = self.client().await?;
         let tx = self.write_tx(&mut c).await?;
         let row = tx
             .query_opt(
-                "INSERT INTO maps (name, created_ms, fingerprint, fingerprint_id) VALUES ($1, $2, $3, $4)
+                "INSERT INTO maps (name, created_ms, fingerprint, fingerprint_id, keep_geometry) VALUES ($1, $2, $3, $4, $5)
                  ON CONFLICT (name) DO NOTHING RETURNING id",
-                &[&name, &created_ms, &fingerprint, &fingerprint_id],
+                &[&name, &created_ms, &fingerprint, &fingerprint_id, &keep_geometry],
             )
             .await
             .map_err(self.err(&format!("creating map {name}")))?;
@@ -441,6 +445,7 @@ impl Store for PgStore {
             created_ms,
             fingerprint: fingerprint.into(),
             fingerprint_id: fingerprint_id.into(),
+            keep_geometry,
         })
     }
 
@@ -469,15 +474,16 @@ impl Store for PgStore {
         let stamps: Vec<i64> = places.iter().map(|p| p.meta.timestamp_ms).collect();
         let poses: Vec<f64> = places.iter().flat_map(|p| p.meta.pose).collect();
         let descriptors: Vec<Vec<u8>> = places.iter().map(|p| descriptor_bytes(&p.descriptor)).collect();
+        let geometry: Vec<Option<&[u8]>> = places.iter().map(|p| p.geometry.as_deref()).collect();
         let mut c = self.client().await?;
         let tx = self.write_tx(&mut c).await?;
         let stmt = tx
             .prepare_cached(
-                "INSERT INTO places (map_id, session, vehicle, sequence, timestamp_ms, created_ms, pose, descriptor)
+                "INSERT INTO places (map_id, session, vehicle, sequence, timestamp_ms, created_ms, pose, descriptor, geometry)
                  SELECT $1, u.session, u.vehicle, u.sequence, u.timestamp_ms, $2,
-                        ($7::float8[])[(u.o - 1) * 16 + 1 : u.o * 16], u.descriptor
-                 FROM unnest($3::text[], $4::text[], $5::int8[], $6::int8[], $8::bytea[])
-                      WITH ORDINALITY AS u(session, vehicle, sequence, timestamp_ms, descriptor, o)
+                        ($7::float8[])[(u.o - 1) * 16 + 1 : u.o * 16], u.descriptor, u.geometry
+                 FROM unnest($3::text[], $4::text[], $5::int8[], $6::int8[], $8::bytea[], $9::bytea[])
+                      WITH ORDINALITY AS u(session, vehicle, sequence, timestamp_ms, descriptor, geometry, o)
                  ORDER BY u.o
                  ON CONFLICT (map_id, session, sequence) DO NOTHING
                  RETURNING id, session, sequence",
@@ -487,7 +493,17 @@ impl Store for PgStore {
         let rows = tx
             .query(
                 &stmt,
-                &[&(map.id as i32), &created_ms, &sessions, &vehicles, &sequences, &stamps, &poses, &descriptors],
+                &[
+                    &(map.id as i32),
+                    &created_ms,
+                    &sessions,
+                    &vehicles,
+                    &sequences,
+                    &stamps,
+                    &poses,
+                    &descriptors,
+                    &geometry,
+                ],
             )
             .await
             .map_err(|e| {
@@ -541,6 +557,19 @@ impl Store for PgStore {
             .map_err(self.err("preparing a lookup"))?;
         let r = c.query_opt(&stmt, &[&u64_to_sql(id)]).await.map_err(self.err(&format!("reading place {id}")))?;
         r.as_ref().map(place_from_row).transpose()
+    }
+
+    async fn geometry(&self, id: u64) -> Result<Option<Vec<u8>>> {
+        let c = self.client().await?;
+        let stmt = c
+            .prepare_cached("SELECT geometry FROM places WHERE id = $1")
+            .await
+            .map_err(self.err("preparing a geometry lookup"))?;
+        let r = c
+            .query_opt(&stmt, &[&u64_to_sql(id)])
+            .await
+            .map_err(self.err(&format!("reading place {id}'s geometry")))?;
+        Ok(r.and_then(|r| r.get::<_, Option<Vec<u8>>>(0)))
     }
 
     async fn list_places(&self, map: &MapRecord, cursor: u64, limit: usize) -> Result<Vec<PlaceRecord>> {

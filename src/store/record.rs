@@ -37,6 +37,13 @@ pub struct MapRecord {
     pub created_ms: i64,
     pub fingerprint: String,
     pub fingerprint_id: String,
+    /// Whether the map stores its places' geometry (records before schema 2: true).
+    #[serde(default = "yes")]
+    pub keep_geometry: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn put_str(out: &mut Vec<u8>, s: &str) {

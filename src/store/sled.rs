@@ -13,10 +13,11 @@ use sled::Transactional;
 use std::path::{Path, PathBuf};
 
 /// Schema version this build writes and reads.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// The numbered migrations, in order; `migrations/NNNN_*.md` describes each.
-const MIGRATIONS: &[(u32, &str)] = &[(1, include_str!("../../migrations/0001_initial.md"))];
+const MIGRATIONS: &[(u32, &str)] =
+    &[(1, include_str!("../../migrations/0001_initial.md")), (2, include_str!("../../migrations/0002_geometry.md"))];
 
 /// The sled database and its trees.
 #[derive(Clone)]
@@ -28,6 +29,8 @@ pub struct SledStore {
     places: sled::Tree,
     map_places: sled::Tree,
     sessions: sled::Tree,
+    /// place id (u64 BE) -> encoded geometry (`pose::Geometry`), for places that have one.
+    geometry: sled::Tree,
 }
 
 fn st<E: std::fmt::Display>(e: E) -> Error {
@@ -82,6 +85,7 @@ impl SledStore {
             places: t("places")?,
             map_places: t("map_places")?,
             sessions: t("sessions")?,
+            geometry: t("geometry")?,
             db,
         };
         s.migrate(dir)?;
@@ -107,6 +111,8 @@ impl SledStore {
                     self.meta.insert("next_place_id", &1u64.to_be_bytes()).map_err(st)?;
                     self.meta.insert("next_map_id", &1u32.to_be_bytes()).map_err(st)?;
                 }
+                // the geometry tree, opened above, is all schema 2 adds: places of schema 1 have none
+                2 => {}
                 _ => unreachable!("migration {n} has no code"),
             }
             self.meta.insert("schema_version", &n.to_be_bytes()).map_err(st)?;
@@ -127,6 +133,7 @@ impl SledStore {
         created_ms: i64,
         fingerprint: &str,
         fingerprint_id: &str,
+        keep_geometry: bool,
     ) -> Result<MapRecord> {
         let r = (&self.meta, &self.maps).transaction(|(meta, maps)| {
             if maps.get(name)?.is_some() {
@@ -142,6 +149,7 @@ impl SledStore {
                 created_ms,
                 fingerprint: fingerprint.into(),
                 fingerprint_id: fingerprint_id.into(),
+                keep_geometry,
             };
             maps.insert(name, rec.encode())?;
             Ok(rec)
@@ -167,8 +175,8 @@ impl SledStore {
             .collect::<Result<_>>()?;
         let session_keys: Vec<sled::IVec> =
             self.sessions.scan_prefix(prefix).keys().collect::<std::result::Result<_, _>>().map_err(st)?;
-        let r =
-            (&self.maps, &self.places, &self.map_places, &self.sessions).transaction(|(maps, places, mp, sessions)| {
+        let r = (&self.maps, &self.places, &self.map_places, &self.sessions, &self.geometry).transaction(
+            |(maps, places, mp, sessions, geo)| {
                 if maps.remove(map.name.as_bytes())?.is_none() {
                     return Err(ConflictableTransactionError::Abort(Error::NotFound {
                         what: format!("map {}", map.name),
@@ -176,13 +184,15 @@ impl SledStore {
                 }
                 for id in &ids {
                     places.remove(&id.to_be_bytes())?;
+                    geo.remove(&id.to_be_bytes())?;
                     mp.remove(&map_place_key(map.id, *id))?;
                 }
                 for k in &session_keys {
                     sessions.remove(k)?;
                 }
                 Ok(())
-            });
+            },
+        );
         tx::<(), Error>(r)?;
         self.flush()?;
         Ok(ids.len() as u64)
@@ -191,8 +201,8 @@ impl SledStore {
     /// Inserts places into a map, all or nothing. A place whose (session, sequence) the map
     /// already holds (or an earlier entry of the batch) is skipped.
     pub fn insert_places(&self, map: &MapRecord, created_ms: i64, places: Vec<NewPlace>) -> Result<Inserted> {
-        let r = (&self.meta, &self.maps, &self.places, &self.map_places, &self.sessions).transaction(
-            |(meta, maps, pt, mp, sessions)| {
+        let r = (&self.meta, &self.maps, &self.places, &self.map_places, &self.sessions, &self.geometry).transaction(
+            |(meta, maps, pt, mp, sessions, geo)| {
                 // the map may have been deleted (or deleted and created again) meanwhile
                 let current = maps.get(map.name.as_bytes())?.map(|v| MapRecord::decode(&v));
                 if !matches!(current, Some(Ok(ref m)) if m.id == map.id) {
@@ -221,6 +231,9 @@ impl SledStore {
                         descriptor: p.descriptor.clone(),
                     };
                     pt.insert(&next.to_be_bytes(), rec.encode())?;
+                    if let Some(g) = &p.geometry {
+                        geo.insert(&next.to_be_bytes(), g.as_slice())?;
+                    }
                     mp.insert(&map_place_key(map.id, next), &[])?;
                     sessions.insert(sk, &next.to_be_bytes())?;
                     ids.push(Some(next));
@@ -246,6 +259,11 @@ impl SledStore {
         self.places.get(id.to_be_bytes()).map_err(st)?.map(|v| PlaceRecord::decode(&v)).transpose()
     }
 
+    /// A place's encoded geometry, if it has one.
+    pub fn geometry(&self, id: u64) -> Result<Option<Vec<u8>>> {
+        Ok(self.geometry.get(id.to_be_bytes()).map_err(st)?.map(|v| v.to_vec()))
+    }
+
     /// A page of a map's places with ids after `cursor`, in id order.
     pub fn list_places(&self, map: &MapRecord, cursor: u64, limit: usize) -> Result<Vec<PlaceRecord>> {
         let start = map_place_key(map.id, cursor.saturating_add(1));
@@ -268,14 +286,18 @@ impl SledStore {
 
     /// Deletes one place.
     pub fn delete_place(&self, p: &PlaceRecord) -> Result<()> {
-        let r = (&self.places, &self.map_places, &self.sessions).transaction(|(pt, mp, sessions)| {
-            if pt.remove(&p.id.to_be_bytes())?.is_none() {
-                return Err(ConflictableTransactionError::Abort(Error::NotFound { what: format!("place {}", p.id) }));
-            }
-            mp.remove(&map_place_key(p.map_id, p.id))?;
-            sessions.remove(session_key(p.map_id, &p.meta.session, p.meta.sequence))?;
-            Ok(())
-        });
+        let r =
+            (&self.places, &self.map_places, &self.sessions, &self.geometry).transaction(|(pt, mp, sessions, geo)| {
+                if pt.remove(&p.id.to_be_bytes())?.is_none() {
+                    return Err(ConflictableTransactionError::Abort(Error::NotFound {
+                        what: format!("place {}", p.id),
+                    }));
+                }
+                geo.remove(&p.id.to_be_bytes())?;
+                mp.remove(&map_place_key(p.map_id, p.id))?;
+                sessions.remove(session_key(p.map_id, &p.meta.session, p.meta.sequence))?;
+                Ok(())
+            });
         tx::<(), Error>(r)?;
         self.flush()
     }
@@ -341,9 +363,10 @@ impl Store for SledStore {
         created_ms: i64,
         fingerprint: &str,
         fingerprint_id: &str,
+        keep_geometry: bool,
     ) -> Result<MapRecord> {
         let (name, fp, id) = (name.to_string(), fingerprint.to_string(), fingerprint_id.to_string());
-        blocking(self, move |s| s.create_map(&name, created_ms, &fp, &id)).await
+        blocking(self, move |s| s.create_map(&name, created_ms, &fp, &id, keep_geometry)).await
     }
 
     async fn delete_map(&self, map: &MapRecord) -> Result<u64> {
@@ -363,6 +386,10 @@ impl Store for SledStore {
 
     async fn place(&self, id: u64) -> Result<Option<PlaceRecord>> {
         blocking(self, move |s| s.place(id)).await
+    }
+
+    async fn geometry(&self, id: u64) -> Result<Option<Vec<u8>>> {
+        blocking(self, move |s| s.geometry(id)).await
     }
 
     async fn list_places(&self, map: &MapRecord, cursor: u64, limit: usize) -> Result<Vec<PlaceRecord>> {
@@ -409,6 +436,7 @@ mod tests {
         NewPlace {
             meta: PlaceMeta { session: session.into(), vehicle: "v".into(), sequence: seq, timestamp_ms: 0, pose },
             descriptor: vec![0.5; 256],
+            geometry: None,
         }
     }
 
@@ -416,8 +444,8 @@ mod tests {
     fn insert_list_delete_and_reopen() {
         let dir = tempfile::tempdir().unwrap();
         let s = SledStore::open(dir.path()).unwrap();
-        let m = s.create_map("town", 1, "fp", "id").unwrap();
-        assert!(matches!(s.create_map("town", 1, "fp", "id"), Err(Error::AlreadyExists { .. })));
+        let m = s.create_map("town", 1, "fp", "id", true).unwrap();
+        assert!(matches!(s.create_map("town", 1, "fp", "id", true), Err(Error::AlreadyExists { .. })));
         let ins = s.insert_places(&m, 5, (0..10).map(|i| place("a", i)).collect()).unwrap();
         assert_eq!(ins.ids.iter().flatten().count(), 10);
         let again = s.insert_places(&m, 5, vec![place("a", 3), place("b", 3), place("b", 3)]).unwrap();

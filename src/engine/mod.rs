@@ -9,6 +9,10 @@
 //! bounded inference pool outside the async runtime; when its queue is full, callers get
 //! [`Error::ResourceExhausted`] instead of memory growing.
 
+mod localize;
+
+pub use localize::{g2o_edges, Closure, ClosureParams, ClosureStats, Localized, PoseCheck};
+
 use crate::error::{Error, Result};
 use crate::index::{Filter, Index};
 use crate::model::{Descriptor, Model, Workspace, DESC_DIM, MAX_BATCH};
@@ -46,15 +50,23 @@ pub struct EngineConfig {
     pub max_streams: usize,
     /// Threads of the search pool (0: one per core), apart from inference's.
     pub search_threads: usize,
+    /// How places keep geometry and how poses are estimated and verified.
+    pub pose: crate::pose::PoseParams,
+    /// The best candidates (by descriptor distance) registered when a pose is asked for.
+    pub pose_candidates: usize,
+    /// Places whose prepared geometry (points, normals, k-d tree) is kept in memory.
+    pub geometry_cache: usize,
 }
 
 /// A candidate place of a localization.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug)]
 pub struct Candidate {
     pub place_id: u64,
     /// L2 distance (not squared).
     pub distance: f32,
     pub meta: PlaceMeta,
+    /// The pose stage's answer for this candidate, when a pose was asked for.
+    pub pose: Option<PoseCheck>,
 }
 
 /// Restrictions on the candidates.
@@ -64,6 +76,8 @@ pub struct LocalizeOptions {
     pub prior: Option<Prior>,
     pub exclude_session: Option<String>,
     pub loop_exclusion: Option<LoopExclusion>,
+    /// Estimate and verify the query's pose against the best candidates' geometry.
+    pub pose: bool,
 }
 
 /// Only places within `radius_m` of (x, y) in the map frame (planar distance).
@@ -198,6 +212,10 @@ pub struct Engine {
     queue_capacity: usize,
     /// Exact search runs here, off the async runtime and apart from inference's rayon pool.
     search_pool: rayon::ThreadPool,
+    pose: crate::pose::PoseParams,
+    pose_candidates: usize,
+    /// Prepared geometry of recently registered places, by place id.
+    geometry_cache: std::sync::Mutex<lru::LruCache<u64, Arc<crate::pose::Place>>>,
 }
 
 /// A scan admitted before any work on it: a slot until it is described, and its raw bytes'
@@ -331,6 +349,11 @@ impl Engine {
             stream_slots: Arc::new(tokio::sync::Semaphore::new(cfg.max_streams.max(1))),
             queue_capacity: cfg.queue_capacity.max(1),
             search_pool,
+            pose: cfg.pose,
+            pose_candidates: cfg.pose_candidates.max(1),
+            geometry_cache: std::sync::Mutex::new(lru::LruCache::new(
+                std::num::NonZeroUsize::new(cfg.geometry_cache.max(1)).unwrap(),
+            )),
         });
         if engine.store.shared() {
             tokio::spawn(follow(Arc::downgrade(&engine)));
@@ -426,7 +449,7 @@ impl Engine {
     }
 
     /// Creates a map with a fingerprint (empty: the server's model's).
-    pub async fn create_map(&self, name: &str, fingerprint: &str) -> Result<(MapRecord, u64)> {
+    pub async fn create_map(&self, name: &str, fingerprint: &str, keep_geometry: bool) -> Result<(MapRecord, u64)> {
         validate_map_name(name)?;
         let (fp, id) = if fingerprint.is_empty() {
             self.model_fingerprint().ok_or_else(|| {
@@ -440,12 +463,12 @@ impl Engine {
             (fingerprint.to_string(), id)
         };
         if self.store.shared() {
-            let rec = self.store.create_map(name, now_ms(), &fp, &id).await?;
+            let rec = self.store.create_map(name, now_ms(), &fp, &id, keep_geometry).await?;
             self.after_shared_write().await;
             return Ok((rec, 0));
         }
         let _w = self.write.lock().await;
-        let rec = self.store.create_map(name, now_ms(), &fp, &id).await?;
+        let rec = self.store.create_map(name, now_ms(), &fp, &id, keep_geometry).await?;
         self.maps.write().unwrap().insert(name.into(), MapState::new(rec.clone()));
         Ok((rec, 0))
     }
@@ -496,15 +519,24 @@ impl Engine {
         &self,
         map: &str,
         fingerprint: &str,
-        entries: Vec<(PlaceMeta, Vec<f32>)>,
+        entries: Vec<(PlaceMeta, Vec<f32>, Option<Vec<u8>>)>,
     ) -> Result<Vec<Option<u64>>> {
         let rec = self.map_record(map)?;
         self.check_fingerprint(&rec, fingerprint)?;
-        for (i, (meta, d)) in entries.iter().enumerate() {
-            validate_descriptor(&format!("entry {i}"), d)?;
-            validate_pose(&format!("entry {i}"), &meta.pose)?;
+        let mut places = Vec::with_capacity(entries.len());
+        for (i, (meta, d, cloud)) in entries.into_iter().enumerate() {
+            let what = format!("entry {i}");
+            validate_descriptor(&what, &d)?;
+            validate_pose(&what, &meta.pose)?;
+            let geometry = match cloud {
+                Some(c) if rec.keep_geometry => Some(
+                    crate::pose::Geometry::from_xyz_bytes(&format!("{what} cloud"), &c, &self.pose.geometry)?.encode(),
+                ),
+                _ => None,
+            };
+            places.push(NewPlace { meta, descriptor: d, geometry });
         }
-        self.insert(&rec, entries.into_iter().map(|(meta, descriptor)| NewPlace { meta, descriptor }).collect()).await
+        self.insert(&rec, places).await
     }
 
     async fn insert(&self, rec: &MapRecord, places: Vec<NewPlace>) -> Result<Vec<Option<u64>>> {
@@ -557,6 +589,7 @@ impl Engine {
         map: &str,
         metas: Vec<PlaceMeta>,
         descriptors: Vec<Descriptor>,
+        geometry: Vec<Option<Vec<u8>>>,
     ) -> Result<Vec<Option<u64>>> {
         let rec = self.map_record(map)?;
         let (fp, _) = self.model_fingerprint().expect("described with a model");
@@ -566,7 +599,12 @@ impl Engine {
         }
         self.insert(
             &rec,
-            metas.into_iter().zip(descriptors).map(|(meta, d)| NewPlace { meta, descriptor: d.to_vec() }).collect(),
+            metas
+                .into_iter()
+                .zip(descriptors)
+                .zip(geometry)
+                .map(|((meta, d), geometry)| NewPlace { meta, descriptor: d.to_vec(), geometry })
+                .collect(),
         )
         .await
     }
@@ -616,6 +654,22 @@ impl Engine {
         d: Vec<f32>,
         fingerprint: String,
         opts: LocalizeOptions,
+    ) -> Result<Localized> {
+        if opts.pose {
+            return Err(Error::invalid(
+                "pose",
+                "a pose is estimated from the scan's geometry: send the scan itself (a descriptor query carries none)",
+            ));
+        }
+        Ok(Localized { candidates: self.nearest(map, d, fingerprint, opts).await?, estimate: None })
+    }
+
+    async fn nearest(
+        self: &Arc<Self>,
+        map: &str,
+        d: Vec<f32>,
+        fingerprint: String,
+        opts: LocalizeOptions,
     ) -> Result<Vec<Candidate>> {
         let (e, map) = (self.clone(), map.to_string());
         tokio::task::spawn_blocking(move || e.search_pool.install(|| e.search(&map, &d, &fingerprint, &opts)))
@@ -656,6 +710,7 @@ impl Engine {
                 place_id: rows[h.row].0,
                 distance: h.dist2.max(0.0).sqrt(),
                 meta: rows[h.row].1.clone(),
+                pose: None,
             })
             .collect())
     }
@@ -668,18 +723,22 @@ impl Engine {
         bytes: Vec<u8>,
         opts: &LocalizeOptions,
         pre: Option<Admitted>,
-    ) -> Result<Vec<Candidate>> {
+    ) -> Result<Localized> {
         Self::validate_options(opts)?;
         self.check_scan_map(map)?;
         let mut admitted = match pre {
             Some(a) => a,
             None => self.try_admit(bytes.len())?,
         };
-        let img = self.prepare("scan".into(), bytes).await?;
+        let (img, geometry) = self.prepare("scan".into(), bytes, opts.pose).await?;
         admitted.bytes = None;
         let d = self.describe(vec![img]).await?;
         drop(admitted);
-        self.localize_descriptor(map, d[0].to_vec(), String::new(), opts.clone()).await
+        let candidates = self.nearest(map, d[0].to_vec(), String::new(), opts.clone()).await?;
+        match geometry {
+            Some(g) => self.estimate_poses(g, candidates).await,
+            None => Ok(Localized { candidates, estimate: None }),
+        }
     }
 
     fn kib(len: usize) -> u32 {
@@ -714,11 +773,18 @@ impl Engine {
         }
     }
 
-    /// Decodes and projects a KITTI .bin scan on the blocking pool; the raw bytes are dropped there.
-    async fn prepare(&self, name: String, bytes: Vec<u8>) -> Result<RangeImage> {
+    /// Decodes and projects a scan on the blocking pool (the raw bytes are dropped there), and
+    /// with `geometry` downsamples it for registration.
+    async fn prepare(
+        &self,
+        name: String,
+        bytes: Vec<u8>,
+        geometry: bool,
+    ) -> Result<(RangeImage, Option<crate::pose::Geometry>)> {
         let model = self.require_model()?.clone();
         let limits = self.limits.clone();
-        tokio::task::spawn_blocking(move || prepare_scan(&model, &limits, &name, &bytes))
+        let params = geometry.then_some(self.pose.geometry);
+        tokio::task::spawn_blocking(move || prepare_scan(&model, &limits, &name, &bytes, params.as_ref()))
             .await
             .map_err(|e| Error::Internal(format!("scan decoding task: {e}")))?
     }
@@ -792,6 +858,7 @@ impl Engine {
         let _w = self.write.lock().await;
         let p = self.store.place(id).await?.ok_or_else(|| Error::NotFound { what: format!("place {id}") })?;
         self.store.delete_place(&p).await?;
+        self.forget_geometry(id);
         if self.store.shared() {
             drop(_w);
             self.after_shared_write().await;
@@ -831,7 +898,7 @@ pub struct ScanIngest {
     engine: Arc<Engine>,
     map: String,
     wait: bool,
-    pending: Vec<(PlaceMeta, RangeImage, Admitted)>,
+    pending: Vec<(PlaceMeta, RangeImage, Option<Vec<u8>>, Admitted)>,
     ids: Vec<u64>,
     skipped: u64,
 }
@@ -865,9 +932,10 @@ impl ScanIngest {
                 self.engine.admit(bytes.len()).await?
             }
         };
-        let img = self.engine.prepare(name, bytes).await?;
+        let keep = self.engine.map_record(&self.map)?.keep_geometry;
+        let (img, geometry) = self.engine.prepare(name, bytes, keep).await?;
         admitted.bytes = None;
-        self.pending.push((meta, img, admitted));
+        self.pending.push((meta, img, geometry.map(|g| g.encode()), admitted));
         if self.pending.len() >= MAX_BATCH {
             self.flush().await?;
         }
@@ -880,12 +948,19 @@ impl ScanIngest {
             return Ok(());
         }
         let batch = std::mem::take(&mut self.pending);
-        let (metas, rest): (Vec<PlaceMeta>, Vec<(RangeImage, Admitted)>) =
-            batch.into_iter().map(|(m, i, a)| (m, (i, a))).unzip();
-        let (images, admitted): (Vec<RangeImage>, Vec<Admitted>) = rest.into_iter().unzip();
+        let mut metas = Vec::with_capacity(batch.len());
+        let mut images = Vec::with_capacity(batch.len());
+        let mut geometry = Vec::with_capacity(batch.len());
+        let mut admitted = Vec::with_capacity(batch.len());
+        for (m, i, g, a) in batch {
+            metas.push(m);
+            images.push(i);
+            geometry.push(g);
+            admitted.push(a);
+        }
         let descs = self.engine.describe(images).await?;
         drop(admitted);
-        for id in self.engine.add_described(&self.map, metas, descs).await? {
+        for id in self.engine.add_described(&self.map, metas, descs, geometry).await? {
             match id {
                 Some(id) => self.ids.push(id),
                 None => self.skipped += 1,
@@ -943,9 +1018,24 @@ pub const MIN_RANGE_PIXELS: usize = 100;
 
 /// A scan's bytes (KITTI .bin, PCD or a .npy range image, by content) decoded and turned into the
 /// model's input; refused when it fills fewer than [`MIN_RANGE_PIXELS`] pixels.
-fn prepare_scan(model: &Model, limits: &scan::DecodeLimits, name: &str, bytes: &[u8]) -> Result<RangeImage> {
+fn prepare_scan(
+    model: &Model,
+    limits: &scan::DecodeLimits,
+    name: &str,
+    bytes: &[u8],
+    geometry: Option<&crate::pose::GeometryParams>,
+) -> Result<(RangeImage, Option<crate::pose::Geometry>)> {
+    use crate::pose::Geometry;
     let format = ScanFormat::of_body(name, bytes)?;
-    let img = model.preprocess.image(name, scan::decode(name, bytes, format, limits)?)?;
+    let decoded = scan::decode(name, bytes, format, limits)?;
+    let geometry = geometry.map(|p| {
+        let p = crate::pose::GeometryParams { max_range: p.max_range.min(model.preprocess.max_range), ..*p };
+        match &decoded {
+            scan::Decoded::Cloud(c) => Geometry::from_cloud(c, &p),
+            scan::Decoded::Image(img) => Geometry::from_range_image(img, &model.preprocess.sensor, &p),
+        }
+    });
+    let img = model.preprocess.image(name, decoded)?;
     let filled = img.data.iter().filter(|v| **v > 0.0).count();
     if filled < MIN_RANGE_PIXELS {
         return Err(Error::invalid(
@@ -957,7 +1047,7 @@ fn prepare_scan(model: &Model, limits: &scan::DecodeLimits, name: &str, bytes: &
             ),
         ));
     }
-    Ok(img)
+    Ok((img, geometry))
 }
 
 /// The id of a fingerprint given as text: a canonical fingerprint hashes like [`crate::model::Fingerprint::id`].

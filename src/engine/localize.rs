@@ -1,0 +1,281 @@
+//! The pose stage of a localize (registration of the query against its best candidates' stored
+//! geometry), and loop-closure constraints between a map's places, from the same machinery.
+
+use super::{Candidate, Engine};
+use crate::error::{Error, Result};
+use crate::index::Filter;
+use crate::pose::{self, Geometry, Place, Query, Registration};
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// The pose stage's answer for one candidate.
+#[derive(Clone, Debug)]
+pub struct PoseCheck {
+    /// The query's sensor pose in the map frame (the place's pose times the relative pose),
+    /// when the candidate was registered.
+    pub map_pose: Option<[f64; 16]>,
+    pub registration: Option<Registration>,
+    pub verified: bool,
+    /// Why the candidate is not verified, or was not registered.
+    pub reason: Option<String>,
+}
+
+impl PoseCheck {
+    fn not_registered(reason: String) -> PoseCheck {
+        PoseCheck { map_pose: None, registration: None, verified: false, reason: Some(reason) }
+    }
+}
+
+/// A localize's answer: candidates (verified ones first when a pose was asked for) and, among
+/// them, the pose estimate.
+#[derive(Clone, Debug)]
+pub struct Localized {
+    pub candidates: Vec<Candidate>,
+    /// Index into `candidates` of the estimate: the first verified candidate, else the
+    /// registered one that fits best; None when none could be registered.
+    pub estimate: Option<usize>,
+}
+
+impl Localized {
+    pub fn estimate(&self) -> Option<&Candidate> {
+        self.estimate.map(|i| &self.candidates[i])
+    }
+}
+
+/// How loop closures are searched.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClosureParams {
+    /// Descriptor neighbours of each place that are registered.
+    pub k: usize,
+    /// Within one session, places at most this many sequence numbers apart are not a loop.
+    pub min_gap: u64,
+    /// Only neighbours within this descriptor distance are registered.
+    pub max_distance: f32,
+}
+
+impl Default for ClosureParams {
+    fn default() -> Self {
+        ClosureParams { k: 3, min_gap: 50, max_distance: 1.0 }
+    }
+}
+
+/// A verified match between two places of a map: a pose-graph edge.
+#[derive(Clone, Debug)]
+pub struct Closure {
+    /// The earlier place (the edge's start) and the later one.
+    pub from: u64,
+    pub to: u64,
+    /// `to`'s sensor pose in `from`'s sensor frame.
+    pub relative: [f64; 16],
+    /// 6 x 6, row-major, g2o's order (translation, then rotation).
+    pub information: [f64; 36],
+    pub fitness: f64,
+    pub rmse: f64,
+    /// Descriptor distance between the two.
+    pub distance: f32,
+}
+
+/// How a closure search went.
+#[derive(Clone, Debug, Default)]
+pub struct ClosureStats {
+    pub places: usize,
+    pub without_geometry: usize,
+    pub registered: usize,
+    pub verified: usize,
+}
+
+fn check(query: &Query, place: Option<&Place>, place_pose: &[f64; 16], p: &pose::PoseParams) -> PoseCheck {
+    if let Some(why) = pose::unregistrable(query, place, &p.rules) {
+        return PoseCheck::not_registered(why);
+    }
+    let r = pose::register(query, place.expect("checked"), p);
+    PoseCheck {
+        map_pose: Some(pose::map_pose(place_pose, &r.relative)),
+        verified: r.verified,
+        reason: r.reason.clone(),
+        registration: Some(r),
+    }
+}
+
+impl Engine {
+    /// Registers the query against the best candidates, ranks verified ones first and picks the
+    /// estimate.
+    pub(super) async fn estimate_poses(
+        self: &Arc<Self>,
+        query: Geometry,
+        mut candidates: Vec<Candidate>,
+    ) -> Result<Localized> {
+        let n = self.pose_candidates.min(candidates.len());
+        let mut places = Vec::with_capacity(n);
+        for c in &candidates[..n] {
+            places.push(self.place_geometry(c.place_id).await?);
+        }
+        let poses: Vec<[f64; 16]> = candidates[..n].iter().map(|c| c.meta.pose).collect();
+        let e = self.clone();
+        let checks: Vec<PoseCheck> = tokio::task::spawn_blocking(move || {
+            e.search_pool.install(|| {
+                let q = Query::new(&query, &e.pose);
+                places.par_iter().zip(poses.par_iter()).map(|(pl, pp)| check(&q, pl.as_deref(), pp, &e.pose)).collect()
+            })
+        })
+        .await
+        .map_err(|e| Error::Internal(format!("registration task: {e}")))?;
+        for (c, k) in candidates.iter_mut().zip(checks) {
+            c.pose = Some(k);
+        }
+        for c in candidates.iter_mut().skip(n) {
+            c.pose = Some(PoseCheck::not_registered(format!(
+                "not registered: only the best {n} candidates by descriptor distance are (serve --pose-candidates)"
+            )));
+        }
+        let verified = |c: &Candidate| c.pose.as_ref().is_some_and(|p| p.verified);
+        candidates.sort_by_key(|c| !verified(c));
+        let estimate = candidates.iter().position(verified).or_else(|| {
+            candidates
+                .iter()
+                .enumerate()
+                .filter_map(|(i, c)| Some((i, c.pose.as_ref()?.registration.as_ref()?.fitness)))
+                .max_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|(i, _)| i)
+        });
+        Ok(Localized { candidates, estimate })
+    }
+
+    /// A place's prepared geometry, from the cache or the store (None: it has none).
+    async fn place_geometry(self: &Arc<Self>, id: u64) -> Result<Option<Arc<Place>>> {
+        if let Some(p) = self.geometry_cache.lock().unwrap().get(&id) {
+            return Ok(Some(p.clone()));
+        }
+        let Some(bytes) = self.store.geometry(id).await? else { return Ok(None) };
+        let g = Geometry::decode(&format!("place {id}"), &bytes)?;
+        let e = self.clone();
+        let place = tokio::task::spawn_blocking(move || Arc::new(e.search_pool.install(|| Place::new(&g))))
+            .await
+            .map_err(|e| Error::Internal(format!("geometry task: {e}")))?;
+        self.geometry_cache.lock().unwrap().put(id, place.clone());
+        Ok(Some(place))
+    }
+
+    /// Forgets a deleted place's prepared geometry.
+    pub(super) fn forget_geometry(&self, id: u64) {
+        self.geometry_cache.lock().unwrap().pop(&id);
+    }
+
+    /// Encoded bytes of a place's stored geometry, if it has one.
+    pub async fn geometry_bytes(&self, id: u64) -> Result<Option<Vec<u8>>> {
+        self.store.geometry(id).await
+    }
+
+    /// Verified loop closures between a map's places: each place's `k` nearest descriptors
+    /// among earlier places (another session, or its own beyond `min_gap`), registered
+    /// place-to-place on their stored geometry. `progress` is called with (done, total).
+    pub async fn closures(
+        self: &Arc<Self>,
+        map: &str,
+        p: &ClosureParams,
+        progress: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<(Vec<Closure>, ClosureStats)> {
+        if p.k == 0 || p.k > 100 {
+            return Err(Error::invalid("k", format!("must be 1..=100, got {}", p.k)));
+        }
+        if !(p.max_distance.is_finite() && p.max_distance > 0.0) {
+            return Err(Error::invalid("max_distance", format!("must be a positive distance, got {}", p.max_distance)));
+        }
+        // one snapshot of the map's rows: ids, metas and descriptors
+        let (rows, data) = {
+            let maps = self.maps.read().unwrap();
+            let st =
+                maps.get(map).ok_or_else(|| Error::NotFound { what: format!("map {}", crate::error::shown(map)) })?;
+            let data: Vec<f32> = (0..st.index.len()).flat_map(|r| st.index.row(r).to_vec()).collect();
+            (st.rows.clone(), data)
+        };
+        let index = crate::index::Index::from_rows(data.clone());
+        // the nearest rows of every place at once (the batched search), filtered per place after
+        let wide = (p.k + 2 * p.min_gap as usize + 1).min(rows.len().max(1)).min(256);
+        let e = self.clone();
+        let hits = tokio::task::spawn_blocking(move || {
+            e.search_pool.install(|| {
+                data.par_chunks(64 * crate::model::DESC_DIM)
+                    .flat_map_iter(|q| index.search_batch(q, wide, &Filter::all()))
+                    .collect::<Vec<_>>()
+            })
+        })
+        .await
+        .map_err(|e| Error::Internal(format!("closure search task: {e}")))?;
+        let mut pairs: Vec<(usize, usize, f32)> = Vec::new();
+        for (i, hs) in hits.iter().enumerate() {
+            let (id_i, mi) = (&rows[i].0, &rows[i].1);
+            let mut taken = 0;
+            for h in hs {
+                let (id_j, mj) = (&rows[h.row].0, &rows[h.row].1);
+                if id_j >= id_i || (mj.session == mi.session && mj.sequence.abs_diff(mi.sequence) <= p.min_gap) {
+                    continue;
+                }
+                let d = h.dist2.max(0.0).sqrt();
+                if d > p.max_distance || taken == p.k {
+                    break;
+                }
+                pairs.push((i, h.row, d));
+                taken += 1;
+            }
+        }
+        let mut stats = ClosureStats { places: rows.len(), ..Default::default() };
+        let mut out = Vec::new();
+        let total = pairs.len();
+        for (done, (i, j, d)) in pairs.into_iter().enumerate() {
+            progress(done, total);
+            let (a, b) = (self.place_geometry(rows[j].0).await?, self.place_geometry(rows[i].0).await?);
+            let (Some(a), Some(b)) = (a, b) else {
+                stats.without_geometry += 1;
+                continue;
+            };
+            let points = b.target.points.clone();
+            let e = self.clone();
+            let r = tokio::task::spawn_blocking(move || {
+                e.search_pool.install(|| {
+                    let q = Query::new(&Geometry { voxel: 0.0, points }, &e.pose);
+                    pose::unregistrable(&q, Some(&a), &e.pose.rules).is_none().then(|| pose::register(&q, &a, &e.pose))
+                })
+            })
+            .await
+            .map_err(|e| Error::Internal(format!("registration task: {e}")))?;
+            let Some(r) = r else { continue };
+            stats.registered += 1;
+            if r.verified {
+                stats.verified += 1;
+                out.push(Closure {
+                    from: rows[j].0,
+                    to: rows[i].0,
+                    relative: pose::se3::to_rows(&r.relative),
+                    information: r.information,
+                    fitness: r.fitness,
+                    rmse: r.rmse,
+                    distance: d,
+                });
+            }
+        }
+        progress(total, total);
+        Ok((out, stats))
+    }
+}
+
+/// Closures as g2o `EDGE_SE3:QUAT` lines: ids, `x y z qx qy qz qw`, then the upper triangle of
+/// the information matrix row by row (21 numbers).
+pub fn g2o_edges(closures: &[Closure]) -> String {
+    let mut s = String::new();
+    for c in closures {
+        let t = pose::se3::from_rows(&c.relative);
+        let (v, q) = (t.translation.vector, t.rotation.quaternion());
+        s.push_str(&format!(
+            "EDGE_SE3:QUAT {} {} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}",
+            c.from, c.to, v.x, v.y, v.z, q.i, q.j, q.k, q.w
+        ));
+        for r in 0..6 {
+            for col in r..6 {
+                s.push_str(&format!(" {:.6e}", c.information[r * 6 + col]));
+            }
+        }
+        s.push('\n');
+    }
+    s
+}

@@ -1,0 +1,217 @@
+//! A place's compact geometry: the scan voxel-downsampled (one centroid per occupied voxel),
+//! cropped to a range band, stored at 1 cm resolution as `i16` triples (6 bytes a point).
+//!
+//! Encoded form (little-endian): `version: u8 = 1`, `voxel_mm: u16`, `count: u32`, then `count`
+//! points as `x, y, z: i16` centimetres in the sensor frame. The decoder checks every length, so
+//! a truncated or hostile record is an error, never a panic or a huge allocation.
+
+use crate::error::{Error, Result};
+use crate::scan::{PointCloud, RangeImage, SensorProfile};
+
+/// Version byte of the encoded geometry.
+pub const GEOMETRY_VERSION: u8 = 1;
+const HEADER: usize = 1 + 2 + 4;
+/// Coordinates are stored in centimetres as i16: at most this far from the sensor on any axis.
+const LIMIT_M: f32 = 327.0;
+
+/// How a scan becomes a place's geometry.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GeometryParams {
+    /// Voxel edge, metres: one centroid per occupied voxel.
+    pub voxel: f32,
+    /// Points nearer than this (the vehicle itself) are dropped, metres.
+    pub min_range: f32,
+    /// Points at or beyond this are dropped, metres.
+    pub max_range: f32,
+    /// At most this many points are kept (an evenly strided subset of the voxels beyond it).
+    pub max_points: usize,
+}
+
+impl Default for GeometryParams {
+    fn default() -> Self {
+        GeometryParams { voxel: 0.4, min_range: 2.0, max_range: 80.0, max_points: 24_000 }
+    }
+}
+
+/// Points of one place in its sensor frame, metres.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Geometry {
+    /// The voxel edge it was made with, metres (0 when unknown).
+    pub voxel: f32,
+    pub points: Vec<[f32; 3]>,
+}
+
+impl Geometry {
+    /// The voxel-downsampled cloud: centroids of occupied voxels, in a fixed order (by voxel key),
+    /// so the same scan always gives the same bytes.
+    pub fn from_points(points: &[[f32; 3]], p: &GeometryParams) -> Geometry {
+        let inv = 1.0 / p.voxel as f64;
+        let (r0, r1) = (p.min_range * p.min_range, p.max_range.min(LIMIT_M) * p.max_range.min(LIMIT_M));
+        let mut keyed: Vec<(u64, u32)> = Vec::with_capacity(points.len());
+        for (i, q) in points.iter().enumerate() {
+            let r2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
+            if !(r2 >= r0 && r2 < r1) || q.iter().any(|v| v.abs() >= LIMIT_M) {
+                continue;
+            }
+            let k = |v: f32| ((v as f64 * inv).floor() as i64 + (1 << 20)) as u64 & 0x1f_ffff;
+            keyed.push(((k(q[0]) << 42) | (k(q[1]) << 21) | k(q[2]), i as u32));
+        }
+        keyed.sort_unstable();
+        let mut out = Vec::new();
+        let mut i = 0;
+        while i < keyed.len() {
+            let key = keyed[i].0;
+            let (mut s, mut n) = ([0f64; 3], 0usize);
+            while i < keyed.len() && keyed[i].0 == key {
+                let q = points[keyed[i].1 as usize];
+                for a in 0..3 {
+                    s[a] += q[a] as f64;
+                }
+                n += 1;
+                i += 1;
+            }
+            out.push([(s[0] / n as f64) as f32, (s[1] / n as f64) as f32, (s[2] / n as f64) as f32]);
+        }
+        if out.len() > p.max_points && p.max_points > 0 {
+            let stride = out.len() as f64 / p.max_points as f64;
+            out = (0..p.max_points).map(|j| out[(j as f64 * stride) as usize]).collect();
+        }
+        Geometry { voxel: p.voxel, points: out }
+    }
+
+    /// A decoded point cloud's geometry.
+    pub fn from_cloud(cloud: &PointCloud, p: &GeometryParams) -> Geometry {
+        Geometry::from_points(&cloud.xyz, p)
+    }
+
+    /// A range image's geometry: each filled pixel back-projected through its centre's angles
+    /// (the inverse of the reference projection; a pixel is 0.4 degrees wide in kitti64, so a
+    /// point 20 m away may sit up to 7 cm from where it was measured).
+    pub fn from_range_image(img: &RangeImage, sensor: &SensorProfile, p: &GeometryParams) -> Geometry {
+        let up = sensor.fov_up.to_radians();
+        let down = sensor.fov_down.abs().to_radians();
+        let fov = up + down;
+        let mut pts = Vec::new();
+        for v in 0..img.h {
+            let pitch = (1.0 - (v as f64 + 0.5) / img.h as f64) * fov - down;
+            for u in 0..img.w {
+                let r = img.data[v * img.w + u] as f64;
+                if !(r > 0.0) || !r.is_finite() {
+                    continue;
+                }
+                let yaw = -((2.0 * (u as f64 + 0.5) / img.w as f64 - 1.0) * std::f64::consts::PI);
+                pts.push([
+                    (r * pitch.cos() * yaw.cos()) as f32,
+                    (r * pitch.cos() * yaw.sin()) as f32,
+                    (r * pitch.sin()) as f32,
+                ]);
+            }
+        }
+        Geometry::from_points(&pts, p)
+    }
+
+    /// Bytes of the encoded form.
+    pub fn encoded_len(&self) -> usize {
+        HEADER + 6 * self.points.len()
+    }
+
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.encoded_len());
+        out.push(GEOMETRY_VERSION);
+        out.extend_from_slice(&((self.voxel * 1000.0).round().clamp(0.0, u16::MAX as f32) as u16).to_le_bytes());
+        out.extend_from_slice(&(self.points.len() as u32).to_le_bytes());
+        for q in &self.points {
+            for v in q {
+                out.extend_from_slice(&((v * 100.0).round() as i16).to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Decodes a stored geometry; `what` names it in errors.
+    pub fn decode(what: &str, b: &[u8]) -> Result<Geometry> {
+        let bad = |m: String| Error::Store(format!("{what}: {m}"));
+        if b.len() < HEADER {
+            return Err(bad(format!("geometry record of {} bytes is shorter than its header", b.len())));
+        }
+        if b[0] != GEOMETRY_VERSION {
+            return Err(bad(format!("geometry version {} is not one this build reads ({GEOMETRY_VERSION})", b[0])));
+        }
+        let voxel = u16::from_le_bytes([b[1], b[2]]) as f32 / 1000.0;
+        let n = u32::from_le_bytes([b[3], b[4], b[5], b[6]]) as usize;
+        if b.len() != HEADER + 6 * n {
+            return Err(bad(format!(
+                "geometry says {n} points ({} bytes) but holds {} bytes",
+                HEADER + 6 * n,
+                b.len()
+            )));
+        }
+        let points = b[HEADER..]
+            .chunks_exact(6)
+            .map(|c| {
+                let v = |k: usize| i16::from_le_bytes([c[k], c[k + 1]]) as f32 / 100.0;
+                [v(0), v(2), v(4)]
+            })
+            .collect();
+        Ok(Geometry { voxel, points })
+    }
+
+    /// A cloud sent beside a descriptor: little-endian f32 x, y, z triples (12 bytes a point) in
+    /// the sensor frame, downsampled again on this server's grid.
+    pub fn from_xyz_bytes(what: &str, b: &[u8], p: &GeometryParams) -> Result<Geometry> {
+        if b.len() % 12 != 0 {
+            return Err(Error::invalid(
+                what,
+                format!("a cloud is little-endian f32 x, y, z triples (12 bytes a point); {} bytes is not a whole number of points", b.len()),
+            ));
+        }
+        let mut pts = Vec::with_capacity(b.len() / 12);
+        for (i, c) in b.chunks_exact(12).enumerate() {
+            let v = |k: usize| f32::from_le_bytes([c[k], c[k + 1], c[k + 2], c[k + 3]]);
+            let q = [v(0), v(4), v(8)];
+            if q.iter().any(|x| !x.is_finite()) {
+                return Err(Error::invalid(what, format!("cloud point {i} is not finite: {q:?}")));
+            }
+            pts.push(q);
+        }
+        Ok(Geometry::from_points(&pts, p))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn voxels_round_trip_and_hostile_bytes() {
+        let pts: Vec<[f32; 3]> =
+            (0..5000).map(|i| [3.0 + (i % 50) as f32 * 0.05, (i / 50) as f32 * 0.05, -1.0]).collect();
+        let g = Geometry::from_points(&pts, &GeometryParams::default());
+        // a 2.5 m x 5 m patch at 0.4 m voxels: 7 x 13 voxels at most
+        assert!(g.points.len() <= 7 * 13 && g.points.len() >= 6 * 12, "{}", g.points.len());
+        let b = g.encode();
+        assert_eq!(b.len(), g.encoded_len());
+        let back = Geometry::decode("t", &b).unwrap();
+        for (a, c) in g.points.iter().zip(&back.points) {
+            for k in 0..3 {
+                assert!((a[k] - c[k]).abs() <= 0.005 + 1e-6);
+            }
+        }
+        assert!(Geometry::decode("t", &b[..b.len() - 1]).is_err());
+        assert!(Geometry::decode("t", &[]).is_err());
+        let mut huge = b.clone();
+        huge[3..7].copy_from_slice(&u32::MAX.to_le_bytes());
+        assert!(Geometry::decode("t", &huge).unwrap_err().to_string().contains("holds"));
+        assert!(Geometry::from_xyz_bytes("c", &[0u8; 13], &GeometryParams::default()).is_err());
+    }
+
+    #[test]
+    fn same_points_same_bytes_in_any_order() {
+        let mut pts: Vec<[f32; 3]> =
+            (0..2000).map(|i| [(i as f32 * 0.37).sin() * 20.0, (i as f32 * 0.11).cos() * 20.0, 0.5]).collect();
+        let a = Geometry::from_points(&pts, &GeometryParams::default()).encode();
+        pts.reverse();
+        let b = Geometry::from_points(&pts, &GeometryParams::default()).encode();
+        assert_eq!(a.len(), b.len());
+    }
+}

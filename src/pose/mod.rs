@@ -1,0 +1,242 @@
+//! Where am I: the 6-DoF pose of a query scan against a candidate place's stored geometry.
+//!
+//! The descriptor is yaw-invariant, so it says nothing about heading, and nothing in it rejects a
+//! look-alike place. For each candidate this module:
+//!
+//! 1. guesses the relative yaw from polar height grids ([`yaw`]: the few best column shifts),
+//! 2. registers the query onto the place's geometry from each guess by coarse-to-fine
+//!    point-to-plane ICP on a subset of the query's points ([`icp`]), keeps the guess that fits
+//!    best and refines it on all points,
+//! 3. verifies the result ([`Rules`]): converged, enough correspondences, the fraction of query
+//!    points with a place point within [`Rules::fitness_distance`] after alignment, the
+//!    point-to-plane RMSE, and a constraint in every horizontal and vertical direction (a
+//!    corridor or an open field constrains one direction not at all and is not verified).
+//!
+//! The thresholds are measured on simulated cities (`overlapd eval --pose`); docs/pose.md has
+//! the figures and the commands.
+
+pub mod geometry;
+pub mod icp;
+pub mod se3;
+pub mod yaw;
+
+pub use geometry::{Geometry, GeometryParams};
+pub use icp::{IcpParams, Target};
+pub use se3::Iso;
+
+use nalgebra::{Matrix3, Matrix6};
+
+/// What verification asks of a registration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rules {
+    /// A query point fits when a place point lies within this after alignment, metres.
+    pub fitness_distance: f32,
+    /// The fraction of query points that must fit.
+    pub min_fitness: f64,
+    /// The point-to-plane RMSE of the correspondences at most, metres.
+    pub max_rmse: f64,
+    /// Correspondences at least.
+    pub min_inliers: usize,
+    /// The weakest translation direction's share of the constraint (the smallest eigenvalue of
+    /// `sum n n^T / count` over the correspondences' normals: 1/3 at best, 0 in a perfect
+    /// corridor) at least.
+    pub min_constraint: f64,
+    /// Points a query or place needs to be registered at all.
+    pub min_points: usize,
+}
+
+impl Default for Rules {
+    fn default() -> Self {
+        Rules {
+            fitness_distance: 0.5,
+            min_fitness: 0.6,
+            max_rmse: 0.15,
+            min_inliers: 300,
+            min_constraint: 0.01,
+            min_points: 200,
+        }
+    }
+}
+
+/// Everything the pose stage is set up with.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PoseParams {
+    pub geometry: GeometryParams,
+    pub icp: IcpParams,
+    pub rules: Rules,
+    /// Yaw guesses registered per candidate.
+    pub yaw_hypotheses: usize,
+    /// Query points the coarse stages use (an even subset); the final stage uses all.
+    pub coarse_points: usize,
+}
+
+impl Default for PoseParams {
+    fn default() -> Self {
+        PoseParams {
+            geometry: GeometryParams::default(),
+            icp: IcpParams::default(),
+            rules: Rules::default(),
+            yaw_hypotheses: 3,
+            coarse_points: 3000,
+        }
+    }
+}
+
+/// A query prepared for registration.
+pub struct Query {
+    pub points: Vec<[f32; 3]>,
+    coarse: Vec<[f32; 3]>,
+    grid: yaw::PolarGrid,
+}
+
+impl Query {
+    pub fn new(g: &Geometry, p: &PoseParams) -> Query {
+        let points = g.points.clone();
+        let coarse = if points.len() > p.coarse_points && p.coarse_points > 0 {
+            let stride = points.len() as f64 / p.coarse_points as f64;
+            (0..p.coarse_points).map(|j| points[(j as f64 * stride) as usize]).collect()
+        } else {
+            points.clone()
+        };
+        Query { grid: yaw::PolarGrid::new(&points), points, coarse }
+    }
+}
+
+/// A place prepared for registration (what the engine caches).
+pub struct Place {
+    pub target: Target,
+    grid: yaw::PolarGrid,
+}
+
+impl Place {
+    pub fn new(g: &Geometry) -> Place {
+        Place { grid: yaw::PolarGrid::new(&g.points), target: Target::new(g.points.clone()) }
+    }
+
+    /// Approximate bytes in memory.
+    pub fn heap_bytes(&self) -> usize {
+        self.target.heap_bytes() + yaw::RINGS * yaw::SECTORS * 4
+    }
+}
+
+/// The registration of a query onto one place, and its verdict.
+#[derive(Clone, Debug)]
+pub struct Registration {
+    /// The query's sensor pose in the place's sensor frame (query -> place).
+    pub relative: Iso,
+    /// The yaw guess the kept registration started from, degrees.
+    pub yaw_guess_deg: f64,
+    pub fitness: f64,
+    pub rmse: f64,
+    pub converged: bool,
+    pub iterations: u32,
+    pub inliers: usize,
+    /// The weakest translation direction's share of the constraint (see [`Rules::min_constraint`]).
+    pub constraint: f64,
+    /// 6 x 6 information matrix of `relative`, row-major, in g2o's order (x, y, z, then the
+    /// rotation vector's x, y, z), for a right perturbation `relative * exp(delta)`.
+    pub information: [f64; 36],
+    pub verified: bool,
+    /// Why it is not verified (None when it is).
+    pub reason: Option<String>,
+}
+
+/// Why a candidate could not be registered at all.
+pub fn unregistrable(query: &Query, place: Option<&Place>, rules: &Rules) -> Option<String> {
+    let Some(place) = place else {
+        return Some(
+            "the place has no stored geometry (uploaded as a descriptor without a cloud, or its map keeps none)".into(),
+        );
+    };
+    if query.points.len() < rules.min_points {
+        return Some(format!(
+            "the query has {} points after downsampling (at least {} needed)",
+            query.points.len(),
+            rules.min_points
+        ));
+    }
+    if place.target.points.len() < rules.min_points {
+        return Some(format!(
+            "the place's geometry has {} points (at least {} needed)",
+            place.target.points.len(),
+            rules.min_points
+        ));
+    }
+    None
+}
+
+/// Registers `query` onto `place` (see the module documentation) and verifies the result.
+pub fn register(query: &Query, place: &Place, p: &PoseParams) -> Registration {
+    let rules = &p.rules;
+    let guesses = yaw::hypotheses(&query.grid, &place.grid, p.yaw_hypotheses);
+    let mut best: Option<(f64, f64, icp::IcpResult)> = None;
+    for &(yaw, _) in &guesses {
+        let r = icp::align(&query.coarse, &place.target, se3::yaw(yaw), &p.icp);
+        let f = icp::fitness(&query.coarse, &place.target, &r.transform, rules.fitness_distance);
+        if best.as_ref().is_none_or(|b| f > b.1) {
+            best = Some((yaw, f, r));
+        }
+    }
+    let (yaw, _, coarse) = best.expect("at least one yaw guess");
+    let fine = IcpParams { stages: vec![*p.icp.stages.last().unwrap_or(&0.4)], ..p.icp.clone() };
+    let r = icp::align(&query.points, &place.target, coarse.transform, &fine);
+    let fitness = icp::fitness(&query.points, &place.target, &r.transform, rules.fitness_distance);
+    let constraint = weakest_translation(&r.hessian, r.inliers);
+    let sigma2 = r.rmse.max(0.02).powi(2);
+    let information = g2o_order(&(r.hessian / sigma2));
+    let reason = if r.inliers < rules.min_inliers {
+        Some(format!("{} correspondences (at least {} needed)", r.inliers, rules.min_inliers))
+    } else if constraint < rules.min_constraint {
+        Some(format!(
+            "degenerate: the weakest direction holds {:.4} of the constraint (at least {}; a corridor or open ground)",
+            constraint, rules.min_constraint
+        ))
+    } else if !r.converged {
+        Some(format!("ICP did not converge in {} iterations", r.iterations))
+    } else if fitness < rules.min_fitness {
+        Some(format!("fitness {fitness:.3} below {} (within {} m)", rules.min_fitness, rules.fitness_distance))
+    } else if r.rmse > rules.max_rmse {
+        Some(format!("RMSE {:.3} m above {} m", r.rmse, rules.max_rmse))
+    } else {
+        None
+    };
+    Registration {
+        relative: r.transform,
+        yaw_guess_deg: yaw.to_degrees(),
+        fitness,
+        rmse: r.rmse,
+        converged: r.converged,
+        iterations: coarse.iterations + r.iterations,
+        inliers: r.inliers,
+        constraint,
+        information,
+        verified: reason.is_none(),
+        reason,
+    }
+}
+
+/// The smallest eigenvalue of the translation block of `sum J^T J` per correspondence.
+fn weakest_translation(h: &Matrix6<f64>, n: usize) -> f64 {
+    if n == 0 {
+        return 0.0;
+    }
+    let t: Matrix3<f64> = h.fixed_view::<3, 3>(3, 3).into_owned() / n as f64;
+    t.symmetric_eigenvalues().iter().copied().fold(f64::INFINITY, f64::min).max(0.0)
+}
+
+/// A (rotation, translation)-ordered 6 x 6 matrix in (translation, rotation) order, row-major.
+fn g2o_order(h: &Matrix6<f64>) -> [f64; 36] {
+    let perm = [3, 4, 5, 0, 1, 2];
+    let mut out = [0f64; 36];
+    for r in 0..6 {
+        for c in 0..6 {
+            out[r * 6 + c] = h[(perm[r], perm[c])];
+        }
+    }
+    out
+}
+
+/// The query's sensor pose in the map frame: the place's pose times the relative pose.
+pub fn map_pose(place_pose: &[f64; 16], relative: &Iso) -> [f64; 16] {
+    se3::to_rows(&(se3::from_rows(place_pose) * relative))
+}
