@@ -6,6 +6,7 @@ use anyhow::Context;
 use overlapd::eval::dataset::{planar_distance, PoseFrame, Sequence};
 use overlapd::eval::metrics::{self, Candidates, LoopClosure};
 use overlapd::eval::overlap::{self, Normalization, OverlapParams};
+use overlapd::eval::pose::{localize_queries, PoseDatabase, PoseEvalParams, PoseReport};
 use overlapd::eval::report;
 use overlapd::eval::scan_context::{self, ScanContext};
 use overlapd::index::{Filter, Index};
@@ -81,6 +82,22 @@ pub struct Args {
     /// Worker threads (0: one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Every Nth scan of --query-seq is a query [default: 10; 5 with --pose].
+    #[arg(long)]
+    pub query_step: Option<usize>,
+    /// Pose evaluation (needs --query-seq): each query registered against its best candidates'
+    /// geometry as the server's `localize --pose` does; the fraction localized (a verified pose
+    /// within 0.5 m and 1 degree) among queries with a map place within 5 m, error percentiles,
+    /// wrong verified answers (more than 2 m or 5 degrees off). Writes poses.csv and
+    /// registrations.csv (every registered candidate, for measuring the thresholds).
+    #[arg(long, requires = "query_seq")]
+    pub pose: bool,
+    /// With --pose: a drive of another city whose queries must get no verified answer (repeatable).
+    #[arg(long, requires = "pose")]
+    pub foreign_seq: Vec<PathBuf>,
+    /// With --pose: candidates registered per query (the server's --pose-candidates).
+    #[arg(long, default_value_t = 5)]
+    pub pose_candidates: usize,
 }
 
 /// Scan Context descriptors of a sequence's scans.
@@ -281,10 +298,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     timings.insert("describe_s", t.elapsed().as_secs_f64());
     let index = Index::from_rows(db);
+    let mut pose_report: Option<PoseReport> = None;
     let (title, scored) = if let Some(qdir) = &a.query_seq {
         let qseq = Sequence::open(qdir, PoseFrame::Absolute, a.query_lidar_poses.as_deref())?;
+        let step = a.query_step.unwrap_or(if a.pose { 5 } else { 10 });
+        anyhow::ensure!(step > 0, "--query-step: must be at least 1");
         let mut q = qseq.clone();
-        q.frames = qseq.frames.iter().step_by(10).cloned().collect();
+        q.frames = qseq.frames.iter().step_by(step).cloned().collect();
         let t = Instant::now();
         let qd = describe_sequence(model.as_ref().unwrap(), &q, &limits, "queries")?;
         *timings.get_mut("describe_s").unwrap() += t.elapsed().as_secs_f64();
@@ -364,6 +384,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             per_method.push(("scan_context", cands));
         }
         write_queries(&a.out.join("queries.csv"), &q, &seq, &truth, &nearest, &per_method)?;
+        if a.pose {
+            let t = Instant::now();
+            let ranked: Vec<Vec<usize>> = per_method[0].1.iter().map(|c| c.iter().map(|h| h.0).collect()).collect();
+            pose_report = Some(pose_eval(&a, model.as_ref().unwrap(), &seq, &q, &ranked, &index, &limits, step)?);
+            timings.insert("pose_s", t.elapsed().as_secs_f64());
+        }
         ("place recognition".to_string(), scored)
     } else {
         let n = seq.frames.len();
@@ -429,11 +455,126 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             d.reverse_queries
         );
     }
+    if let Some(r) = &pose_report {
+        print_pose(r);
+    }
     for (k, v) in &timings {
         println!("  {k:<16} {v:.2}");
     }
-    write_report(&a, &scored, &title, &timings, model.as_ref())?;
+    write_report(&a, &scored, &title, &timings, model.as_ref(), pose_report.as_ref())?;
     Ok(())
+}
+
+/// The pose stage of `eval --pose`: the model's ranked candidates registered, scored, and the
+/// foreign drives' queries tried against the same map.
+#[allow(clippy::too_many_arguments)]
+fn pose_eval(
+    a: &Args,
+    model: &Model,
+    db: &Sequence,
+    q: &Sequence,
+    ranked: &[Vec<usize>],
+    index: &Index,
+    limits: &overlapd::scan::DecodeLimits,
+    step: usize,
+) -> anyhow::Result<PoseReport> {
+    let params = overlapd::pose::PoseParams::default();
+    let ep = PoseEvalParams { candidates: a.pose_candidates.max(1), ..Default::default() };
+    let pdb = PoseDatabase::new(db, &params, limits, model.preprocess.max_range);
+    let sensor = &model.preprocess.sensor;
+    let pb = super::common::progress(q.frames.len() as u64, "pose");
+    let (own, records, mut ms) = localize_queries(&pdb, q, ranked, sensor, &ep, false, &|| pb.inc(1))?;
+    pb.finish_and_clear();
+    let mut foreign = Vec::new();
+    let mut foreign_records = Vec::new();
+    for dir in &a.foreign_seq {
+        let fs = Sequence::open(dir, PoseFrame::Absolute, None)?;
+        let mut fq = fs.clone();
+        fq.frames = fs.frames.iter().step_by(step).cloned().collect();
+        let fd = describe_sequence(model, &fq, limits, "foreign")?;
+        let ranked: Vec<Vec<usize>> = index
+            .search_batch(&fd, ep.candidates, &Filter::all())
+            .into_iter()
+            .map(|h| h.into_iter().map(|h| h.row).collect())
+            .collect();
+        let pb = super::common::progress(fq.frames.len() as u64, "foreign");
+        let (f, r, m) = localize_queries(&pdb, &fq, &ranked, sensor, &ep, true, &|| pb.inc(1))?;
+        pb.finish_and_clear();
+        foreign.extend(f);
+        foreign_records.extend(r);
+        ms.extend(m);
+    }
+    let mut csv = String::from("query_frame,foreign,nearest_place_m,eligible,place_frame,verified,translation_error_m,rotation_error_deg,fitness,reason\n");
+    let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.4}"));
+    for (qp, is_foreign) in own.iter().map(|q| (q, false)).chain(foreign.iter().map(|q| (q, true))) {
+        csv.push_str(&format!(
+            "{},{},{:.3},{},{},{},{},{},{},\"{}\"\n",
+            qp.frame,
+            is_foreign,
+            qp.nearest_place_m,
+            qp.eligible,
+            qp.place_frame.map_or(String::new(), |f| f.to_string()),
+            qp.verified,
+            opt(qp.translation_error_m),
+            opt(qp.rotation_error_deg),
+            opt(qp.fitness),
+            qp.reason.clone().unwrap_or_default().replace('"', "'")
+        ));
+    }
+    let p = a.out.join("poses.csv");
+    std::fs::write(&p, csv).with_context(|| format!("writing {}", p.display()))?;
+    let mut csv = String::from("query_frame,foreign,place_frame,rank,fitness,rmse,constraint,inliers,converged,verified,translation_error_m,rotation_error_deg\n");
+    for (r, is_foreign) in records.iter().map(|r| (r, false)).chain(foreign_records.iter().map(|r| (r, true))) {
+        csv.push_str(&format!(
+            "{},{},{},{},{:.4},{:.4},{:.5},{},{},{},{:.4},{:.4}\n",
+            r.query_frame,
+            is_foreign,
+            r.place_frame,
+            r.rank,
+            r.fitness,
+            r.rmse,
+            r.constraint,
+            r.inliers,
+            r.converged,
+            r.verified,
+            r.translation_error_m,
+            r.rotation_error_deg
+        ));
+    }
+    let p = a.out.join("registrations.csv");
+    std::fs::write(&p, csv).with_context(|| format!("writing {}", p.display()))?;
+    Ok(overlapd::eval::pose::report(&own, &foreign, &ms, &ep))
+}
+
+fn print_pose(r: &PoseReport) {
+    let f = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
+    let p = |v: &[f64], unit: &str| {
+        if v.is_empty() {
+            "n/a".to_string()
+        } else {
+            format!("{:.3} / {:.3} / {:.3} {unit}", v[0], v[1], v[2])
+        }
+    };
+    println!(
+        "pose: localized {} ({} of {} queries with a map place within 5 m; {} queries in all)",
+        f(r.localized_fraction),
+        r.localized,
+        r.eligible,
+        r.queries
+    );
+    println!(
+        "  verified errors p50 / p90 / p99: {}, {}",
+        p(&r.translation_error_m, "m"),
+        p(&r.rotation_error_deg, "deg")
+    );
+    println!("  wrong verified answers: {} of {} ({})", r.wrong_verified, r.verified, f(r.wrong_verified_fraction));
+    if r.foreign_queries > 0 {
+        println!(
+            "  another city: {} verified answers to {} queries (must be 0)",
+            r.foreign_verified, r.foreign_queries
+        );
+    }
+    println!("  pose stage per query (all candidates): median {} ms", f(r.pose_ms_median));
 }
 
 fn model_label(model: Option<&Model>) -> String {
@@ -471,6 +612,7 @@ fn write_report(
     title: &str,
     timings: &BTreeMap<&str, f64>,
     model: Option<&Model>,
+    pose: Option<&PoseReport>,
 ) -> anyhow::Result<()> {
     let mut report = metrics_json(&scored[0]);
     let extra = serde_json::json!({
@@ -489,6 +631,11 @@ fn write_report(
     }
     if let Some(b) = scored.get(1) {
         report["baseline"] = metrics_json(b);
+    }
+    if let Some(p) = pose {
+        report["pose"] = serde_json::to_value(p)?;
+        report["pose"]["protocol"] =
+            serde_json::to_value(PoseEvalParams { candidates: a.pose_candidates, ..Default::default() })?;
     }
     let p = a.out.join("report.json");
     std::fs::write(&p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;

@@ -130,14 +130,9 @@ impl Engine {
         }
         let verified = |c: &Candidate| c.pose.as_ref().is_some_and(|p| p.verified);
         candidates.sort_by_key(|c| !verified(c));
-        let estimate = candidates.iter().position(verified).or_else(|| {
-            candidates
-                .iter()
-                .enumerate()
-                .filter_map(|(i, c)| Some((i, c.pose.as_ref()?.registration.as_ref()?.fitness)))
-                .max_by(|a, b| a.1.total_cmp(&b.1))
-                .map(|(i, _)| i)
-        });
+        let regs: Vec<Option<&Registration>> =
+            candidates.iter().map(|c| c.pose.as_ref().and_then(|p| p.registration.as_ref())).collect();
+        let estimate = pose::choose(&regs);
         Ok(Localized { candidates, estimate })
     }
 

@@ -4,6 +4,7 @@
 pub mod dataset;
 pub mod metrics;
 pub mod overlap;
+pub mod pose;
 pub mod report;
 pub mod scan_context;
 

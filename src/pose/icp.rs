@@ -99,7 +99,7 @@ pub struct IcpParams {
 
 impl Default for IcpParams {
     fn default() -> Self {
-        IcpParams { stages: vec![3.0, 1.5, 0.75, 0.4], max_iterations: 30, rotation_eps: 2e-5, translation_eps: 2e-4 }
+        IcpParams { stages: vec![3.0, 1.5, 0.75, 0.4], max_iterations: 20, rotation_eps: 1e-4, translation_eps: 1e-3 }
     }
 }
 

@@ -49,10 +49,10 @@ impl Default for Rules {
     fn default() -> Self {
         Rules {
             fitness_distance: 0.5,
-            min_fitness: 0.6,
-            max_rmse: 0.15,
+            min_fitness: 0.62,
+            max_rmse: 0.10,
             min_inliers: 300,
-            min_constraint: 0.01,
+            min_constraint: 0.03,
             min_points: 200,
         }
     }
@@ -169,16 +169,25 @@ pub fn unregistrable(query: &Query, place: Option<&Place>, rules: &Rules) -> Opt
 pub fn register(query: &Query, place: &Place, p: &PoseParams) -> Registration {
     let rules = &p.rules;
     let guesses = yaw::hypotheses(&query.grid, &place.grid, p.yaw_hypotheses);
+    // each guess through the coarsest stage on the subset; the one that then fits best (within
+    // that stage's distance) goes on through the rest of the stages, then once more on all points
+    let (first, rest) = p.icp.stages.split_first().map_or((3.0, &[][..]), |(f, r)| (*f, r));
+    let stage = |stages: Vec<f32>| IcpParams { stages, ..p.icp.clone() };
     let mut best: Option<(f64, f64, icp::IcpResult)> = None;
     for &(yaw, _) in &guesses {
-        let r = icp::align(&query.coarse, &place.target, se3::yaw(yaw), &p.icp);
-        let f = icp::fitness(&query.coarse, &place.target, &r.transform, rules.fitness_distance);
+        let r = icp::align(&query.coarse, &place.target, se3::yaw(yaw), &stage(vec![first]));
+        let f = icp::fitness(&query.coarse, &place.target, &r.transform, rules.fitness_distance.max(first / 3.0));
         if best.as_ref().is_none_or(|b| f > b.1) {
             best = Some((yaw, f, r));
         }
     }
-    let (yaw, _, coarse) = best.expect("at least one yaw guess");
-    let fine = IcpParams { stages: vec![*p.icp.stages.last().unwrap_or(&0.4)], ..p.icp.clone() };
+    let (yaw, _, mut coarse) = best.expect("at least one yaw guess");
+    if !rest.is_empty() {
+        let iterations = coarse.iterations;
+        coarse = icp::align(&query.coarse, &place.target, coarse.transform, &stage(rest.to_vec()));
+        coarse.iterations += iterations;
+    }
+    let fine = stage(vec![*p.icp.stages.last().unwrap_or(&0.4)]);
     let r = icp::align(&query.points, &place.target, coarse.transform, &fine);
     let fitness = icp::fitness(&query.points, &place.target, &r.transform, rules.fitness_distance);
     let constraint = weakest_translation(&r.hessian, r.inliers);
@@ -239,4 +248,16 @@ fn g2o_order(h: &Matrix6<f64>) -> [f64; 36] {
 /// The query's sensor pose in the map frame: the place's pose times the relative pose.
 pub fn map_pose(place_pose: &[f64; 16], relative: &Iso) -> [f64; 16] {
     se3::to_rows(&(se3::from_rows(place_pose) * relative))
+}
+
+/// The estimate among registered candidates in rank order: the first verified one, else the one
+/// that fits best (None when none was registered). The engine and `eval --pose` both answer so.
+pub fn choose(regs: &[Option<&Registration>]) -> Option<usize> {
+    regs.iter().position(|r| r.is_some_and(|r| r.verified)).or_else(|| {
+        regs.iter()
+            .enumerate()
+            .filter_map(|(i, r)| Some((i, (*r)?.fitness)))
+            .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
+            .map(|(i, _)| i)
+    })
 }

@@ -1,0 +1,292 @@
+//! The pose evaluation (`overlapd eval --pose`): a database drive's scans as map places, every
+//! Nth scan of query drives localized against them the way the server answers `localize
+//! ?pose=true` (the model's best candidates registered on their geometry, verified ones first,
+//! [`crate::pose::choose`] for the estimate), scored against the drives' poses.
+//!
+//! - `localized`: the fraction of eligible queries (a map place within [`PoseEvalParams::eligible_m`]
+//!   of the query's true position, planar) whose estimate is verified and within
+//!   `localized_m` / `localized_deg` of the truth.
+//! - error percentiles of the verified estimates of eligible queries,
+//! - `wrong_verified`: the fraction of verified estimates more than `wrong_m` or `wrong_deg` off,
+//! - `foreign_verified`: verified estimates for queries of another city (there is no right
+//!   answer, so each is wrong).
+
+use crate::eval::dataset::{planar_distance, Pose, Sequence};
+use crate::pose::{self, se3, Geometry, Place, PoseParams, Query, Registration};
+use crate::scan::{decode_file, DecodeLimits, Decoded};
+use crate::{Error, Result};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::sync::{Arc, OnceLock};
+
+/// The protocol's thresholds.
+#[derive(Clone, Debug, Serialize)]
+pub struct PoseEvalParams {
+    pub eligible_m: f64,
+    pub localized_m: f64,
+    pub localized_deg: f64,
+    pub wrong_m: f64,
+    pub wrong_deg: f64,
+    /// Candidates registered per query (the server's --pose-candidates).
+    pub candidates: usize,
+}
+
+impl Default for PoseEvalParams {
+    fn default() -> Self {
+        PoseEvalParams {
+            eligible_m: 5.0,
+            localized_m: 0.5,
+            localized_deg: 1.0,
+            wrong_m: 2.0,
+            wrong_deg: 5.0,
+            candidates: 5,
+        }
+    }
+}
+
+/// One query's outcome.
+#[derive(Clone, Debug, Serialize)]
+pub struct QueryPose {
+    pub frame: usize,
+    /// Planar distance to the nearest map place, metres.
+    pub nearest_place_m: f64,
+    pub eligible: bool,
+    /// The estimate's database frame, whether it is verified, its errors against the truth.
+    pub place_frame: Option<usize>,
+    pub verified: bool,
+    pub translation_error_m: Option<f64>,
+    pub rotation_error_deg: Option<f64>,
+    pub fitness: Option<f64>,
+    pub reason: Option<String>,
+}
+
+/// One registration of one candidate, for measuring the verification thresholds.
+#[derive(Clone, Debug, Serialize)]
+pub struct CandidateRecord {
+    pub query_frame: usize,
+    pub place_frame: usize,
+    pub rank: usize,
+    pub fitness: f64,
+    pub rmse: f64,
+    pub constraint: f64,
+    pub inliers: usize,
+    pub converged: bool,
+    pub verified: bool,
+    pub translation_error_m: f64,
+    pub rotation_error_deg: f64,
+}
+
+/// The pose evaluation's figures.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PoseReport {
+    pub queries: usize,
+    pub eligible: usize,
+    pub localized: usize,
+    pub localized_fraction: Option<f64>,
+    pub verified: usize,
+    pub wrong_verified: usize,
+    pub wrong_verified_fraction: Option<f64>,
+    /// Percentiles 50, 90, 99 of the verified estimates' errors (eligible queries).
+    pub translation_error_m: Vec<f64>,
+    pub rotation_error_deg: Vec<f64>,
+    pub foreign_queries: usize,
+    pub foreign_verified: usize,
+    /// Median milliseconds per query of the pose stage (all candidates' registrations).
+    pub pose_ms_median: Option<f64>,
+}
+
+/// A database: each frame's pose and (on demand, once) its prepared geometry.
+pub struct PoseDatabase<'a> {
+    seq: &'a Sequence,
+    places: Vec<OnceLock<Option<Arc<Place>>>>,
+    params: &'a PoseParams,
+    limits: &'a DecodeLimits,
+    max_range: f32,
+}
+
+/// A scan file's geometry (a range image is back-projected through the sensor profile).
+pub fn file_geometry(
+    path: &std::path::Path,
+    p: &PoseParams,
+    limits: &DecodeLimits,
+    max_range: f32,
+    sensor: &crate::scan::SensorProfile,
+) -> Result<Geometry> {
+    let gp = pose::GeometryParams { max_range: p.geometry.max_range.min(max_range), ..p.geometry };
+    Ok(match decode_file(path, limits)? {
+        Decoded::Cloud(c) => Geometry::from_cloud(&c, &gp),
+        Decoded::Image(img) => Geometry::from_range_image(&img, sensor, &gp),
+    })
+}
+
+fn rows(p: &Pose) -> [f64; 16] {
+    std::array::from_fn(|i| p[i / 4][i % 4])
+}
+
+impl<'a> PoseDatabase<'a> {
+    pub fn new(seq: &'a Sequence, params: &'a PoseParams, limits: &'a DecodeLimits, max_range: f32) -> Self {
+        PoseDatabase {
+            seq,
+            places: (0..seq.frames.len()).map(|_| OnceLock::new()).collect(),
+            params,
+            limits,
+            max_range,
+        }
+    }
+
+    fn place(&self, j: usize, sensor: &crate::scan::SensorProfile) -> Result<Option<Arc<Place>>> {
+        if let Some(p) = self.places[j].get() {
+            return Ok(p.clone());
+        }
+        let g = file_geometry(&self.seq.frames[j].path, self.params, self.limits, self.max_range, sensor)?;
+        let p = (g.points.len() >= self.params.rules.min_points).then(|| Arc::new(Place::new(&g)));
+        Ok(self.places[j].get_or_init(|| p).clone())
+    }
+}
+
+/// Localizes each query (`frames` of `queries`, with its ranked database candidates) and scores
+/// it; `foreign` marks queries from another city. Returns per-query outcomes and per-candidate
+/// registrations.
+#[allow(clippy::too_many_arguments)]
+pub fn localize_queries(
+    db: &PoseDatabase,
+    queries: &Sequence,
+    ranked: &[Vec<usize>],
+    sensor: &crate::scan::SensorProfile,
+    ep: &PoseEvalParams,
+    foreign: bool,
+    progress: &(dyn Fn() + Sync),
+) -> Result<(Vec<QueryPose>, Vec<CandidateRecord>, Vec<f64>)> {
+    if ranked.len() != queries.frames.len() {
+        return Err(Error::Internal(format!("{} rankings for {} queries", ranked.len(), queries.frames.len())));
+    }
+    let out: Vec<(QueryPose, Vec<CandidateRecord>, f64)> = queries
+        .frames
+        .iter()
+        .zip(ranked)
+        .map(|(f, cands)| -> Result<_> {
+            let t = std::time::Instant::now();
+            let qg = file_geometry(&f.path, db.params, db.limits, db.max_range, sensor)?;
+            let q = Query::new(&qg, db.params);
+            let cands: Vec<usize> = cands.iter().copied().take(ep.candidates).collect();
+            let places: Vec<Option<Arc<Place>>> = cands.iter().map(|&j| db.place(j, sensor)).collect::<Result<_>>()?;
+            let regs: Vec<Option<Registration>> = places
+                .par_iter()
+                .map(|pl| {
+                    pose::unregistrable(&q, pl.as_deref(), &db.params.rules)
+                        .is_none()
+                        .then(|| pose::register(&q, pl.as_deref().unwrap(), db.params))
+                })
+                .collect();
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let truth = se3::from_rows(&rows(&f.pose));
+            let err = |j: usize, r: &Registration| {
+                let est = se3::from_rows(&rows(&db.seq.frames[j].pose)) * r.relative;
+                se3::errors(&truth, &est)
+            };
+            let records: Vec<CandidateRecord> = cands
+                .iter()
+                .zip(&regs)
+                .enumerate()
+                .filter_map(|(rank, (&j, r))| {
+                    let r = r.as_ref()?;
+                    let (te, re) = err(j, r);
+                    Some(CandidateRecord {
+                        query_frame: f.index,
+                        place_frame: db.seq.frames[j].index,
+                        rank,
+                        fitness: r.fitness,
+                        rmse: r.rmse,
+                        constraint: r.constraint,
+                        inliers: r.inliers,
+                        converged: r.converged,
+                        verified: r.verified,
+                        translation_error_m: te,
+                        rotation_error_deg: re,
+                    })
+                })
+                .collect();
+            // verified first, in rank order, as the server ranks them
+            let mut order: Vec<usize> = (0..cands.len()).collect();
+            order.sort_by_key(|&i| !regs[i].as_ref().is_some_and(|r| r.verified));
+            let ordered: Vec<Option<&Registration>> = order.iter().map(|&i| regs[i].as_ref()).collect();
+            let chosen = pose::choose(&ordered).map(|k| order[k]);
+            let nearest =
+                db.seq.frames.iter().map(|r| planar_distance(r.position(), f.position())).fold(f64::INFINITY, f64::min);
+            let mut qp = QueryPose {
+                frame: f.index,
+                nearest_place_m: nearest,
+                eligible: !foreign && nearest <= ep.eligible_m,
+                place_frame: None,
+                verified: false,
+                translation_error_m: None,
+                rotation_error_deg: None,
+                fitness: None,
+                reason: None,
+            };
+            if let Some(i) = chosen {
+                let r = regs[i].as_ref().unwrap();
+                let (te, re) = err(cands[i], r);
+                qp.place_frame = Some(db.seq.frames[cands[i]].index);
+                qp.verified = r.verified;
+                qp.translation_error_m = Some(te);
+                qp.rotation_error_deg = Some(re);
+                qp.fitness = Some(r.fitness);
+                qp.reason = r.reason.clone();
+            } else {
+                qp.reason = Some("no candidate could be registered".into());
+            }
+            progress();
+            Ok((qp, records, ms))
+        })
+        .collect::<Result<_>>()?;
+    let mut qs = Vec::new();
+    let mut recs = Vec::new();
+    let mut ms = Vec::new();
+    for (q, r, t) in out {
+        qs.push(q);
+        recs.extend(r);
+        ms.push(t);
+    }
+    Ok((qs, recs, ms))
+}
+
+fn percentiles(mut v: Vec<f64>) -> Vec<f64> {
+    if v.is_empty() {
+        return Vec::new();
+    }
+    v.sort_by(f64::total_cmp);
+    [0.5, 0.9, 0.99].iter().map(|p| v[((v.len() - 1) as f64 * p).round() as usize]).collect()
+}
+
+/// The figures of a pose evaluation.
+pub fn report(own: &[QueryPose], foreign: &[QueryPose], ms: &[f64], ep: &PoseEvalParams) -> PoseReport {
+    let eligible: Vec<&QueryPose> = own.iter().filter(|q| q.eligible).collect();
+    let ok = |q: &QueryPose| {
+        q.verified
+            && q.translation_error_m.is_some_and(|t| t <= ep.localized_m)
+            && q.rotation_error_deg.is_some_and(|r| r <= ep.localized_deg)
+    };
+    let localized = eligible.iter().filter(|q| ok(q)).count();
+    let verified: Vec<&QueryPose> = own.iter().filter(|q| q.verified).collect();
+    let wrong = verified
+        .iter()
+        .filter(|q| q.translation_error_m.unwrap() > ep.wrong_m || q.rotation_error_deg.unwrap() > ep.wrong_deg)
+        .count();
+    let frac = |a: usize, b: usize| (b > 0).then(|| a as f64 / b as f64);
+    let ve: Vec<&&QueryPose> = eligible.iter().filter(|q| q.verified).collect();
+    PoseReport {
+        queries: own.len(),
+        eligible: eligible.len(),
+        localized,
+        localized_fraction: frac(localized, eligible.len()),
+        verified: verified.len(),
+        wrong_verified: wrong,
+        wrong_verified_fraction: frac(wrong, verified.len()),
+        translation_error_m: percentiles(ve.iter().map(|q| q.translation_error_m.unwrap()).collect()),
+        rotation_error_deg: percentiles(ve.iter().map(|q| q.rotation_error_deg.unwrap()).collect()),
+        foreign_queries: foreign.len(),
+        foreign_verified: foreign.iter().filter(|q| q.verified).count(),
+        pose_ms_median: percentiles(ms.to_vec()).first().copied(),
+    }
+}

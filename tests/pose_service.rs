@@ -1,0 +1,213 @@
+//! The pose stage through the real server: places uploaded as scans keep their geometry (and
+//! survive a kill -9 right after the acknowledgement), `POST /v1/maps/{map}/localize?pose=true`
+//! answers the REST contract with a verified estimate near the query's true pose, a map that
+//! keeps no geometry says so per candidate, descriptors uploaded with a cloud give loop
+//! closures (JSON and g2o) over REST and the CLI, and `overlapd localize --pose` prints the estimate.
+
+mod common;
+
+use common::server::Server;
+use common::{fails, golden_dir, overlapd, run, scan_path};
+use overlapd::eval::dataset::{PoseFrame, Sequence};
+use serde_json::{json, Value};
+use std::path::Path;
+
+fn simulate(seed: &str, session: &str, frames: &str, out: &Path) {
+    run(overlapd()
+        .args(["simulate", "--seed", seed, "--session", session, "--frames", frames, "--step", "2", "--out"])
+        .arg(out));
+}
+
+fn pose_param(p: &[f64]) -> String {
+    p.iter().map(|v| format!("{v}")).collect::<Vec<_>>().join(",")
+}
+
+fn rows(p: &[[f64; 4]; 4]) -> Vec<f64> {
+    p.iter().flatten().copied().collect()
+}
+
+/// Translation (m) and yaw-ish rotation (deg) between two row-major rigid transforms.
+fn pose_error(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let t = ((a[3] - b[3]).powi(2) + (a[7] - b[7]).powi(2) + (a[11] - b[11]).powi(2)).sqrt();
+    // trace of a_R^T b_R
+    let tr: f64 = (0..3).map(|i| (0..3).map(|k| a[k * 4 + i] * b[k * 4 + i]).sum::<f64>()).sum();
+    (t, ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees())
+}
+
+fn upload(s: &Server, map: &str, seq: &Sequence, frames: impl Iterator<Item = usize>, session: &str) {
+    for i in frames {
+        let f = &seq.frames[i];
+        let body = std::fs::read(&f.path).unwrap();
+        let path =
+            format!("/v1/maps/{map}/scans?session={session}&sequence={}&pose={}", f.index, pose_param(&rows(&f.pose)));
+        let (st, b) = s.http("POST", &path, "application/octet-stream", &body);
+        assert_eq!(st, 201, "{b}");
+    }
+}
+
+#[test]
+fn a_localize_with_pose_is_verified_near_the_truth_and_survives_a_kill() {
+    let tmp = common::tempdir();
+    let (s1, s2) = (tmp.path().join("s1"), tmp.path().join("s2"));
+    simulate("7", "1", "60", &s1);
+    simulate("7", "2", "60", &s2);
+    let a = Sequence::open(&s1, PoseFrame::Absolute, None).unwrap();
+    let b = Sequence::open(&s2, PoseFrame::Absolute, None).unwrap();
+    let data = tmp.path().join("data");
+    let s = Server::start(&data, &["--weights", "random:7"]);
+    let (st, m) = s.json("POST", "/v1/maps", &json!({"name": "city"}));
+    assert_eq!(st, 201, "{m}");
+    assert_eq!(m["keep_geometry"], true);
+    let (st, m) = s.json("POST", "/v1/maps", &json!({"name": "bare", "keep_geometry": false}));
+    assert_eq!((st, &m["keep_geometry"]), (201, &json!(false)), "{m}");
+    upload(&s, "city", &a, 0..a.frames.len(), "one");
+    upload(&s, "bare", &a, 0..10, "one");
+    // acknowledged, then killed: the geometry of the last upload is durable with its place
+    s.kill9();
+    let s = Server::start(&data, &["--weights", "random:7"]);
+
+    // the queries of session 2 that have a session-1 place within 2 m
+    let near: Vec<usize> = (0..b.frames.len())
+        .filter(|&i| {
+            a.frames.iter().any(|f| {
+                let (p, q) = (f.position(), b.frames[i].position());
+                ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() < 2.0
+            })
+        })
+        .step_by(4)
+        .collect();
+    assert!(near.len() >= 3, "the sessions of city 7 meet: {near:?}");
+    let mut good = 0;
+    for &i in &near {
+        let f = &b.frames[i];
+        let scan = std::fs::read(&f.path).unwrap();
+        let (st, body) = s.http("POST", "/v1/maps/city/localize?pose=true&k=10", "application/octet-stream", &scan);
+        assert_eq!(st, 200, "{body}");
+        let r: Value = serde_json::from_str(&body).unwrap();
+        let cands = r["candidates"].as_array().unwrap();
+        assert_eq!(cands.len(), 10);
+        // verified candidates first; every candidate says whether it is and why not
+        let v: Vec<bool> = cands.iter().map(|c| c["verified"].as_bool().unwrap()).collect();
+        assert!(v.windows(2).all(|w| w[0] >= w[1]), "verified first: {v:?}");
+        for c in cands {
+            assert!(c.get("registration").is_some() && c.get("reason").is_some(), "{c}");
+            if c["verified"] == false {
+                assert!(c["reason"].is_string(), "{c}");
+            }
+        }
+        // candidates beyond --pose-candidates (5) are not registered and say so
+        assert!(cands[5..]
+            .iter()
+            .all(|c| c["registration"].is_null() && c["reason"].as_str().unwrap().contains("pose-candidates")));
+        let e = &r["estimate"];
+        assert!(e.is_object(), "some candidate of a map of scans is registered: {body}");
+        let pose: Vec<f64> = e["pose"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert_eq!(pose.len(), 16);
+        assert!(e["place_id"].is_u64() && e["fitness"].is_f64());
+        if e["verified"] == true {
+            let (dt, dr) = pose_error(&pose, &rows(&f.pose));
+            assert!(dt < 0.5 && dr < 1.0, "query {i}: a verified estimate {dt:.3} m {dr:.3} deg from the truth");
+            good += 1;
+        }
+    }
+    assert!(good * 2 >= near.len(), "{good} of {} queries near the map verified", near.len());
+
+    // without ?pose the answer is as before: no estimate, no registration fields
+    let scan = std::fs::read(&b.frames[near[0]].path).unwrap();
+    let (_, body) = s.http("POST", "/v1/maps/city/localize?k=3", "application/octet-stream", &scan);
+    let r: Value = serde_json::from_str(&body).unwrap();
+    assert!(r.get("estimate").is_none() && r["candidates"][0].get("registration").is_none(), "{body}");
+    // a map that keeps no geometry: nothing to register against, each candidate says why
+    let (_, body) = s.http("POST", "/v1/maps/bare/localize?pose=true&k=3", "application/octet-stream", &scan);
+    let r: Value = serde_json::from_str(&body).unwrap();
+    assert!(r["estimate"].is_null(), "{body}");
+    assert!(r["candidates"][0]["reason"].as_str().unwrap().contains("no stored geometry"), "{body}");
+    // a descriptor query cannot ask for a pose, and a bad flag is named
+    let (st, body) = s.http("POST", "/v1/maps/city/localize?pose=maybe", "application/octet-stream", &scan);
+    assert_eq!(st, 400, "{body}");
+    // the contract is in the OpenAPI document
+    let (_, doc) = s.json("GET", "/openapi.json", &Value::Null);
+    let text = doc.to_string();
+    assert!(
+        text.contains("EstimateOut") && text.contains("RegistrationOut") && text.contains("/v1/maps/{map}/closures")
+    );
+
+    // the CLI over gRPC: the estimate and each candidate's verdict
+    let out = run(overlapd()
+        .args(["localize", "--server", &s.grpc_url(), "--map", "city", "--k", "5", "--pose", "--json"])
+        .arg(&b.frames[near[0]].path));
+    let j: Value = serde_json::from_str(&out).unwrap();
+    assert!(j["estimate"].is_object() && j["candidates"][0]["registration"].is_object(), "{out}");
+    let table = run(overlapd()
+        .args(["localize", "--server", &s.grpc_url(), "--map", "city", "--k", "3", "--pose"])
+        .arg(&b.frames[near[0]].path));
+    assert!(table.starts_with("estimate: place "), "{table}");
+    s.stop();
+}
+
+fn xyz_bytes(frame: &str) -> Vec<[f32; 3]> {
+    let bytes = std::fs::read(scan_path(frame)).unwrap();
+    overlapd::scan::decode_bin(frame, &bytes, &Default::default()).unwrap().xyz
+}
+
+#[test]
+fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
+    let _ = golden_dir();
+    let tmp = common::tempdir();
+    let s = Server::start(&tmp.path().join("data"), &[]);
+    let (st, _) = s.json("POST", "/v1/maps", &json!({"name": "fleet", "fingerprint": "onboard"}));
+    assert_eq!(st, 201);
+    let mut d = common::unit(1);
+    let e: Vec<Value> = ["000000", "000001", "000015"]
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            // two sessions see frames 0 and 1 (a loop); frame 15 has no cloud
+            d[0] += 0.01;
+            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            let desc: Vec<f32> = d.iter().map(|v| v / n).collect();
+            let cloud = (i < 2).then(|| xyz_bytes(f));
+            json!({"session": if i == 1 { "b" } else { "a" }, "sequence": i, "pose": common::identity(), "descriptor": desc, "cloud": cloud})
+        })
+        .collect();
+    let (st, r) = s.json("POST", "/v1/maps/fleet/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
+    assert_eq!(st, 201, "{r}");
+    let ids: Vec<u64> = r["place_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    // a cloud that is not whole points is refused, naming the entry
+    let (st, r) = s.json(
+        "POST",
+        "/v1/maps/fleet/descriptors",
+        &json!({"fingerprint": "onboard", "entries": [{"session": "c", "sequence": 1, "pose": common::identity(), "descriptor": common::unit(9), "cloud": [[1.0, f64::NAN, 0.0]]}]}),
+    );
+    assert_eq!(st, 400, "{r}");
+
+    let (st, c) = s.json("GET", "/v1/maps/fleet/closures?min_gap=0", &Value::Null);
+    assert_eq!(st, 200, "{c}");
+    let closures = c["closures"].as_array().unwrap();
+    assert_eq!(closures.len(), 1, "{c}");
+    assert_eq!((closures[0]["from"].as_u64(), closures[0]["to"].as_u64()), (Some(ids[0]), Some(ids[1])));
+    // frame 1 is 0.69 m ahead of frame 0 (small_gicp's GICP of the same pair, tests/pose.rs)
+    let t = closures[0]["relative_pose"].as_array().unwrap();
+    assert!((t[3].as_f64().unwrap() - 0.689).abs() < 0.05, "{t:?}");
+    assert_eq!(closures[0]["information"].as_array().unwrap().len(), 36);
+    assert!(c["without_geometry"].as_u64().unwrap() >= 1, "the place without a cloud is counted: {c}");
+    let g2o = c["g2o"].as_str().unwrap();
+    let f: Vec<&str> = g2o.split_whitespace().collect();
+    assert_eq!(f[0], "EDGE_SE3:QUAT");
+    assert_eq!(f.len(), 1 + 2 + 7 + 21, "{g2o}");
+    let (st, e) = s.json("GET", "/v1/maps/fleet/closures?k=0", &Value::Null);
+    assert_eq!(st, 400, "{e}");
+    let (st, _) = s.json("GET", "/v1/maps/nope/closures", &Value::Null);
+    assert_eq!(st, 404);
+
+    // the CLI, over gRPC
+    let out =
+        run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "fleet", "--min-gap", "0", "--g2o"]));
+    assert!(out.starts_with(&format!("EDGE_SE3:QUAT {} {} ", ids[0], ids[1])), "{out}");
+    let out = run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "fleet", "--min-gap", "0"]));
+    let j: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(j["closures"].as_array().unwrap().len(), 1);
+    let err = fails(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "nope"]));
+    assert!(err.contains("map nope"), "{err}");
+    s.stop();
+}
