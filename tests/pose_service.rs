@@ -211,3 +211,43 @@ fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
     assert!(err.contains("map nope"), "{err}");
     s.stop();
 }
+
+#[test]
+fn eval_pose_scores_a_small_city_and_gives_another_city_no_verified_answer() {
+    let tmp = common::tempdir();
+    let (s1, s2, other) = (tmp.path().join("s1"), tmp.path().join("s2"), tmp.path().join("other"));
+    simulate("7", "1", "60", &s1);
+    simulate("7", "2", "60", &s2);
+    simulate("3", "1", "25", &other);
+    let out = tmp.path().join("report");
+    let printed = run(overlapd()
+        .arg("eval")
+        .arg(&s1)
+        .arg("--query-seq")
+        .arg(&s2)
+        .args(["--weights", "random:7", "--distance-threshold", "10", "--pose", "--pose-candidates", "10"])
+        .arg("--foreign-seq")
+        .arg(&other)
+        .arg("--out")
+        .arg(&out));
+    assert!(printed.contains("pose: localized") && printed.contains("another city: 0 verified"), "{printed}");
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let p = &r["pose"];
+    // every 5th scan of session 2: 12 queries, those within 5 m of a session-1 place eligible
+    assert_eq!(p["queries"], 12, "{p}");
+    assert!(p["eligible"].as_u64().unwrap() >= 3, "{p}");
+    assert_eq!(p["foreign_queries"], 5);
+    assert_eq!(p["foreign_verified"], 0, "no verified answer in another city: {p}");
+    assert_eq!(p["wrong_verified"], 0, "{p}");
+    assert!(p["localized"].as_u64().unwrap() >= 1, "{p}");
+    let t = p["translation_error_m"].as_array().unwrap();
+    assert!(t[0].as_f64().unwrap() < 0.1, "median error {t:?}");
+    assert_eq!(p["protocol"]["localized_m"], 0.5);
+    for f in ["poses.csv", "registrations.csv"] {
+        let text = std::fs::read_to_string(out.join(f)).unwrap();
+        assert!(text.lines().count() > 12, "{f}: {text}");
+    }
+    // --pose needs the query drives
+    let e = fails(overlapd().arg("eval").arg(&s1).args(["--weights", "random:7", "--pose"]));
+    assert!(e.contains("--query-seq"), "{e}");
+}

@@ -6,7 +6,7 @@
 //! 1. guesses the relative yaw from polar height grids ([`yaw`]: the few best column shifts),
 //! 2. registers the query onto the place's geometry from each guess by coarse-to-fine
 //!    point-to-plane ICP on a subset of the query's points ([`icp`]), keeps the guess that fits
-//!    best and refines it on all points,
+//!    best and refines it on a larger subset,
 //! 3. verifies the result ([`Rules`]): converged, enough correspondences, the fraction of query
 //!    points with a place point within [`Rules::fitness_distance`] after alignment, the
 //!    point-to-plane RMSE, and a constraint in every horizontal and vertical direction (a
@@ -66,8 +66,10 @@ pub struct PoseParams {
     pub rules: Rules,
     /// Yaw guesses registered per candidate.
     pub yaw_hypotheses: usize,
-    /// Query points the coarse stages use (an even subset); the final stage uses all.
+    /// Query points the coarse stages use (an even subset).
     pub coarse_points: usize,
+    /// Query points the final stage uses (an even subset; fitness counts all of them).
+    pub fine_points: usize,
 }
 
 impl Default for PoseParams {
@@ -77,7 +79,8 @@ impl Default for PoseParams {
             icp: IcpParams::default(),
             rules: Rules::default(),
             yaw_hypotheses: 3,
-            coarse_points: 3000,
+            coarse_points: 2000,
+            fine_points: 8000,
         }
     }
 }
@@ -86,19 +89,28 @@ impl Default for PoseParams {
 pub struct Query {
     pub points: Vec<[f32; 3]>,
     coarse: Vec<[f32; 3]>,
+    fine: Vec<[f32; 3]>,
     grid: yaw::PolarGrid,
+}
+
+/// An even subset of at most `n` points (all of them when there are fewer).
+fn subset(points: &[[f32; 3]], n: usize) -> Vec<[f32; 3]> {
+    if points.len() <= n || n == 0 {
+        return points.to_vec();
+    }
+    let stride = points.len() as f64 / n as f64;
+    (0..n).map(|j| points[(j as f64 * stride) as usize]).collect()
 }
 
 impl Query {
     pub fn new(g: &Geometry, p: &PoseParams) -> Query {
         let points = g.points.clone();
-        let coarse = if points.len() > p.coarse_points && p.coarse_points > 0 {
-            let stride = points.len() as f64 / p.coarse_points as f64;
-            (0..p.coarse_points).map(|j| points[(j as f64 * stride) as usize]).collect()
-        } else {
-            points.clone()
-        };
-        Query { grid: yaw::PolarGrid::new(&points), points, coarse }
+        Query {
+            grid: yaw::PolarGrid::new(&points),
+            coarse: subset(&points, p.coarse_points),
+            fine: subset(&points, p.fine_points),
+            points,
+        }
     }
 }
 
@@ -188,7 +200,7 @@ pub fn register(query: &Query, place: &Place, p: &PoseParams) -> Registration {
         coarse.iterations += iterations;
     }
     let fine = stage(vec![*p.icp.stages.last().unwrap_or(&0.4)]);
-    let r = icp::align(&query.points, &place.target, coarse.transform, &fine);
+    let r = icp::align(&query.fine, &place.target, coarse.transform, &fine);
     let fitness = icp::fitness(&query.points, &place.target, &r.transform, rules.fitness_distance);
     let constraint = weakest_translation(&r.hessian, r.inliers);
     let sigma2 = r.rmse.max(0.02).powi(2);
