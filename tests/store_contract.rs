@@ -24,7 +24,7 @@ fn place(session: &str, seq: u64) -> NewPlace {
 
 /// Every even sequence number carries a geometry (bytes the store keeps as given).
 fn geometry(seq: u64) -> Option<Vec<u8>> {
-    (seq % 2 == 0).then(|| (0..600 + seq as usize).map(|i| (i as u64 * 31 + seq) as u8).collect())
+    seq.is_multiple_of(2).then(|| (0..600 + seq as usize).map(|i| (i as u64 * 31 + seq) as u8).collect())
 }
 
 /// Writes and reads on a fresh store; returns the map for [`after_reopen`].

@@ -6,6 +6,7 @@ pub mod admission;
 pub mod codec;
 pub mod grpc;
 pub mod metrics;
+pub mod page;
 pub mod rest;
 
 /// Generated protobuf types and service stubs of `overlapd.v1`.

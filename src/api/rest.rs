@@ -809,6 +809,52 @@ async fn closures(
     }))
 }
 
+/// Options of the binary place array.
+#[derive(Deserialize, Default, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct PointsQuery {
+    /// Only places with a larger id (the page's live updates; 0: all).
+    after: Option<u64>,
+}
+
+#[utoipa::path(get, path = "/v1/maps/{map}/points", params(("map" = String, Path), PointsQuery),
+    responses((status = 200, content_type = "application/octet-stream", body = Vec<u8>,
+        description = "the map's places as one binary array (layout in docs/page.md: ids, x, y, session indices)"),
+        (status = 404, body = ErrorOut)))]
+async fn map_points(
+    State(s): State<AppState>,
+    ApiPath(map): ApiPath<String>,
+    ApiQuery(q): ApiQuery<PointsQuery>,
+) -> ApiResult<Response> {
+    let e = s.engine.clone();
+    let bytes = tokio::task::spawn_blocking(move || e.map_points(&map, q.after.unwrap_or(0)))
+        .await
+        .map_err(|e| Error::Internal(format!("points task: {e}")))??;
+    Ok(([(header::CONTENT_TYPE, "application/octet-stream"), (header::CACHE_CONTROL, "no-store")], bytes)
+        .into_response())
+}
+
+fn png(bytes: Vec<u8>) -> Response {
+    ([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=3600")], bytes).into_response()
+}
+
+#[utoipa::path(get, path = "/v1/places/{id}/range.png", params(("id" = u64, Path)),
+    responses((status = 200, content_type = "image/png", body = Vec<u8>,
+        description = "the place's stored geometry projected through the server's sensor profile"),
+        (status = 404, body = ErrorOut)))]
+async fn place_range_png(State(s): State<AppState>, ApiPath(id): ApiPath<u64>) -> ApiResult<Response> {
+    Ok(png(s.engine.range_png(id).await?))
+}
+
+#[utoipa::path(get, path = "/v1/places/{id}/cloud.png", params(("id" = u64, Path)),
+    responses((status = 200, content_type = "image/png", body = Vec<u8>,
+        description = "the place's stored geometry from above, 100 m across, coloured by height"),
+        (status = 404, body = ErrorOut)))]
+async fn place_cloud_png(State(s): State<AppState>, ApiPath(id): ApiPath<u64>) -> ApiResult<Response> {
+    Ok(png(s.engine.cloud_png(id, 400, 50.0).await?))
+}
+
 #[utoipa::path(get, path = "/healthz", responses((status = 200, body = String, description = "the process is up")))]
 async fn healthz() -> &'static str {
     "ok\n"
@@ -859,6 +905,9 @@ fn routes() -> OpenApiRouter<AppState> {
         .routes(routes!(add_scan))
         .routes(routes!(localize))
         .routes(routes!(closures))
+        .routes(routes!(map_points))
+        .routes(routes!(place_range_png))
+        .routes(routes!(place_cloud_png))
         .routes(routes!(get_place, delete_place))
         .routes(routes!(healthz))
         .routes(routes!(readyz))
@@ -909,7 +958,7 @@ async fn not_found() -> ApiError {
 pub fn app(state: AppState) -> Router {
     let limit = state.body_limit;
     let (router, _) = routes().split_for_parts();
-    router
+    super::page::routes(router)
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), record))

@@ -282,7 +282,7 @@ pub fn localize(a: LocalizeArgs) -> anyhow::Result<()> {
                 }
                 None => println!("estimate: none (no candidate could be registered)"),
             }
-            println!("{:>4} {:>10} {:>12} {:<16} {:>10} {:>9} {:>8} {:>9}  {}", "rank", "place", "L2 distance", "session", "sequence", "verified", "fitness", "rmse (m)", "reason");
+            println!("{:>4} {:>10} {:>12} {:<16} {:>10} {:>9} {:>8} {:>9}  reason", "rank", "place", "L2 distance", "session", "sequence", "verified", "fitness", "rmse (m)");
             for (i, c) in r.candidates.iter().enumerate() {
                 let m = c.meta.clone().unwrap_or_default();
                 let p = c.pose.clone().unwrap_or_default();

@@ -10,6 +10,7 @@
 //! [`Error::ResourceExhausted`] instead of memory growing.
 
 mod localize;
+mod view;
 
 pub use localize::{g2o_edges, Closure, ClosureParams, ClosureStats, Localized, PoseCheck};
 

@@ -96,7 +96,7 @@ impl Geometry {
             let pitch = (1.0 - (v as f64 + 0.5) / img.h as f64) * fov - down;
             for u in 0..img.w {
                 let r = img.data[v * img.w + u] as f64;
-                if !(r > 0.0) || !r.is_finite() {
+                if r.is_nan() || r <= 0.0 || !r.is_finite() {
                     continue;
                 }
                 let yaw = -((2.0 * (u as f64 + 0.5) / img.w as f64 - 1.0) * std::f64::consts::PI);
@@ -159,7 +159,7 @@ impl Geometry {
     /// A cloud sent beside a descriptor: little-endian f32 x, y, z triples (12 bytes a point) in
     /// the sensor frame, downsampled again on this server's grid.
     pub fn from_xyz_bytes(what: &str, b: &[u8], p: &GeometryParams) -> Result<Geometry> {
-        if b.len() % 12 != 0 {
+        if !b.len().is_multiple_of(12) {
             return Err(Error::invalid(
                 what,
                 format!("a cloud is little-endian f32 x, y, z triples (12 bytes a point); {} bytes is not a whole number of points", b.len()),

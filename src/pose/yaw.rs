@@ -24,7 +24,7 @@ impl PolarGrid {
         let mut bins = vec![0f32; RINGS * SECTORS];
         for p in points {
             let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
-            if !(r < MAX_RADIUS) {
+            if r.is_nan() || r >= MAX_RADIUS {
                 continue;
             }
             let ring = ((r / MAX_RADIUS * RINGS as f32) as usize).min(RINGS - 1);
