@@ -6,7 +6,7 @@ use crate::model::{pickle, Weights};
 use crate::scan::{decode, project, DecodeLimits, Decoded, Preprocess, ScanFormat};
 
 /// The formats the fuzzers cover, by target name.
-pub const TARGETS: &[&str] = &["scan_bin", "scan_pcd", "scan_npy", "pickle", "weights", "grpc_peek"];
+pub const TARGETS: &[&str] = &["scan_bin", "scan_pcd", "scan_npy", "pickle", "weights", "grpc_peek", "geometry"];
 
 /// Limits small enough that a fuzzer iterates quickly, large enough for real inputs.
 fn limits() -> DecodeLimits {
@@ -50,6 +50,21 @@ pub fn grpc_peek(data: &[u8]) {
     }
 }
 
+/// A stored place geometry through its decoder and, when it decodes, registration preparation;
+/// the same bytes as an uploaded cloud (f32 x, y, z triples).
+pub fn geometry(data: &[u8]) {
+    use crate::pose::{Geometry, GeometryParams, Place, PoseParams, Query};
+    if let Ok(g) = Geometry::decode("fuzz", data) {
+        let back = Geometry::decode("fuzz", &g.encode()).expect("a decoded geometry encodes to one that decodes");
+        assert_eq!(back.points.len(), g.points.len());
+        if g.points.len() <= 4096 {
+            let _ = Place::new(&g);
+            let _ = Query::new(&g, &PoseParams::default());
+        }
+    }
+    let _ = Geometry::from_xyz_bytes("fuzz", data, &GeometryParams::default());
+}
+
 /// Runs target `name` on `data` (the smoke test's dispatch).
 pub fn run(name: &str, data: &[u8]) {
     match name {
@@ -59,6 +74,7 @@ pub fn run(name: &str, data: &[u8]) {
         "pickle" => unpickle(data),
         "weights" => weights(data),
         "grpc_peek" => grpc_peek(data),
+        "geometry" => geometry(data),
         other => panic!("no fuzz target {other}"),
     }
 }

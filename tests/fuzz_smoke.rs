@@ -117,6 +117,12 @@ fn seeds(target: &str) -> Vec<Vec<u8>> {
             };
             vec![framed(scan), framed(desc)]
         }
+        "geometry" => {
+            use overlapd::pose::{Geometry, GeometryParams};
+            let pts = overlapd::scan::decode_bin("seed", &scan, &Default::default()).unwrap().xyz;
+            let small = Geometry::from_points(&pts[..3000], &GeometryParams::default());
+            vec![small.encode(), scan[..1200].to_vec(), Geometry::default().encode()]
+        }
         other => panic!("no seeds for {other}"),
     }
 }
