@@ -1,6 +1,9 @@
-//! Times the pose stage's parts on real scans (`cargo run --release --example pose_stage`):
-//! preparing a place's geometry (normals, k-d tree), the yaw guesses and the registration of a
-//! query onto it, medians over repetitions. Reads the golden KITTI scans from ../shared/golden.
+//! Times the pose stage on real scans, per pair as small_gicp's anchor times it (preprocessing
+//! included): both scans downsampled, the place prepared (normals, k-d tree), the query
+//! prepared, the yaw guesses and the registration. `cargo run --release --example pose_stage`
+//! prints one JSON line: per pair (KITTI frames 1 and 5 onto frame 0, from no initial guess)
+//! the median milliseconds of each part over 7 repetitions and the registration's translation.
+//! The anchor on the same pairs: `../shared/bench/registration_anchor.py` (docs/pose.md).
 
 use overlapd::pose::{self, Geometry, Place, PoseParams, Query};
 use overlapd::scan::{decode_bin, DecodeLimits};
@@ -20,55 +23,37 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let p = PoseParams::default();
-    let (a, b) = (points("000000"), points("000005"));
-    let reps = 7;
-    let mut t_geo = Vec::new();
-    let mut t_place = Vec::new();
-    let mut t_reg = Vec::new();
-    let mut last = None;
-    for _ in 0..reps {
-        let t = Instant::now();
-        let ga = Geometry::from_points(&a, &p.geometry);
-        let gb = Geometry::from_points(&b, &p.geometry);
-        t_geo.push(t.elapsed().as_secs_f64() * 500.0);
-        let t = Instant::now();
-        let place = Place::new(&ga);
-        t_place.push(t.elapsed().as_secs_f64() * 1e3);
-        let q = Query::new(&gb, &p);
-        let t = Instant::now();
-        let r = pose::register(&q, &place, &p);
-        t_reg.push(t.elapsed().as_secs_f64() * 1e3);
-        last = Some((ga.points.len(), gb.points.len(), r));
-    }
-    let (na, nb, r) = last.unwrap();
-    println!("place {na} points, query {nb} points; {} iterations, fitness {:.3}", r.iterations, r.fitness);
-    println!("downsample one scan   {:8.2} ms", median(t_geo));
-    println!("prepare a place       {:8.2} ms", median(t_place));
-    println!("register (all yaws)   {:8.2} ms", median(t_reg));
-    let place = Place::new(&Geometry::from_points(&a, &p.geometry));
-    let gb = Geometry::from_points(&b, &p.geometry);
-    for stages in [vec![3.0f32], vec![0.4], vec![3.0, 1.5, 0.75, 0.4]] {
-        for (name, pts) in [
-            ("coarse", gb.points.iter().step_by(gb.points.len() / 3000).copied().collect::<Vec<_>>()),
-            ("all", gb.points.clone()),
-        ] {
-            let ip = pose::IcpParams { stages: stages.clone(), ..Default::default() };
-            let t = Instant::now();
-            let r = pose::icp::align(&pts, &place.target, pose::Iso::identity(), &ip);
-            let ms = t.elapsed().as_secs_f64() * 1e3;
-            println!(
-                "align {name:>6} {:>5} pts stages {stages:?}: {ms:8.2} ms, {} iterations ({:.2} ms each), converged {}",
-                pts.len(),
-                r.iterations,
-                ms / r.iterations as f64,
-                r.converged
-            );
+    let target = points("000000");
+    let mut out = Vec::new();
+    for frame in ["000001", "000005"] {
+        let source = points(frame);
+        let (mut down, mut prep, mut reg, mut total) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut last = None;
+        for _ in 0..7 {
+            let t0 = Instant::now();
+            let gt = Geometry::from_points(&target, &p.geometry);
+            let gs = Geometry::from_points(&source, &p.geometry);
+            let t1 = Instant::now();
+            let place = Place::new(&gt);
+            let query = Query::new(&gs, &p);
+            let t2 = Instant::now();
+            let r = pose::register(&query, &place, &p);
+            let t3 = Instant::now();
+            let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+            down.push(ms(t0, t1));
+            prep.push(ms(t1, t2));
+            reg.push(ms(t2, t3));
+            total.push(ms(t0, t3));
+            last = Some((gt.points.len(), gs.points.len(), r));
         }
+        let (nt, ns, r) = last.unwrap();
+        out.push(serde_json::json!({
+            "pair": format!("{frame} -> 000000"),
+            "target_points": nt, "source_points": ns,
+            "ms_median": {"downsample_both": median(down), "prepare": median(prep), "register": median(reg), "total": median(total)},
+            "translation": r.relative.translation.vector.as_slice(),
+            "iterations": r.iterations, "fitness": r.fitness, "verified": r.verified,
+        }));
     }
-    let t = Instant::now();
-    let f = pose::icp::fitness(&gb.points, &place.target, &pose::Iso::identity(), 0.5);
-    println!("fitness on all: {:.2} ms ({f:.3})", t.elapsed().as_secs_f64() * 1e3);
+    println!("{}", serde_json::json!({"threads": rayon::current_num_threads(), "pairs": out}));
 }
-
-#[allow(dead_code)]
-fn probe() {}

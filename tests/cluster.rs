@@ -94,7 +94,12 @@ fn two_nodes_see_each_others_writes_within_a_second() {
     let b = Backend::postgres();
     let pg = b.pg().unwrap();
     let (a, c) = two_nodes(&b);
-    assert_eq!(pg.sql("SELECT count(*) FROM overlapd_schema"), "1", "two nodes starting together migrate once");
+    // one row per migration: applied once, not once per node
+    assert_eq!(
+        pg.sql("SELECT count(*) FROM overlapd_schema"),
+        overlapd::store::postgres::SCHEMA_VERSION.to_string(),
+        "two nodes starting together migrate once"
+    );
     let (st, m) = a.json("POST", "/v1/maps", &json!({"name": "m", "fingerprint": FP}));
     assert_eq!(st, 201, "{m}");
     within(Duration::from_secs(1), "map created on A visible on B", || c.json("GET", "/v1/maps/m", &null()).0 == 200);

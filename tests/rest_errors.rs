@@ -119,9 +119,19 @@ fn every_documented_route_is_routed_and_typed() {
                 assert!(!v.to_string().contains("no such route"), "{method} {path} is documented but not routed: {v}");
             }
         }
-        assert_eq!(ops, 14, "{:?}", paths.keys().collect::<Vec<_>>());
-        for schema in ["MapOut", "PlaceOut", "PlacesPage", "LocalizeOut", "LocalizeJson", "AddDescriptors", "ErrorOut"]
-        {
+        assert_eq!(ops, 18, "{:?}", paths.keys().collect::<Vec<_>>());
+        for schema in [
+            "MapOut",
+            "PlaceOut",
+            "PlacesPage",
+            "LocalizeOut",
+            "LocalizeJson",
+            "AddDescriptors",
+            "ErrorOut",
+            "EstimateOut",
+            "RegistrationOut",
+            "ClosuresOut",
+        ] {
             assert!(doc["components"]["schemas"][schema].is_object(), "schema {schema}");
         }
         let localize = &doc["paths"]["/v1/maps/{map}/localize"]["post"];

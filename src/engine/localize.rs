@@ -106,10 +106,9 @@ impl Engine {
         mut candidates: Vec<Candidate>,
     ) -> Result<Localized> {
         let n = self.pose_candidates.min(candidates.len());
-        let mut places = Vec::with_capacity(n);
-        for c in &candidates[..n] {
-            places.push(self.place_geometry(c.place_id).await?);
-        }
+        // the candidates' geometry at once (a cache miss reads the store and fits normals)
+        let places: Vec<Option<Arc<Place>>> =
+            futures_util::future::try_join_all(candidates[..n].iter().map(|c| self.place_geometry(c.place_id))).await?;
         let poses: Vec<[f64; 16]> = candidates[..n].iter().map(|c| c.meta.pose).collect();
         let e = self.clone();
         let checks: Vec<PoseCheck> = tokio::task::spawn_blocking(move || {
