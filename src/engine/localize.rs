@@ -42,6 +42,9 @@ impl Localized {
     }
 }
 
+/// Neighbour pairs a closure search loads and registers at once.
+const CLOSURE_CHUNK: usize = 16;
+
 /// How loop closures are searched.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ClosureParams {
@@ -216,36 +219,48 @@ impl Engine {
         let mut stats = ClosureStats { places: rows.len(), ..Default::default() };
         let mut out = Vec::new();
         let total = pairs.len();
-        for (done, (i, j, d)) in pairs.into_iter().enumerate() {
-            progress(done, total);
-            let (a, b) = (self.place_geometry(rows[j].0).await?, self.place_geometry(rows[i].0).await?);
-            let (Some(a), Some(b)) = (a, b) else {
-                stats.without_geometry += 1;
-                continue;
-            };
-            let points = b.target.points.clone();
+        // a chunk of pairs at a time: their geometry loaded at once, then registered in parallel
+        for (c, chunk) in pairs.chunks(CLOSURE_CHUNK).enumerate() {
+            progress(c * CLOSURE_CHUNK, total);
+            let load = |id: u64| self.place_geometry(id);
+            let a = futures_util::future::try_join_all(chunk.iter().map(|&(_, j, _)| load(rows[j].0))).await?;
+            let b = futures_util::future::try_join_all(chunk.iter().map(|&(i, _, _)| load(rows[i].0))).await?;
+            // (position in the chunk, earlier place, later place)
+            let jobs: Vec<(usize, Arc<Place>, Arc<Place>)> =
+                a.into_iter().zip(b).enumerate().filter_map(|(k, (a, b))| Some((k, a?, b?))).collect();
+            stats.without_geometry += chunk.len() - jobs.len();
             let e = self.clone();
-            let r = tokio::task::spawn_blocking(move || {
+            let regs: Vec<(usize, Option<Registration>)> = tokio::task::spawn_blocking(move || {
                 e.search_pool.install(|| {
-                    let q = Query::new(&Geometry { voxel: 0.0, points }, &e.pose);
-                    pose::unregistrable(&q, Some(&a), &e.pose.rules).is_none().then(|| pose::register(&q, &a, &e.pose))
+                    jobs.par_iter()
+                        .map(|(k, a, b)| {
+                            let q = Query::new(&Geometry { voxel: 0.0, points: b.target.points.clone() }, &e.pose);
+                            let r = pose::unregistrable(&q, Some(a), &e.pose.rules)
+                                .is_none()
+                                .then(|| pose::register(&q, a, &e.pose));
+                            (*k, r)
+                        })
+                        .collect()
                 })
             })
             .await
             .map_err(|e| Error::Internal(format!("registration task: {e}")))?;
-            let Some(r) = r else { continue };
-            stats.registered += 1;
-            if r.verified {
-                stats.verified += 1;
-                out.push(Closure {
-                    from: rows[j].0,
-                    to: rows[i].0,
-                    relative: pose::se3::to_rows(&r.relative),
-                    information: r.information,
-                    fitness: r.fitness,
-                    rmse: r.rmse,
-                    distance: d,
-                });
+            for (k, r) in regs {
+                let Some(r) = r else { continue };
+                let (i, j, d) = chunk[k];
+                stats.registered += 1;
+                if r.verified {
+                    stats.verified += 1;
+                    out.push(Closure {
+                        from: rows[j].0,
+                        to: rows[i].0,
+                        relative: pose::se3::to_rows(&r.relative),
+                        information: r.information,
+                        fitness: r.fitness,
+                        rmse: r.rmse,
+                        distance: d,
+                    });
+                }
             }
         }
         progress(total, total);
