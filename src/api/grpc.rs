@@ -330,13 +330,8 @@ impl Places for Service {
 
     async fn closures(&self, r: Request<pb::ClosuresRequest>) -> Result<Response<pb::ClosuresResponse>, Status> {
         let r = r.into_inner();
-        let d = crate::engine::ClosureParams::default();
-        let p = crate::engine::ClosureParams {
-            k: r.k.map_or(d.k, |k| k as usize),
-            min_gap: r.min_gap.unwrap_or(d.min_gap),
-            max_distance: r.max_distance.unwrap_or(d.max_distance),
-        };
-        let (c, st) = self.engine.closures(&r.map, &p, &|_, _| {}).await.map_err(|e| grpc_status(&e))?;
+        let p = crate::engine::ClosureParams::given(r.k.map(|k| k as usize), r.min_gap, r.max_distance);
+        let (c, st) = self.engine.closures(&r.map, &p).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(closures_pb(c, &st)))
     }
 }

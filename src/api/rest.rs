@@ -782,13 +782,8 @@ async fn closures(
     ApiPath(map): ApiPath<String>,
     ApiQuery(q): ApiQuery<ClosureQuery>,
 ) -> ApiResult<Json<ClosuresOut>> {
-    let d = engine::ClosureParams::default();
-    let p = engine::ClosureParams {
-        k: q.k.unwrap_or(d.k),
-        min_gap: q.min_gap.unwrap_or(d.min_gap),
-        max_distance: q.max_distance.unwrap_or(d.max_distance),
-    };
-    let (c, st) = s.engine.closures(&map, &p, &|_, _| {}).await?;
+    let p = engine::ClosureParams::given(q.k, q.min_gap, q.max_distance);
+    let (c, st) = s.engine.closures(&map, &p).await?;
     Ok(Json(ClosuresOut {
         g2o: engine::g2o_edges(&c),
         places: st.places,

@@ -62,6 +62,18 @@ impl Default for ClosureParams {
     }
 }
 
+impl ClosureParams {
+    /// What a request gives, the defaults for what it leaves out (both transports).
+    pub fn given(k: Option<usize>, min_gap: Option<u64>, max_distance: Option<f32>) -> ClosureParams {
+        let d = ClosureParams::default();
+        ClosureParams {
+            k: k.unwrap_or(d.k),
+            min_gap: min_gap.unwrap_or(d.min_gap),
+            max_distance: max_distance.unwrap_or(d.max_distance),
+        }
+    }
+}
+
 /// A verified match between two places of a map: a pose-graph edge.
 #[derive(Clone, Debug)]
 pub struct Closure {
@@ -165,13 +177,8 @@ impl Engine {
 
     /// Verified loop closures between a map's places: each place's `k` nearest descriptors
     /// among earlier places (another session, or its own beyond `min_gap`), registered
-    /// place-to-place on their stored geometry. `progress` is called with (done, total).
-    pub async fn closures(
-        self: &Arc<Self>,
-        map: &str,
-        p: &ClosureParams,
-        progress: &(dyn Fn(usize, usize) + Sync),
-    ) -> Result<(Vec<Closure>, ClosureStats)> {
+    /// place-to-place on their stored geometry.
+    pub async fn closures(self: &Arc<Self>, map: &str, p: &ClosureParams) -> Result<(Vec<Closure>, ClosureStats)> {
         if p.k == 0 || p.k > 100 {
             return Err(Error::invalid("k", format!("must be 1..=100, got {}", p.k)));
         }
@@ -218,10 +225,8 @@ impl Engine {
         }
         let mut stats = ClosureStats { places: rows.len(), ..Default::default() };
         let mut out = Vec::new();
-        let total = pairs.len();
         // a chunk of pairs at a time: their geometry loaded at once, then registered in parallel
-        for (c, chunk) in pairs.chunks(CLOSURE_CHUNK).enumerate() {
-            progress(c * CLOSURE_CHUNK, total);
+        for chunk in pairs.chunks(CLOSURE_CHUNK) {
             let load = |id: u64| self.place_geometry(id);
             let a = futures_util::future::try_join_all(chunk.iter().map(|&(_, j, _)| load(rows[j].0))).await?;
             let b = futures_util::future::try_join_all(chunk.iter().map(|&(i, _, _)| load(rows[i].0))).await?;
@@ -263,7 +268,6 @@ impl Engine {
                 }
             }
         }
-        progress(total, total);
         Ok((out, stats))
     }
 }
