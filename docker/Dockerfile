@@ -10,11 +10,13 @@ COPY proto proto
 COPY migrations migrations
 RUN mkdir -p src benches \
  && echo 'fn main() {}' > src/main.rs && echo '' > src/lib.rs \
- && for b in inference service; do echo 'fn main() {}' > benches/$b.rs; done \
+ && for b in inference service page; do echo 'fn main() {}' > benches/$b.rs; done \
  && cargo build --release --locked --bin overlapd \
  && rm -rf src benches target/release/.fingerprint/overlapd-*
 COPY src src
 COPY benches benches
+# the shipped model, compiled into the binary (src/model/shipped.rs)
+COPY models models
 RUN cargo build --release --locked --bin overlapd \
  && install -D target/release/overlapd /out/overlapd \
  && strip /out/overlapd

@@ -2,8 +2,9 @@
 #   docker compose -f docker/compose.yaml up
 # Two nodes on one PostgreSQL place store (the "cluster" profile):
 #   docker compose -f docker/compose.yaml --profile cluster up postgres node-a node-b
-# Weights: mount a checkpoint and set OVERLAPD_WEIGHTS=/weights/model.pth.tar, or use random:SEED
-# for a dry run (untrained). Without weights only the descriptor endpoints work.
+# Weights: the shipped model (compiled into the binary, models/README.md) unless
+# OVERLAPD_WEIGHTS names a mounted checkpoint (/weights/model.pth.tar), random:SEED (untrained,
+# for a dry run) or none (descriptor endpoints only).
 # OVERLAPD_PRECISION=bf16 computes the network's products in bf16 (faster on a CPU with AVX512-BF16, emulated elsewhere).
 #
 # Ports are published on 127.0.0.1 only: overlapd has no authentication or TLS yet, so it is not

@@ -6,6 +6,7 @@
 //! 256-float descriptors. See ARCHITECTURE.md for the whole service.
 
 pub mod api;
+pub mod clock;
 pub mod engine;
 pub mod error;
 pub mod eval;

@@ -1,7 +1,7 @@
 //! End to end on simulated cities: two sessions of one city (deterministic, exactly spaced,
 //! sharing streets) and a third driving the first's route in the next lane, place recognition with the Scan Context baseline beside the model, and
 //! batch-hard training on the two sessions as one group, resumed exactly; and the training recipe
-//! (`scripts/train-sim.sh`) at a smoke test's size.
+//! (`overlapd train --recipe models/city-kitti64.toml`) at a smoke test's size.
 
 mod common;
 use common::*;
@@ -541,39 +541,41 @@ fn batch_hard_training_on_a_city_group_resumes_exactly() {
     assert!(e.contains("batch-hard"), "{e}");
 }
 
-/// `scripts/train-sim.sh`, the training recipe, end to end at a smoke test's size (two cities of
-/// 150 frames of the narrow sensor, three steps of 8 images, a training city as the validation
-/// city): it simulates, trains, picks and validates its weights, and writes what its header says;
-/// and it refuses settings it cannot use, naming them. (The narrow sensor keeps the test's files
-/// to about a tenth of kitti64's: CI machines may have a small temporary directory.)
+/// The shipped recipe (`models/city-kitti64.toml`) through `overlapd train --recipe`, end to end
+/// at a smoke test's size (`--set`: two cities of 150 frames of the narrow sensor, three steps of
+/// 8 images, a training city as the validation city): it simulates, trains, keeps and validates
+/// its weights, and records the file and the overrides; and it refuses what it cannot use,
+/// naming it. (The narrow sensor keeps the test's files to about a tenth of kitti64's: CI
+/// machines may have a small temporary directory.)
 #[test]
 fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     common::golden_dir();
     let tmp = common::tempdir();
     let sensor = narrow32_sensor(tmp.path());
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/train-sim.sh");
-    let recipe = |out: &Path, env: &[(&str, &str)]| {
-        let mut c = std::process::Command::new("bash");
-        c.arg(&script).arg(out).env("OVERLAPD", env!("CARGO_BIN_EXE_overlapd")).env("SENSOR", &sensor);
-        for (k, v) in [
-            ("TRAIN_SEEDS", "101 102"),
-            ("VAL_SEED", "101"),
-            ("FRAMES", "150"),
-            ("VAL_FRAMES", "150"),
-            ("EPOCHS", "1"),
-            ("EPOCH_STEPS", "3"),
-            ("BATCH_PLACES", "4"),
-            ("BUDGET_MIN", "30"),
-        ]
-        .iter()
-        .chain(env)
-        {
-            c.env(k, v);
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/city-kitti64.toml");
+    let small = [
+        "cities.seeds=[101, 102]".to_string(),
+        "validation.seed=101".into(),
+        "validation.frames=150".into(),
+        "validation.step=4.0".into(),
+        "cities.frames=150".into(),
+        "train.epochs=1".into(),
+        "train.max_tuples=3".into(),
+        "train.batch_places=4".into(),
+        "budget_minutes=30".into(),
+        format!("train.sensor=\"{}\"", sensor.display()),
+    ];
+    let recipe = |out: &Path, more: &[&str]| {
+        let mut c = overlapd();
+        c.args(["train", "--recipe"]).arg(&file).arg("--out").arg(out);
+        for s in small.iter().map(String::as_str).chain(more.iter().copied()) {
+            c.args(["--set", s]);
         }
         c
     };
     let out = tmp.path().join("recipe");
-    run(&mut recipe(&out, &[]));
+    let printed = run(&mut recipe(&out, &[]));
+    assert!(printed.contains("weights.safetensors") && printed.contains("step 3"), "{printed}");
     let log = json(&out.join("train.json"));
     assert_eq!(log["settings"]["loss"], "batch-hard");
     assert_eq!(log["settings"]["batch_places"], 4);
@@ -586,7 +588,7 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     assert_eq!(log["settings"]["distance"], "euclidean");
     assert_eq!(log["settings"]["keep_columns"], 225, "half of the narrow sensor's 450 columns");
     assert_eq!(log["settings"]["keep_columns_until"], 0.8);
-    // PRECISION=auto: bf16 products where the CPU has AVX512-BF16 (and BW, DQ), else f32 (recorded
+    // precision auto: bf16 products where the CPU has AVX512-BF16 (and BW, DQ), else f32 (recorded
     // only when not f32)
     let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let flag = |f: &str| cpu.split_whitespace().any(|w| w == f);
@@ -599,12 +601,15 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
     );
     assert_eq!(log["vlad_init"]["images"], 100, "k-means over 100 training images: {}", log["vlad_init"]);
     assert_eq!(log["steps"].as_array().unwrap().len(), 3);
-    assert_eq!(log["recipe"]["choice"], "last");
+    assert_eq!(log["recipe"]["keep"], "last");
+    assert_eq!(log["recipe"]["overrides"].as_array().unwrap().len(), small.len());
+    let sha = log["recipe"]["sha256"].as_str().unwrap();
+    assert_eq!(sha.len(), 64);
     let r = log["recipe"]["val_recall_at_1"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&r), "{r}");
     assert!(log["recipe"]["wall_s"].as_f64().unwrap() > 0.0);
     // the weights load and describe a scan of the cities they were trained on
-    // (the recipe simulates range images: SCANS' default)
+    // (the recipe simulates range images)
     let scan = out.join("data/city101-s1-narrow32-range/velodyne/000000.npy");
     let npy = tmp.path().join("d.npy");
     run(overlapd()
@@ -617,29 +622,28 @@ fn the_training_recipe_runs_end_to_end_at_a_small_size() {
         .arg(&scan));
     assert!(std::fs::metadata(&npy).unwrap().len() > 256 * 4);
 
-    // (VAL_FRAMES, VAL_STEP: the validation city is a training city here, whose scans they would
-    // overwrite)
-    let bad: [(&str, &str); 15] = [
-        ("LOSS", "contrastive"),
-        ("VAL_EVERY", "0"),
-        ("DISTANCE", "cosine"),
-        ("VLAD_INIT", "random"),
-        ("TRAIN_SEEDS", "101 1001"),
-        ("WEIGHTS", "median"),
-        ("SENSOR", "velodyne128"),
-        ("SIM_JOBS", "0"),
-        ("VAL_FRAMES", "100"),
-        ("VAL_STEP", "3"),
-        ("STEP", "0"),
-        ("FRAMES", "1.5"),
-        ("POSITIVE_GAP", "x"),
-        ("SCANS", "voxels"),
-        ("LATERAL_SHIFT", "4"),
+    // (the validation city is a training city here: another frame count or step is refused)
+    let bad: [(&str, &str); 11] = [
+        ("train.loss=\"contrastive\"", "contrastive"),
+        ("keep=\"best\"", "val_every"),
+        ("train.distance=\"cosine\"", "cosine"),
+        ("train.vlad_init=\"random\"", "random"),
+        ("cities.seeds=[101, 1001]", "1001"),
+        ("keep=\"median\"", "median"),
+        ("train.sensor=\"velodyne128\"", "velodyne128"),
+        ("validation.frames=100", "validation.seed"),
+        ("cities.step=0", "cities.step"),
+        ("cities.scans=\"voxels\"", "voxels"),
+        ("train.lateral_shift=4.0", "points"),
     ];
-    for (k, v) in bad {
-        let e = fails(&mut recipe(&tmp.path().join("x"), &[(k, v)]));
-        assert!(e.contains(k) && e.contains(v.split(' ').next_back().unwrap()), "{k}={v}: {e}");
+    for (set, named) in bad {
+        let extra = if set.starts_with("keep=\"best") { vec![set, "train.val_every=0"] } else { vec![set] };
+        let e = fails(&mut recipe(&tmp.path().join("x"), &extra));
+        assert!(e.contains(named), "{set}: {e}");
     }
+    // a flag beside --recipe is refused: the file holds the settings
+    let e = fails(recipe(&tmp.path().join("x"), &[]).args(["--lr", "0.1"]));
+    assert!(e.contains("--set train."), "{e}");
 }
 
 /// `scripts/lib.sh`'s `simulate_cached`, which the recipe and the held-out script simulate

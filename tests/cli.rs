@@ -110,10 +110,23 @@ fn average_writes_the_mean_of_checkpoints_and_names_bad_ones() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(max_abs_diff(&read_npy(&desc).1, &g["desc_kitti64_seed7.000015"].1) <= 1e-5);
 
+    // one checkpoint alone, stored as f16 (the shipped model's type): half the bytes, and the
+    // descriptor within f16's rounding of the weights
+    let half = dir.path().join("half.safetensors");
+    let out = overlapd().args(["average", "--dtype", "f16", "--out"]).arg(&half).arg(&ckpt).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("as f16"));
+    let (full, small) = (std::fs::metadata(&mean).unwrap().len(), std::fs::metadata(&half).unwrap().len());
+    assert!(small * 2 <= full + 4096, "{small} bytes against {full}");
+    let out =
+        overlapd().arg("describe").arg("--weights").arg(&half).arg("--out").arg(&desc).arg(&img).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let d = max_abs_diff(&read_npy(&desc).1, &g["desc_kitti64_seed7.000015"].1);
+    assert!(d > 0.0 && d <= 2e-3, "f16 weights: {d}");
+
     let junk = dir.path().join("junk.safetensors");
     std::fs::write(&junk, b"not weights at all").unwrap();
     for (args, want) in [
-        (vec![ckpt.clone()], "2 values"),
         (vec![ckpt.clone(), junk.clone()], "junk.safetensors"),
         (vec![ckpt.clone(), "random:7".into()], "random:SEED"),
         (vec![ckpt.clone(), dir.path().join("nope.safetensors")], "nope.safetensors"),
@@ -259,4 +272,35 @@ fn a_second_server_on_a_data_dir_names_the_process_holding_it() {
     assert!(!out.status.success());
     assert!(stderr.contains(&format!("process {} (", s.child.id())) && stderr.contains("holds it"), "{stderr}");
     s.stop();
+}
+
+/// `describe` without `--weights` runs the shipped model and says so; `random:SEED` warns that it
+/// is untrained; and a scan the server would refuse (fewer than 100 pixels in range) is refused
+/// here too, by name.
+#[test]
+fn describe_defaults_to_the_shipped_model_and_refuses_an_empty_scan() {
+    let dir = common::tempdir();
+    let scan = common::scan_path("000000");
+    let out = dir.path().join("d.npy");
+    let shipped = overlapd().arg("describe").arg("--out").arg(&out).arg(&scan).output().unwrap();
+    assert!(shipped.status.success(), "{}", String::from_utf8_lossy(&shipped.stderr));
+    let said = String::from_utf8_lossy(&shipped.stdout);
+    assert!(said.contains("model shipped:city-kitti64"), "{said}");
+    let a = std::fs::read(&out).unwrap();
+    let random = overlapd().args(["describe", "--weights", "random:7", "--out"]).arg(&out).arg(&scan).output().unwrap();
+    assert!(random.status.success());
+    assert!(String::from_utf8_lossy(&random.stderr).contains("UNTRAINED"), "random:SEED says so loudly");
+    assert_ne!(a, std::fs::read(&out).unwrap(), "the shipped model is not random:7");
+    // one point at the origin; every point beyond the range
+    for (name, points) in [("origin.bin", vec![[0f32; 4]]), ("far.bin", vec![[500f32, 0.0, 0.0, 0.0]; 1000])] {
+        let p = dir.path().join(name);
+        std::fs::write(&p, points.iter().flatten().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
+        let o = overlapd().arg("describe").arg("--out").arg(&out).arg(&p).output().unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains(name) && e.contains("no usable scan"), "{name}: {e}");
+    }
+    // the shipped model is kitti64's: another sensor needs its own weights
+    let o = overlapd().args(["describe", "--sensor", "haomo32", "--out"]).arg(&out).arg(&scan).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("shipped") && e.contains("--weights"), "{e}");
 }

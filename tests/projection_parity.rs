@@ -5,7 +5,7 @@ use common::*;
 use overlapd::scan::{self, DecodeLimits, Decoded, Preprocess, SensorProfile};
 
 /// Pixels that may differ from a reference image: numpy's SIMD f32 `atan2`/`asin` are an ulp off
-/// the correctly rounded ones at rare pixel boundaries (DESIGN.md), which moves one pixel of one
+/// the correctly rounded ones at rare pixel boundaries (docs/model.md), which moves one pixel of one
 /// golden image (`range_max50.000015`); every other image matches in every pixel.
 const NUMPY_ULP_PIXELS: usize = 1;
 

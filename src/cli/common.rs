@@ -7,10 +7,10 @@ use overlapd::scan::{DecodeLimits, Preprocess, SensorProfile};
 #[derive(Args, Debug, Clone)]
 pub struct PreprocessArgs {
     /// Sensor profile: kitti64, haomo32, or a TOML file (beams, width, fov_up, fov_down).
-    #[arg(long, default_value = "kitti64", env = "OVERLAPD_SENSOR")]
+    #[arg(long, default_value_t = Preprocess::default().sensor.name, env = "OVERLAPD_SENSOR")]
     pub sensor: String,
     /// Points at or beyond this range (metres) are dropped.
-    #[arg(long, default_value_t = 80.0, env = "OVERLAPD_MAX_RANGE")]
+    #[arg(long, default_value_t = Preprocess::default().max_range, env = "OVERLAPD_MAX_RANGE")]
     pub max_range: f32,
     /// Round-trip images through 8-bit PNG as the reference training pipeline does (default).
     #[arg(long, overrides_with = "no_png8")]
@@ -19,7 +19,7 @@ pub struct PreprocessArgs {
     #[arg(long = "no-png8", overrides_with = "png8")]
     pub no_png8: bool,
     /// Refuse point clouds with more points than this.
-    #[arg(long, default_value_t = 4_000_000)]
+    #[arg(long, default_value_t = DecodeLimits::default().max_points)]
     pub max_points: usize,
 }
 
@@ -56,4 +56,31 @@ pub fn init_threads(threads: usize) {
         // fails only if the pool was already built, which is fine
         let _ = rayon::ThreadPoolBuilder::new().num_threads(threads).build_global();
     }
+}
+
+/// Loads `--weights` (the shipped model when not given) for `pre`, and says which it loaded.
+pub fn load_model(weights: Option<&str>, pre: Preprocess) -> anyhow::Result<overlapd::model::Model> {
+    use overlapd::model::{shipped, Model, Variant, WeightsSpec};
+    let spec = WeightsSpec::parse(weights.unwrap_or(shipped::SPEC))?;
+    if spec == WeightsSpec::Shipped && Variant::for_sensor(&pre.sensor) != shipped::VARIANT {
+        anyhow::bail!(
+            "--sensor {}: {} rows, and the shipped model ({}) is the {}-row {} network: give --weights \
+             trained for this sensor (docs/training.md: fine-tune with `overlapd train --init shipped`)",
+            pre.sensor.name,
+            pre.sensor.height,
+            shipped::NAME,
+            64,
+            shipped::VARIANT.name()
+        );
+    }
+    let model = Model::load(&spec, pre)?;
+    if model.untrained {
+        eprintln!(
+            "warning: {} is UNTRAINED (deterministic random weights, for tests): its descriptors do not \
+             recognize places; leave --weights out for the shipped model",
+            model.source
+        );
+    }
+    tracing::info!(model = %model.source, fingerprint = %model.fingerprint, "model loaded");
+    Ok(model)
 }

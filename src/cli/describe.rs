@@ -1,13 +1,14 @@
 //! `overlapd describe`: scans to descriptors.
 
 use super::common::PreprocessArgs;
-use overlapd::model::{Model, Precision, WeightsSpec, Workspace, DESC_DIM};
+use overlapd::model::{Precision, Workspace, DESC_DIM};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Weights: a .pth/.pth.tar/.safetensors checkpoint, or random:SEED (untrained).
-    #[arg(long, env = "OVERLAPD_WEIGHTS")]
+    /// Weights: a .pth/.pth.tar/.safetensors checkpoint, shipped (the trained model compiled
+    /// into overlapd, models/README.md), or random:SEED (untrained, for tests).
+    #[arg(long, env = "OVERLAPD_WEIGHTS", default_value = overlapd::model::shipped::SPEC)]
     pub weights: String,
     #[command(flatten)]
     pub pre: PreprocessArgs,
@@ -31,17 +32,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
     let pre = a.pre.preprocess()?;
     let limits = a.pre.limits();
-    let model = Model::load(&WeightsSpec::parse(&a.weights)?, pre)?.with_precision(a.precision);
-    tracing::info!(fingerprint = %model.fingerprint, "model loaded");
+    let model = super::common::load_model(Some(&a.weights), pre)?.with_precision(a.precision);
     let pb = super::common::progress(a.scans.len() as u64, "describe");
     let paths: Vec<&std::path::Path> = a.scans.iter().map(|p| p.as_path()).collect();
     let out = model.describe_files(&paths, &limits, &mut Workspace::default(), &|n| pb.inc(n as u64))?;
     pb.finish_and_clear();
     overlapd::scan::decode::write_npy_f32(&a.out, &[a.scans.len(), DESC_DIM], &out)?;
     println!(
-        "wrote {} descriptors ({} x {DESC_DIM} float32 .npy, fingerprint {}) to {}",
+        "wrote {} descriptors ({} x {DESC_DIM} float32 .npy, model {}, fingerprint {}) to {}",
         a.scans.len(),
         a.scans.len(),
+        model.source,
         model.fingerprint.id(),
         a.out.display()
     );

@@ -10,7 +10,7 @@ use overlapd::eval::pose::{localize_queries, PoseDatabase, PoseEvalParams, PoseR
 use overlapd::eval::report;
 use overlapd::eval::scan_context::{self, ScanContext};
 use overlapd::index::{Filter, Index};
-use overlapd::model::{Model, WeightsSpec, Workspace, DESC_DIM};
+use overlapd::model::{Model, Workspace, DESC_DIM};
 use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -18,7 +18,8 @@ use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Weights: a checkpoint or random:SEED (not needed with --descriptors).
+    /// Weights: a checkpoint, shipped or random:SEED [default: shipped, the trained model
+    /// compiled into overlapd; none with --descriptors].
     #[arg(long, env = "OVERLAPD_WEIGHTS")]
     pub weights: Option<String>,
     #[command(flatten)]
@@ -281,15 +282,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         normalization: if a.normalization == "min" { Normalization::Min } else { Normalization::Query },
     };
     let mut timings = BTreeMap::new();
+    // the shipped model unless descriptors come from a file (and no query scans need describing)
     let model = match (&a.weights, &a.descriptors) {
         (_, Some(_)) if a.query_seq.is_some() && a.weights.is_none() => {
-            anyhow::bail!("--query-seq needs --weights to describe the query scans")
+            anyhow::bail!("--query-seq needs --weights to describe the query scans as --descriptors were")
         }
-        (Some(w), _) => Some(Model::load(&WeightsSpec::parse(w)?, pre.clone())?.with_precision(a.precision)),
         (None, Some(_)) => None,
-        (None, None) => {
-            anyhow::bail!("give --weights FILE|random:SEED, or --descriptors FILE.npy from `overlapd describe`")
-        }
+        (w, _) => Some(super::common::load_model(w.as_deref(), pre.clone())?.with_precision(a.precision)),
     };
     let t = Instant::now();
     let db = match &a.descriptors {
@@ -303,23 +302,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let qseq = Sequence::open(qdir, PoseFrame::Absolute, a.query_lidar_poses.as_deref())?;
         let step = a.query_step.unwrap_or(if a.pose { 5 } else { 10 });
         anyhow::ensure!(step > 0, "--query-step: must be at least 1");
-        let mut q = qseq.clone();
-        q.frames = qseq.frames.iter().step_by(step).cloned().collect();
+        let q = overlapd::eval::protocol::every_nth(&qseq, step);
         let t = Instant::now();
         let qd = describe_sequence(model.as_ref().unwrap(), &q, &limits, "queries")?;
         *timings.get_mut("describe_s").unwrap() += t.elapsed().as_secs_f64();
         let t = Instant::now();
         let truth: Vec<Vec<usize>> = match (&a.gt, a.distance_threshold) {
             (Some(p), _) => read_gt(p, q.frames.len())?,
-            (None, Some(d)) => q
-                .frames
-                .iter()
-                .map(|f| {
-                    (0..seq.frames.len())
-                        .filter(|&j| planar_distance(seq.frames[j].position(), f.position()) < d)
-                        .collect()
-                })
-                .collect(),
+            (None, Some(d)) => overlapd::eval::protocol::truth_within(&seq, &q, d),
             (None, None) => {
                 // cached beside the database sequence, keyed by the query sequence too
                 let qname = qdir.canonicalize().unwrap_or(qdir.clone()).display().to_string();

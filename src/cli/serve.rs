@@ -5,13 +5,15 @@
 use anyhow::Context;
 use overlapd::api::{grpc, pb, rest};
 use overlapd::engine::{Engine, EngineConfig};
-use overlapd::model::{Model, WeightsSpec};
 use overlapd::scan::{DecodeLimits, Preprocess, SensorProfile};
 use overlapd::store::StoreSpec;
 use serde::Deserialize;
 use std::path::PathBuf;
 use std::sync::Arc;
 use tonic::codec::CompressionEncoding;
+
+/// `--weights none`: no model, descriptor endpoints only.
+const NO_WEIGHTS: &str = "none";
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -28,7 +30,8 @@ pub struct Args {
     /// REST address [default: 127.0.0.1:8080].
     #[arg(long, env = "OVERLAPD_HTTP_LISTEN")]
     pub http_listen: Option<String>,
-    /// Weights: a checkpoint or random:SEED. Without them only descriptor endpoints work.
+    /// Weights: a checkpoint, shipped (the trained model compiled into overlapd) or random:SEED
+    /// (untrained, for tests); none: no model, only descriptor endpoints work [default: shipped].
     #[arg(long, env = "OVERLAPD_WEIGHTS")]
     pub weights: Option<String>,
     /// The products' arithmetic: f32 (the reference's) or bf16 (bf16 operands,
@@ -128,7 +131,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .thread_name(|i| format!("overlapd-infer-{i}"))
         .start_handler(|_| overlapd::engine::lower_thread_priority())
         .build_global();
-    let sensor = SensorProfile::parse(&a.sensor.clone().or(f.sensor).unwrap_or_else(|| "kitti64".into()))?;
+    let sensor =
+        SensorProfile::parse(&a.sensor.clone().or(f.sensor).unwrap_or_else(|| Preprocess::default().sensor.name))?;
     let png8 = if a.no_png8 {
         false
     } else if a.png8 {
@@ -136,22 +140,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     } else {
         f.png8.unwrap_or(true)
     };
-    let pre = Preprocess { sensor, max_range: a.max_range.or(f.max_range).unwrap_or(80.0), png8 };
-    // an empty OVERLAPD_WEIGHTS (as compose passes by default) means no weights
-    let model = match a.weights.clone().or(f.weights).filter(|w| !w.trim().is_empty()) {
-        Some(w) => {
-            let m = Model::load(&WeightsSpec::parse(&w)?, pre)?
-                .with_precision(a.precision.or(f.precision).unwrap_or_default());
-            tracing::info!(fingerprint = %m.fingerprint, "model loaded");
-            Some(m)
-        }
-        None => {
-            tracing::warn!("no --weights: scan endpoints answer FAILED_PRECONDITION; descriptor endpoints work");
+    let pre =
+        Preprocess { sensor, max_range: a.max_range.or(f.max_range).unwrap_or(Preprocess::default().max_range), png8 };
+    // the shipped model unless told otherwise (an empty OVERLAPD_WEIGHTS, as compose passes by
+    // default, is not telling); `none`: no model, descriptor endpoints only
+    let weights = a.weights.clone().or(f.weights).filter(|w| !w.trim().is_empty());
+    let model = match weights.as_deref() {
+        Some(NO_WEIGHTS) => {
+            tracing::warn!("--weights none: scan endpoints answer FAILED_PRECONDITION; descriptor endpoints work");
             if let Some(p) = a.precision.or(f.precision).filter(|p| *p != overlapd::model::Precision::F32) {
-                tracing::warn!("--precision {p} has no effect without --weights: no model runs here");
+                tracing::warn!("--precision {p} has no effect with --weights none: no model runs here");
             }
             None
         }
+        w => Some(super::common::load_model(w, pre)?.with_precision(a.precision.or(f.precision).unwrap_or_default())),
     };
     let data_dir = a.data_dir.clone().or(f.data_dir).unwrap_or_else(|| PathBuf::from("overlapd-data"));
     let grpc_addr = a.grpc_listen.clone().or(f.grpc_listen).unwrap_or_else(|| "127.0.0.1:50051".into());

@@ -9,8 +9,18 @@
 //! bounded inference pool outside the async runtime; when its queue is full, callers get
 //! [`Error::ResourceExhausted`] instead of memory growing.
 
+mod follow;
+mod infer;
+mod ingest;
 mod localize;
+mod validate;
 mod view;
+
+use follow::{follow, push_places, FEED_PAGE};
+use infer::{inference_worker, prepare_scan, Job};
+pub use infer::{lower_thread_priority, MIN_RANGE_PIXELS};
+pub use ingest::{ScanIngest, StreamSlot};
+pub use validate::{validate_descriptor, validate_map_name, validate_pose, DESCRIPTOR_NORM_TOLERANCE};
 
 pub use localize::{g2o_edges, Closure, ClosureParams, ClosureStats, Localized, PoseCheck};
 
@@ -160,36 +170,6 @@ impl Default for EngineStats {
     }
 }
 
-/// Gives memory freed by the allocator back to the system (glibc keeps freed heap pages
-/// otherwise, so the process stays at its overload size).
-fn release_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only returns free pages of the allocator's own heaps to the kernel.
-    unsafe {
-        libc::malloc_trim(0);
-    }
-}
-
-/// Lowers the calling thread's scheduling priority (Linux: nice is per thread): inference is
-/// batch work, and a descriptor search should not wait behind it for a core.
-pub fn lower_thread_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: setpriority on the calling thread (who = 0) changes only its nice value.
-    unsafe {
-        libc::setpriority(libc::PRIO_PROCESS, 0, 10);
-    }
-}
-
-/// The inference worker frees its workspace after this long without a job.
-const WORKSPACE_IDLE: Duration = Duration::from_secs(1);
-
-/// How many new places one catch-up reads at a time.
-const FEED_PAGE: usize = 5000;
-/// How often a node polls a shared store when no notification comes.
-const FEED_POLL: Duration = Duration::from_millis(250);
-
-type Job = (Vec<RangeImage>, tokio::sync::oneshot::Sender<Result<Vec<Descriptor>>>);
-
 /// The engine shared by both APIs.
 pub struct Engine {
     store: Arc<dyn Store>,
@@ -224,79 +204,6 @@ pub struct Engine {
 pub struct Admitted {
     _scan: tokio::sync::OwnedSemaphorePermit,
     bytes: Option<tokio::sync::OwnedSemaphorePermit>,
-}
-
-/// Milliseconds since the Unix epoch.
-pub fn now_ms() -> i64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as i64).unwrap_or(0)
-}
-
-/// Checks a map name: `[a-z0-9_-]{1,64}`.
-pub fn validate_map_name(name: &str) -> Result<()> {
-    if name.is_empty()
-        || name.len() > 64
-        || !name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
-    {
-        return Err(Error::invalid(format!("map name {}", crate::error::shown(name)), "must match [a-z0-9_-]{1,64}"));
-    }
-    Ok(())
-}
-
-/// How far from 1 a descriptor's L2 norm may be (reduced-precision round trips stay far inside).
-pub const DESCRIPTOR_NORM_TOLERANCE: f64 = 0.01;
-
-/// Checks a descriptor: 256 finite values with unit L2 norm (the one rule: refused otherwise,
-/// never silently normalized, so a broken on-board pipeline is noticed).
-pub fn validate_descriptor(input: &str, d: &[f32]) -> Result<()> {
-    if d.len() != DESC_DIM {
-        return Err(Error::invalid(input, format!("descriptor has {} values, expected {DESC_DIM}", d.len())));
-    }
-    if let Some(i) = d.iter().position(|v| !v.is_finite()) {
-        return Err(Error::invalid(input, format!("descriptor value {i} is not finite")));
-    }
-    if d.iter().all(|v| *v == 0.0) {
-        return Err(Error::invalid(input, "descriptor is all zeros"));
-    }
-    let norm = d.iter().map(|v| (*v as f64) * (*v as f64)).sum::<f64>().sqrt();
-    if (norm - 1.0).abs() > DESCRIPTOR_NORM_TOLERANCE {
-        return Err(Error::invalid(
-            input,
-            format!(
-                "descriptor has L2 norm {norm:.4}; descriptors are unit vectors (the network L2-normalizes its output), so normalize it (within {DESCRIPTOR_NORM_TOLERANCE} of 1)"
-            ),
-        ));
-    }
-    Ok(())
-}
-
-/// Checks a pose: 16 finite numbers, a rigid transform (orthonormal rotation with det +1, last row 0 0 0 1).
-pub fn validate_pose(input: &str, p: &[f64]) -> Result<[f64; 16]> {
-    let bad = |m: String| Err(Error::invalid(input, m));
-    if p.len() != 16 {
-        return bad(format!("pose has {} numbers, expected 16 (4x4 row-major)", p.len()));
-    }
-    if p.iter().any(|v| !v.is_finite()) {
-        return bad("pose has a non-finite number".into());
-    }
-    let r = |i: usize, j: usize| p[i * 4 + j];
-    if (r(3, 0).abs() + r(3, 1).abs() + r(3, 2).abs() + (r(3, 3) - 1.0).abs()) > 1e-6 {
-        return bad("pose's last row must be 0 0 0 1".into());
-    }
-    for i in 0..3 {
-        for j in 0..3 {
-            let dot: f64 = (0..3).map(|k| r(k, i) * r(k, j)).sum();
-            let want = if i == j { 1.0 } else { 0.0 };
-            if (dot - want).abs() > 1e-3 {
-                return bad("pose is not rigid: its rotation is not orthonormal".into());
-            }
-        }
-    }
-    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1)) - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
-        + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
-    if (det - 1.0).abs() > 1e-3 {
-        return bad(format!("pose is not rigid: rotation determinant {det:.4}, expected 1"));
-    }
-    Ok(p.try_into().unwrap())
 }
 
 impl Engine {
@@ -455,21 +362,21 @@ impl Engine {
         let (fp, id) = if fingerprint.is_empty() {
             self.model_fingerprint().ok_or_else(|| {
                 Error::FailedPrecondition(
-                    "no fingerprint given and the server has no model; pass one or start the server with --weights"
+                    "no fingerprint given and the server has no model; pass one or start the server with a model (not --weights none)"
                         .into(),
                 )
             })?
         } else {
-            let id = fingerprint_id(fingerprint);
+            let id = crate::model::fingerprint::id_of(fingerprint);
             (fingerprint.to_string(), id)
         };
         if self.store.shared() {
-            let rec = self.store.create_map(name, now_ms(), &fp, &id, keep_geometry).await?;
+            let rec = self.store.create_map(name, crate::clock::now_ms(), &fp, &id, keep_geometry).await?;
             self.after_shared_write().await;
             return Ok((rec, 0));
         }
         let _w = self.write.lock().await;
-        let rec = self.store.create_map(name, now_ms(), &fp, &id, keep_geometry).await?;
+        let rec = self.store.create_map(name, crate::clock::now_ms(), &fp, &id, keep_geometry).await?;
         self.maps.write().unwrap().insert(name.into(), MapState::new(rec.clone()));
         Ok((rec, 0))
     }
@@ -543,7 +450,7 @@ impl Engine {
     async fn insert(&self, rec: &MapRecord, places: Vec<NewPlace>) -> Result<Vec<Option<u64>>> {
         if self.store.shared() {
             // the database refuses a deleted map (foreign key) and repeats (unique key)
-            let ins = self.store.insert_places(rec, now_ms(), places).await?;
+            let ins = self.store.insert_places(rec, crate::clock::now_ms(), places).await?;
             self.after_shared_write().await;
             return Ok(ins.ids);
         }
@@ -552,7 +459,7 @@ impl Engine {
         if !self.maps.read().unwrap().contains_key(&rec.name) {
             return Err(Error::NotFound { what: format!("map {}", rec.name) });
         }
-        let ins = self.store.insert_places(rec, now_ms(), places).await?;
+        let ins = self.store.insert_places(rec, crate::clock::now_ms(), places).await?;
         let mut maps = self.maps.write().unwrap();
         if let Some(st) = maps.get_mut(&rec.name) {
             for p in &ins.records {
@@ -564,7 +471,7 @@ impl Engine {
 
     fn require_model(&self) -> Result<&Arc<Model>> {
         self.model.as_ref().ok_or_else(|| {
-            Error::FailedPrecondition("this server has no model: scans cannot be described; restart it with --weights FILE|random:SEED, or send descriptors".into())
+            Error::FailedPrecondition("this server has no model: scans cannot be described; restart it without --weights none (the shipped model) or with --weights FILE, or send descriptors".into())
         })
     }
 
@@ -886,233 +793,6 @@ impl Engine {
     /// Flushes the store (shutdown).
     pub async fn flush(&self) -> Result<()> {
         self.store.flush().await
-    }
-}
-
-/// An open upload stream's place among --max-streams.
-pub struct StreamSlot(tokio::sync::OwnedSemaphorePermit);
-
-/// Scans on their way into one map: each is checked, admitted and projected as it arrives (so a
-/// stream holds one raw scan at a time), then described and stored in batches of [`MAX_BATCH`].
-pub struct ScanIngest {
-    _stream: Option<tokio::sync::OwnedSemaphorePermit>,
-    engine: Arc<Engine>,
-    map: String,
-    wait: bool,
-    pending: Vec<(PlaceMeta, RangeImage, Option<Vec<u8>>, Admitted)>,
-    ids: Vec<u64>,
-    skipped: u64,
-}
-
-impl ScanIngest {
-    /// Ties the ingest to an upload stream's slot (released when the ingest ends).
-    pub fn in_stream(mut self, slot: StreamSlot) -> ScanIngest {
-        self._stream = Some(slot.0);
-        self
-    }
-
-    /// The map this ingest writes to.
-    pub fn map(&self) -> &str {
-        &self.map
-    }
-
-    /// One scan (`name` names it in errors). A (session, sequence) the map holds is skipped
-    /// before any work.
-    pub async fn push(&mut self, name: String, meta: PlaceMeta, bytes: Vec<u8>) -> Result<()> {
-        validate_pose(&name, &meta.pose)?;
-        if self.engine.already_stored(&self.map, &meta.session, meta.sequence).await? {
-            self.skipped += 1;
-            return Ok(());
-        }
-        let mut admitted = match self.engine.try_admit(bytes.len()) {
-            Ok(a) => a,
-            Err(e) if !self.wait => return Err(e),
-            Err(_) => {
-                // our own batch may hold the room we wait for: store it first
-                self.flush().await?;
-                self.engine.admit(bytes.len()).await?
-            }
-        };
-        let keep = self.engine.map_record(&self.map)?.keep_geometry;
-        let (img, geometry) = self.engine.prepare(name, bytes, keep).await?;
-        admitted.bytes = None;
-        self.pending.push((meta, img, geometry.map(|g| g.encode()), admitted));
-        if self.pending.len() >= MAX_BATCH {
-            self.flush().await?;
-        }
-        Ok(())
-    }
-
-    /// Describes and stores what is pending (acknowledged once durable).
-    pub async fn flush(&mut self) -> Result<()> {
-        if self.pending.is_empty() {
-            return Ok(());
-        }
-        let batch = std::mem::take(&mut self.pending);
-        let mut metas = Vec::with_capacity(batch.len());
-        let mut images = Vec::with_capacity(batch.len());
-        let mut geometry = Vec::with_capacity(batch.len());
-        let mut admitted = Vec::with_capacity(batch.len());
-        for (m, i, g, a) in batch {
-            metas.push(m);
-            images.push(i);
-            geometry.push(g);
-            admitted.push(a);
-        }
-        let descs = self.engine.describe(images).await?;
-        drop(admitted);
-        for id in self.engine.add_described(&self.map, metas, descs, geometry).await? {
-            match id {
-                Some(id) => self.ids.push(id),
-                None => self.skipped += 1,
-            }
-        }
-        Ok(())
-    }
-
-    /// Stores the rest; the new place ids in order and how many scans were skipped.
-    pub async fn finish(mut self) -> Result<(Vec<u64>, u64)> {
-        self.flush().await?;
-        Ok((std::mem::take(&mut self.ids), self.skipped))
-    }
-}
-
-/// Adds places to the maps they belong to (by map id); places of a map not held are skipped.
-fn push_places(maps: &mut HashMap<String, MapState>, places: &[PlaceRecord]) {
-    let names: HashMap<u32, String> = maps.values().map(|m| (m.rec.id, m.rec.name.clone())).collect();
-    for p in places {
-        if let Some(st) = names.get(&p.map_id).and_then(|n| maps.get_mut(n)) {
-            st.push(p);
-        }
-    }
-}
-
-/// Follows a shared store: catches up whenever it announces a change, and every
-/// [`FEED_POLL`] regardless (a missed notification loses nothing). Ends with the engine.
-async fn follow(engine: std::sync::Weak<Engine>) {
-    let mut failing = false;
-    loop {
-        let Some(e) = engine.upgrade() else { return };
-        let store = e.store.clone();
-        drop(e);
-        store.wait_for_change(FEED_POLL).await;
-        let Some(e) = engine.upgrade() else { return };
-        match e.catch_up().await {
-            Ok(()) if failing => {
-                tracing::info!(store = %e.store.describe(), "store reachable again; caught up");
-                failing = false;
-            }
-            Ok(()) => {}
-            Err(err) => {
-                if !failing {
-                    tracing::warn!(error = %err, "cannot follow the store; retrying");
-                }
-                failing = true;
-            }
-        }
-    }
-}
-
-/// The fewest pixels a scan must fill within max range to be described and stored: an empty
-/// image (no point in range) gives one descriptor that every garbage query would match.
-pub const MIN_RANGE_PIXELS: usize = 100;
-
-/// A scan's bytes (KITTI .bin, PCD or a .npy range image, by content) decoded and turned into the
-/// model's input; refused when it fills fewer than [`MIN_RANGE_PIXELS`] pixels.
-fn prepare_scan(
-    model: &Model,
-    limits: &scan::DecodeLimits,
-    name: &str,
-    bytes: &[u8],
-    geometry: Option<&crate::pose::GeometryParams>,
-) -> Result<(RangeImage, Option<crate::pose::Geometry>)> {
-    use crate::pose::Geometry;
-    let format = ScanFormat::of_body(name, bytes)?;
-    let decoded = scan::decode(name, bytes, format, limits)?;
-    let geometry = geometry.map(|p| {
-        let p = crate::pose::GeometryParams { max_range: p.max_range.min(model.preprocess.max_range), ..*p };
-        match &decoded {
-            scan::Decoded::Cloud(c) => Geometry::from_cloud(c, &p),
-            scan::Decoded::Image(img) => Geometry::from_range_image(img, &model.preprocess.sensor, &p),
-        }
-    });
-    let img = model.preprocess.image(name, decoded)?;
-    let filled = img.data.iter().filter(|v| **v > 0.0).count();
-    if filled < MIN_RANGE_PIXELS {
-        return Err(Error::invalid(
-            name,
-            format!(
-                "only {filled} of {} pixels hold a point within {} m (at least {MIN_RANGE_PIXELS} needed): no usable scan",
-                img.data.len(),
-                model.preprocess.max_range
-            ),
-        ));
-    }
-    Ok((img, geometry))
-}
-
-/// The id of a fingerprint given as text: a canonical fingerprint hashes like [`crate::model::Fingerprint::id`].
-pub fn fingerprint_id(canonical: &str) -> String {
-    use sha2::{Digest, Sha256};
-    let mut h = Sha256::new();
-    h.update(canonical.as_bytes());
-    h.finalize()[..8].iter().map(|b| format!("{b:02x}")).collect()
-}
-
-/// Takes jobs, gathers concurrent ones into batches of up to [`MAX_BATCH`] images, describes them.
-///
-/// The workspace of a batch of 16 kitti64 images is several hundred MB; it is kept while jobs
-/// keep coming and released after [`WORKSPACE_IDLE`] without one, so the process returns to its
-/// idle size after an overload.
-fn inference_worker(model: Arc<Model>, rx: Receiver<Job>, stats: Arc<EngineStats>) {
-    use std::sync::mpsc::RecvTimeoutError;
-    let mut ws = Workspace::default();
-    loop {
-        let first = match rx.recv_timeout(WORKSPACE_IDLE) {
-            Ok(j) => j,
-            Err(RecvTimeoutError::Timeout) => {
-                ws = Workspace::default();
-                release_freed_memory();
-                match rx.recv() {
-                    Ok(j) => j,
-                    Err(_) => return,
-                }
-            }
-            Err(RecvTimeoutError::Disconnected) => return,
-        };
-        let mut jobs = vec![first];
-        let mut n = jobs[0].0.len();
-        while n < MAX_BATCH {
-            match rx.try_recv() {
-                Ok(j) => {
-                    n += j.0.len();
-                    jobs.push(j);
-                }
-                Err(_) => break,
-            }
-        }
-        let t = Instant::now();
-        let images: Vec<&RangeImage> = jobs.iter().flat_map(|j| j.0.iter()).collect();
-        let result = model.describe(&images, &mut ws);
-        stats.inference_scans.inc_by(images.len() as u64);
-        stats.inference_seconds.inc_by(t.elapsed().as_secs_f64());
-        stats.batch_size.observe(images.len() as f64);
-        stats.batch_seconds.observe(t.elapsed().as_secs_f64());
-        match result {
-            Ok(all) => {
-                let mut it = all.into_iter();
-                for (imgs, reply) in jobs {
-                    let mine: Vec<Descriptor> = it.by_ref().take(imgs.len()).collect();
-                    let _ = reply.send(Ok(mine));
-                }
-            }
-            Err(e) => {
-                let msg = e.to_string();
-                for (_, reply) in jobs {
-                    let _ = reply.send(Err(Error::Internal(msg.clone())));
-                }
-            }
-        }
     }
 }
 

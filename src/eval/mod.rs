@@ -5,6 +5,7 @@ pub mod dataset;
 pub mod metrics;
 pub mod overlap;
 pub mod pose;
+pub mod protocol;
 pub mod report;
 pub mod scan_context;
 

@@ -61,9 +61,7 @@ impl Fingerprint {
 
     /// A short stable id over all fields: 16 hex digits.
     pub fn id(&self) -> String {
-        let mut h = Sha256::new();
-        h.update(self.canonical().as_bytes());
-        h.finalize()[..8].iter().map(|b| format!("{b:02x}")).collect()
+        id_of(&self.canonical())
     }
 
     /// The canonical text form, which [`Fingerprint::id`] hashes.
@@ -97,4 +95,12 @@ impl std::fmt::Display for Fingerprint {
             self.precision
         )
     }
+}
+
+/// The short id of a fingerprint's canonical text (the first 8 bytes of its sha256, hex): what
+/// maps list beside the fingerprint, and what a client may give in its place.
+pub fn id_of(canonical: &str) -> String {
+    let mut h = Sha256::new();
+    h.update(canonical.as_bytes());
+    h.finalize()[..8].iter().map(|b| format!("{b:02x}")).collect()
 }

@@ -8,6 +8,7 @@ pub mod kernels;
 pub mod params;
 pub mod pickle;
 pub mod scratch;
+pub mod shipped;
 pub mod tape;
 pub mod variant;
 pub mod weights;
@@ -132,8 +133,14 @@ impl Model {
         use rayon::prelude::*;
         let mut out = Vec::with_capacity(paths.len() * DESC_DIM);
         for chunk in paths.chunks(MAX_BATCH) {
-            let images =
-                chunk.par_iter().map(|p| self.preprocess.image_from_file(p, limits)).collect::<Result<Vec<_>>>()?;
+            let images = chunk
+                .par_iter()
+                .map(|p| {
+                    let img = self.preprocess.image_from_file(p, limits)?;
+                    self.preprocess.check_usable(&p.display().to_string(), &img)?;
+                    Ok(img)
+                })
+                .collect::<Result<Vec<_>>>()?;
             let refs: Vec<_> = images.iter().collect();
             for d in self.describe(&refs, ws)? {
                 out.extend_from_slice(&d);

@@ -1,5 +1,5 @@
 //! Weights: `torch.save` checkpoints (`.pth`, `.pth.tar`), `.safetensors`, and the deterministic
-//! `random:SEED` weights of DESIGN.md. Only the tensors the forward pass uses are read; unused
+//! `random:SEED` weights of docs/model.md. Only the tensors the forward pass uses are read; unused
 //! ones (`linear*`, every `bn*`) and optimizer state never leave the file.
 
 use super::pickle::{unpickle, TensorRef, Value};
@@ -16,13 +16,18 @@ pub enum WeightsSpec {
     Random { seed: u64, variant: Option<Variant> },
     /// A checkpoint file.
     File(PathBuf),
+    /// The model compiled into the binary ([`super::shipped`]): `shipped`, the default.
+    Shipped,
 }
 
 impl WeightsSpec {
     /// Parses `random:SEED[:kitti64|haomo32]` or a path.
     pub fn parse(s: &str) -> Result<Self> {
         if s.trim().is_empty() {
-            return Err(Error::weights(s, "empty: expected a checkpoint path or random:SEED"));
+            return Err(Error::weights(s, "empty: expected a checkpoint path, shipped or random:SEED"));
+        }
+        if s == super::shipped::SPEC {
+            return Ok(WeightsSpec::Shipped);
         }
         if s == "random" || s == "random:" {
             return Err(Error::weights(s, "random weights need a seed: random:SEED (for example random:7)"));
@@ -52,11 +57,23 @@ impl WeightsSpec {
             WeightsSpec::Random { seed, variant: None } => format!("random:{seed}"),
             WeightsSpec::Random { seed, variant: Some(v) } => format!("random:{seed}:{}", v.name()),
             WeightsSpec::File(p) => p.display().to_string(),
+            WeightsSpec::Shipped => format!("{}:{}", super::shipped::SPEC, super::shipped::NAME),
         }
     }
 }
 
 /// The tensors the forward pass uses, by reference name, as f32 in row-major order.
+/// How a checkpoint file stores its elements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum StorageType {
+    /// 4 bytes an element: the weights as trained
+    F32,
+    /// 2 bytes: 11 significant bits (relative error at most 2^-11), up to 65504
+    F16,
+    /// 2 bytes: 8 significant bits, f32's range
+    Bf16,
+}
+
 #[derive(Clone, Debug)]
 pub struct Weights {
     pub variant: Variant,
@@ -73,10 +90,11 @@ impl Weights {
         match spec {
             WeightsSpec::Random { seed, variant } => Ok(Self::random(*seed, variant.unwrap_or(default_variant))),
             WeightsSpec::File(path) => Self::from_file(path),
+            WeightsSpec::Shipped => super::shipped::weights(),
         }
     }
 
-    /// `random:SEED` weights for a variant (DESIGN.md).
+    /// `random:SEED` weights for a variant (docs/model.md).
     pub fn random(seed: u64, variant: Variant) -> Weights {
         let tensors = variant
             .tensors()
@@ -192,23 +210,39 @@ impl Weights {
 
     /// Writes the used tensors as f32 `.safetensors` with the reference names.
     pub fn save_safetensors(&self, path: &Path) -> Result<()> {
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = self
-            .variant
-            .tensors()
-            .into_iter()
-            .map(|(n, s)| {
-                let b = self.get(&n).iter().flat_map(|v| v.to_le_bytes()).collect();
-                (n, s, b)
-            })
-            .collect();
+        self.save_safetensors_as(path, StorageType::F32)
+    }
+
+    /// Writes the used tensors as `.safetensors` with the reference names, each element rounded
+    /// to `dtype` (to nearest, ties to even). A value that does not fit (beyond f16's 65504) is
+    /// refused by tensor name rather than written as infinity.
+    pub fn save_safetensors_as(&self, path: &Path, dtype: StorageType) -> Result<()> {
+        let name = path.display().to_string();
+        let mut bytes: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (n, s) in self.variant.tensors() {
+            let v = self.get(&n);
+            let b: Vec<u8> = match dtype {
+                StorageType::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                StorageType::F16 => {
+                    if let Some(x) = v.iter().find(|x| !half::f16::from_f32(**x).is_finite()) {
+                        return Err(Error::weights(&name, format!("tensor {n} holds {x}, beyond f16's range")));
+                    }
+                    v.iter().flat_map(|x| half::f16::from_f32(*x).to_le_bytes()).collect()
+                }
+                StorageType::Bf16 => v.iter().flat_map(|x| half::bf16::from_f32(*x).to_le_bytes()).collect(),
+            };
+            bytes.push((n, s, b));
+        }
+        let st = match dtype {
+            StorageType::F32 => safetensors::Dtype::F32,
+            StorageType::F16 => safetensors::Dtype::F16,
+            StorageType::Bf16 => safetensors::Dtype::BF16,
+        };
         let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
             .iter()
-            .map(|(n, s, b)| {
-                (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap())
-            })
+            .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(st, s.clone(), b).unwrap()))
             .collect();
-        safetensors::serialize_to_file(views, None, path)
-            .map_err(|e| Error::weights(path.display().to_string(), e.to_string()))
+        safetensors::serialize_to_file(views, None, path).map_err(|e| Error::weights(&name, e.to_string()))
     }
 }
 
@@ -242,7 +276,7 @@ fn splitmix64_mix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// One `random:SEED` tensor, bit for bit as DESIGN.md defines it.
+/// One `random:SEED` tensor, bit for bit as docs/model.md defines it.
 pub fn random_tensor(name: &str, shape: &[usize], seed: u64) -> Vec<f32> {
     let n: usize = shape.iter().product();
     if name.ends_with("norm1.weight") || name.ends_with("norm2.weight") {

@@ -2,20 +2,9 @@
 //! binary_compressed, through `pcd-rs`), and `.npy` range images (H x W float32) that skip the
 //! projection. Every error names the input and says what is wrong with it.
 
-use super::project::RangeImage;
+pub use super::types::{PointCloud, RangeImage};
 use crate::error::{Error, Result};
 use std::path::Path;
-
-/// A decoded point cloud. Non-finite points never reach it; they are counted instead.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct PointCloud {
-    /// Points in the sensor frame, metres.
-    pub xyz: Vec<[f32; 3]>,
-    /// One value per point when the input has intensity, else empty.
-    pub intensity: Vec<f32>,
-    /// Points dropped because a coordinate was NaN or infinite.
-    pub dropped_non_finite: usize,
-}
 
 /// What an input decodes to: points to project, or a range image that is already projected.
 #[derive(Clone, Debug)]

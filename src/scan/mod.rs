@@ -5,13 +5,14 @@ pub mod decode;
 pub mod png8;
 pub mod project;
 pub mod sensor;
+pub mod types;
 
 pub use decode::{decode, decode_bin, decode_file, DecodeLimits, Decoded, PointCloud, ScanFormat};
 pub use png8::png8;
 pub use project::{project, RangeImage};
 pub use sensor::SensorProfile;
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 
 /// How a scan becomes the network's input image.
 #[derive(Clone, Debug, PartialEq)]
@@ -30,7 +31,28 @@ impl Default for Preprocess {
     }
 }
 
+/// The fewest pixels a scan must fill within max range to be described: an empty image (no
+/// point in range) gives one descriptor that every garbage query would match. The service, the
+/// CLI's `describe` and `eval` refuse such scans alike.
+pub const MIN_RANGE_PIXELS: usize = 100;
+
 impl Preprocess {
+    /// Refuses an image (of the scan `name`) that fills fewer than [`MIN_RANGE_PIXELS`] pixels.
+    pub fn check_usable(&self, name: &str, img: &RangeImage) -> Result<()> {
+        let filled = img.data.iter().filter(|v| **v > 0.0).count();
+        if filled < MIN_RANGE_PIXELS {
+            return Err(Error::invalid(
+                name,
+                format!(
+                    "only {filled} of {} pixels hold a point within {} m (at least {MIN_RANGE_PIXELS} needed): no usable scan",
+                    img.data.len(),
+                    self.max_range
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// Turns decoded input into the image the network reads: projection for point clouds (a
     /// range image passes through after a size check), then png8 when enabled.
     pub fn image(&self, input: &str, decoded: Decoded) -> Result<RangeImage> {

@@ -12,30 +12,8 @@
 //! once, which is a correctly rounded f32 atan2/asin. The overlap ground truth projects in f64
 //! (the reference's `load_vertex` yields float64), which [`project_f64`] does.
 
-use super::decode::PointCloud;
 use super::sensor::SensorProfile;
-
-/// A range image, row-major `h x w`, empty pixels -1.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RangeImage {
-    pub h: usize,
-    pub w: usize,
-    pub data: Vec<f32>,
-}
-
-impl RangeImage {
-    /// The image rolled by `shift` columns (a yaw rotation of the sensor).
-    pub fn rolled(&self, shift: usize) -> RangeImage {
-        let mut data = vec![0f32; self.data.len()];
-        for r in 0..self.h {
-            let row = &self.data[r * self.w..(r + 1) * self.w];
-            for c in 0..self.w {
-                data[r * self.w + (c + shift) % self.w] = row[c];
-            }
-        }
-        RangeImage { h: self.h, w: self.w, data }
-    }
-}
+pub use super::types::{PointCloud, RangeImage};
 
 /// The float type a projection runs in.
 trait Real:

@@ -239,7 +239,7 @@ impl PgStore {
             tx.batch_execute(sql).await.map_err(self.err(&format!("migration {n}")))?;
             tx.execute(
                 "INSERT INTO overlapd_schema (version, description, applied_ms) VALUES ($1, $2, $3)",
-                &[&n, &what, &crate::engine::now_ms()],
+                &[&n, &what, &crate::clock::now_ms()],
             )
             .await
             .map_err(self.err("recording the migration"))?;

@@ -92,7 +92,8 @@ pub fn batch_hard_loss(
 
 /// The distance between descriptors that batch-hard's margin is measured in (`overlapd train
 /// --distance`, whose values are these names in kebab case, as are `train.json`'s).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Distance {
     /// `|x_i - x_j|^2`, FaceNet's (Schroff et al. 2015): its gradient, `2 (x_i - x_j)`, shrinks
     /// with the distances, so a network that maps every scan near one point (as `random:7` does)
@@ -121,7 +122,8 @@ pub struct BatchHard {
 /// Which memory rows may be an anchor's hardest negative ([`batch_hard_loss_with_memory`];
 /// `overlapd train --memory-mining`, whose values are these names in kebab case, as are
 /// `train.json`'s).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum MemoryMining {
     /// Any negative row: the nearest of about a thousand is nearly always nearer than the
     /// anchor's positive, and the loss sits at the margin (measured: the recipe collapsed within

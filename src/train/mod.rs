@@ -8,20 +8,29 @@
 
 pub mod adam;
 pub mod augment;
+pub mod config;
 pub mod data;
+pub mod inputs;
+pub mod log;
 pub mod loss;
 pub mod memory;
+pub mod recipe;
+pub mod run;
 pub mod schedule;
+pub mod validate;
 pub mod vlad_init;
 
 pub use adam::Adam;
 pub use augment::LateralShift;
+pub use config::TrainConfig;
 pub use data::{PlaceSet, TrainSet};
+pub use inputs::Data;
 pub use loss::{
     batch_hard_loss, batch_hard_loss_with_memory, multi_similarity_loss, multi_similarity_loss_with_memory,
     triplet_loss, BatchHard, BatchLoss, Distance, MemoryMining, MultiSimilarity, Relation,
 };
 pub use memory::Memory;
+pub use run::{train, Ending, Outcome, Progress, Silent};
 
 use crate::error::{Error, Result};
 use crate::model::tape::Tape;

@@ -79,8 +79,19 @@ impl Server {
         Server::with_args(&args)
     }
 
-    /// Spawns `overlapd serve` with these flags (the store's among them).
+    /// Spawns `overlapd serve` with these flags (the store's among them); without `--weights`
+    /// among them, a server of descriptors only (`--weights none`).
     pub fn with_args(args: &[String]) -> Server {
+        let mut all = args.to_vec();
+        if !args.iter().any(|a| a == "--weights") {
+            all.extend(["--weights".to_string(), "none".to_string()]);
+        }
+        Server::exactly(&all)
+    }
+
+    /// Spawns `overlapd serve` with these flags and no others: without `--weights`, the
+    /// shipped model, as a user's server.
+    pub fn exactly(args: &[String]) -> Server {
         let t = Instant::now();
         // OVERLAPD_SERVER_BIN: another build of the server (a benchmark comparing two builds)
         let bin = std::env::var_os("OVERLAPD_SERVER_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_overlapd").into());
