@@ -165,8 +165,8 @@ impl Trainer {
 /// Makes the allocator keep the memory a training step frees for the next step (glibc on Linux;
 /// elsewhere nothing). A step allocates and frees the same few gigabytes of activations and
 /// gradients; by default glibc maps every block above its dynamic threshold afresh and unmaps it
-/// on free, so each step page-faults and zeroes it all again (a sixth of a step's time, measured
-/// 2026-12-20). Blocks up to 32 MiB (glibc's largest threshold) then come from the
+/// on free, so each step page-faults and zeroes it all again (a sixth of a step's time, measured:
+/// docs/experiments.md). Blocks up to 32 MiB (glibc's largest threshold) then come from the
 /// heap, and freed heap is kept up to 1 GiB above what is in use; larger blocks are still mapped
 /// (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1` makes those transparent huge pages, as the recipe
 /// does). Only for batch work such as training: the map service returns freed memory instead.
