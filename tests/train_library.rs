@@ -92,6 +92,12 @@ fn a_recipe_runs_end_to_end_caches_its_cities_resumes_and_records_itself() {
     assert!(done.weights.is_none());
     assert!(done.outcome.checkpoint.exists());
 
+    // a resume with nothing left to train says so (keeping the last weights: best and average
+    // choose among the run's validated checkpoints, which are there)
+    let done_already = Loaded::read(&file, &["train.epochs=2".to_string(), "keep=\"last\"".to_string()]).unwrap();
+    let e = recipe::run(&done_already, &out, true, &AtomicBool::new(false), &Silent).unwrap_err().to_string();
+    assert!(e.contains("train.epochs 2") && e.contains("raise train.epochs"), "{e}");
+
     // another setting than the checkpoint's is refused, naming both
     let other = Loaded::read(&file, &["train.seed=9".to_string()]).unwrap();
     let e = recipe::run(&other, &out, true, &AtomicBool::new(false), &Silent).unwrap_err().to_string();

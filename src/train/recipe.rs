@@ -370,7 +370,15 @@ pub fn run(loaded: &Loaded, out: &Path, resume: bool, stop: &AtomicBool, progres
                 .as_ref()
                 .and_then(|w| w.file_name())
                 .map(|f| f.to_string_lossy().into_owned())
-                .ok_or_else(|| Error::Internal("the run wrote no weights".into()))?;
+                .ok_or_else(|| {
+                Error::invalid(
+                    format!("train.epochs {}", cfg.epochs),
+                    format!(
+                        "{} holds a run that has trained them all, so nothing was trained: raise train.epochs",
+                        last.display()
+                    ),
+                )
+            })?;
             let recall = vals.iter().find(|v| name(v.step) == file).map(|v| v.recall_at_1);
             (vec![file], recall)
         }
