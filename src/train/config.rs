@@ -216,6 +216,24 @@ pub fn value_name(v: impl clap::ValueEnum) -> String {
 }
 
 impl TrainConfig {
+    /// How scans become the network's input under these settings (the sensor profile parsed,
+    /// the max range checked).
+    pub fn preprocess(&self) -> Result<crate::scan::Preprocess> {
+        ensure(self.max_range.is_finite() && self.max_range > 0.0, || {
+            format!("--max-range must be a positive number of metres, got {}", self.max_range)
+        })?;
+        Ok(crate::scan::Preprocess {
+            sensor: crate::scan::SensorProfile::parse(&self.sensor)?,
+            max_range: self.max_range,
+            png8: self.png8,
+        })
+    }
+
+    /// The decoder's limits under these settings.
+    pub fn limits(&self) -> crate::scan::DecodeLimits {
+        crate::scan::DecodeLimits { max_points: self.max_points }
+    }
+
     /// Whether the run trains on batches of places (batch-hard or multi-similarity).
     pub fn batch_loss(&self) -> bool {
         self.loss != Loss::Triplet

@@ -406,15 +406,11 @@ pub fn run(loaded: &Loaded, out: &Path, resume: bool, stop: &AtomicBool, progres
         .iter()
         .map(|f| Weights::load(&WeightsSpec::File(dir.join(f)), crate::model::Variant::Kitti64))
         .collect::<Result<Vec<_>>>()?;
-    Weights::mean(&all)?.save_safetensors(&weights)?;
+    let kept = Weights::mean(&all)?;
+    kept.save_safetensors(&weights)?;
     if recall.is_none() {
         // weights the trainer did not validate (a mean) are validated with its protocol
-        let pre = crate::scan::Preprocess {
-            sensor: SensorProfile::parse(&cfg.sensor)?,
-            max_range: cfg.max_range,
-            png8: cfg.png8,
-        };
-        let limits = crate::scan::DecodeLimits { max_points: cfg.max_points };
+        let (pre, limits) = (cfg.preprocess()?, cfg.limits());
         let v = super::validate::Validation::open(
             &cfg,
             data.val.as_deref().expect("a recipe validates"),
@@ -424,10 +420,7 @@ pub fn run(loaded: &Loaded, out: &Path, resume: bool, stop: &AtomicBool, progres
             &dir,
             progress,
         )?;
-        let net = crate::model::Network::new(&Weights::load(
-            &WeightsSpec::File(weights.clone()),
-            crate::model::Variant::Kitti64,
-        )?);
+        let net = crate::model::Network::new(&kept);
         recall = Some(v.recall_at_1(&net));
     }
     let mut log = outcome.log.clone();

@@ -86,18 +86,8 @@ pub fn train(
     progress: &dyn Progress,
 ) -> Result<Outcome> {
     cfg.check()?;
-    let pre = crate::scan::Preprocess {
-        sensor: crate::scan::SensorProfile::parse(&cfg.sensor)?,
-        max_range: cfg.max_range,
-        png8: cfg.png8,
-    };
-    if !(cfg.max_range.is_finite() && cfg.max_range > 0.0) {
-        return Err(Error::invalid(
-            "--max-range",
-            format!("must be a positive number of metres, got {}", cfg.max_range),
-        ));
-    }
-    let limits = crate::scan::DecodeLimits { max_points: cfg.max_points };
+    let pre = cfg.preprocess()?;
+    let limits = cfg.limits();
     let (h, w) = (pre.sensor.height, pre.sensor.width);
     let keep = cfg.kept_columns(w);
     let seqs = data.open(cfg)?;
