@@ -27,6 +27,12 @@ pub struct Args {
     /// on AVX512-BF16, emulated elsewhere).
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     pub precision: Precision,
+    /// Instead: register the scan pairs of this file from their initial guesses and print one
+    /// JSON line, as `../shared/bench/registration_anchor.py` does for small_gicp on the same
+    /// file (`overlapd eval --pose` writes one, `pairs.json`). The fastest of --reps runs of a
+    /// pair counts.
+    #[arg(long, value_name = "PAIRS.json")]
+    pub pairs: Option<std::path::PathBuf>,
 }
 
 /// Median ms of one training step on 13 copies of `img`, the step's phases (ms), and the median
@@ -147,6 +153,9 @@ pub fn synthetic_scan_bytes() -> Vec<u8> {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     super::common::init_threads(a.threads);
+    if let Some(p) = &a.pairs {
+        return super::bench_pairs::run(p, a.reps.min(5));
+    }
     let threads = rayon::current_num_threads();
     let pre = Preprocess::default();
     let model = Model::load(&WeightsSpec::Random { seed: 7, variant: None }, pre.clone())?.with_precision(a.precision);

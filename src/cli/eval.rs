@@ -473,7 +473,7 @@ fn pose_eval(
     let pdb = PoseDatabase::new(db, &params, limits, model.preprocess.max_range);
     let sensor = &model.preprocess.sensor;
     let pb = super::common::progress(q.frames.len() as u64, "pose");
-    let (own, records, mut ms) = localize_queries(&pdb, q, ranked, sensor, &ep, false, &|| pb.inc(1))?;
+    let (own, records, mut ms, pairs) = localize_queries(&pdb, q, ranked, sensor, &ep, false, &|| pb.inc(1))?;
     pb.finish_and_clear();
     let mut foreign = Vec::new();
     let mut foreign_records = Vec::new();
@@ -488,7 +488,7 @@ fn pose_eval(
             .map(|h| h.into_iter().map(|h| h.row).collect())
             .collect();
         let pb = super::common::progress(fq.frames.len() as u64, "foreign");
-        let (f, r, m) = localize_queries(&pdb, &fq, &ranked, sensor, &ep, true, &|| pb.inc(1))?;
+        let (f, r, m, _) = localize_queries(&pdb, &fq, &ranked, sensor, &ep, true, &|| pb.inc(1))?;
         pb.finish_and_clear();
         foreign.extend(f);
         foreign_records.extend(r);
@@ -533,6 +533,18 @@ fn pose_eval(
     }
     let p = a.out.join("registrations.csv");
     std::fs::write(&p, csv).with_context(|| format!("writing {}", p.display()))?;
+    // the eligible queries with their nearest place, in registration_anchor.py's format (absolute
+    // paths, which it joins to the file's folder unchanged)
+    let abs = |p: &std::path::Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+    let pairs: Vec<serde_json::Value> = pairs
+        .iter()
+        .map(|x| {
+            serde_json::json!({"source": abs(&x.source), "target": abs(&x.target), "init": x.init, "truth": x.truth})
+        })
+        .collect();
+    let p = a.out.join("pairs.json");
+    std::fs::write(&p, serde_json::to_vec(&serde_json::json!({ "pairs": pairs }))?)
+        .with_context(|| format!("writing {}", p.display()))?;
     Ok(overlapd::eval::pose::report(&own, &foreign, &ms, &ep))
 }
 

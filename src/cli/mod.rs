@@ -2,6 +2,7 @@
 
 pub mod average;
 pub mod bench;
+pub mod bench_pairs;
 pub mod client;
 pub mod common;
 pub mod describe;

@@ -239,7 +239,7 @@ impl Engine {
                 e.search_pool.install(|| {
                     jobs.par_iter()
                         .map(|(k, a, b)| {
-                            let q = Query::new(&Geometry { voxel: 0.0, points: b.target.points.clone() }, &e.pose);
+                            let q = Query::new(&Geometry { voxel: 0.0, points: b.target.points().to_vec() }, &e.pose);
                             let r = pose::unregistrable(&q, Some(a), &e.pose.rules)
                                 .is_none()
                                 .then(|| pose::register(&q, a, &e.pose));

@@ -91,8 +91,20 @@ pub struct PoseReport {
     pub rotation_error_deg: Vec<f64>,
     pub foreign_queries: usize,
     pub foreign_verified: usize,
-    /// Median milliseconds per query of the pose stage (all candidates' registrations).
+    /// Median milliseconds per query of the pose stage as the server runs it: the decoded scan's
+    /// geometry and every candidate's registration, with the places already prepared (cached).
     pub pose_ms_median: Option<f64>,
+}
+
+/// An eligible query and its nearest map place, for registering the pair outside the pose stage
+/// (`overlapd bench --pairs`, `registration_anchor.py`): the scans, the yaw stage's best guess and
+/// the true relative pose, both `T_place_query`, row-major.
+#[derive(Clone, Debug, Serialize)]
+pub struct Pair {
+    pub source: std::path::PathBuf,
+    pub target: std::path::PathBuf,
+    pub init: [f64; 16],
+    pub truth: [f64; 16],
 }
 
 /// A database: each frame's pose and (on demand, once) its prepared geometry.
@@ -112,11 +124,16 @@ pub fn file_geometry(
     max_range: f32,
     sensor: &crate::scan::SensorProfile,
 ) -> Result<Geometry> {
+    Ok(scan_geometry(decode_file(path, limits)?, p, max_range, sensor))
+}
+
+/// A decoded scan's geometry.
+fn scan_geometry(scan: Decoded, p: &PoseParams, max_range: f32, sensor: &crate::scan::SensorProfile) -> Geometry {
     let gp = pose::GeometryParams { max_range: p.geometry.max_range.min(max_range), ..p.geometry };
-    Ok(match decode_file(path, limits)? {
+    match scan {
         Decoded::Cloud(c) => Geometry::from_cloud(&c, &gp),
         Decoded::Image(img) => Geometry::from_range_image(&img, sensor, &gp),
-    })
+    }
 }
 
 fn rows(p: &Pose) -> [f64; 16] {
@@ -144,6 +161,10 @@ impl<'a> PoseDatabase<'a> {
     }
 }
 
+/// Per-query outcomes, per-candidate registrations, per-query pose-stage milliseconds, and the
+/// eligible queries' pairs with their nearest places.
+pub type Localized = (Vec<QueryPose>, Vec<CandidateRecord>, Vec<f64>, Vec<Pair>);
+
 /// Localizes each query (`frames` of `queries`, with its ranked database candidates) and scores
 /// it; `foreign` marks queries from another city. Returns per-query outcomes and per-candidate
 /// registrations.
@@ -156,20 +177,21 @@ pub fn localize_queries(
     ep: &PoseEvalParams,
     foreign: bool,
     progress: &(dyn Fn() + Sync),
-) -> Result<(Vec<QueryPose>, Vec<CandidateRecord>, Vec<f64>)> {
+) -> Result<Localized> {
     if ranked.len() != queries.frames.len() {
         return Err(Error::Internal(format!("{} rankings for {} queries", ranked.len(), queries.frames.len())));
     }
-    let out: Vec<(QueryPose, Vec<CandidateRecord>, f64)> = queries
+    let out: Vec<(QueryPose, Vec<CandidateRecord>, f64, Option<Pair>)> = queries
         .frames
         .iter()
         .zip(ranked)
         .map(|(f, cands)| -> Result<_> {
-            let t = std::time::Instant::now();
-            let qg = file_geometry(&f.path, db.params, db.limits, db.max_range, sensor)?;
-            let q = Query::new(&qg, db.params);
             let cands: Vec<usize> = cands.iter().copied().take(ep.candidates).collect();
             let places: Vec<Option<Arc<Place>>> = cands.iter().map(|&j| db.place(j, sensor)).collect::<Result<_>>()?;
+            let scan = decode_file(&f.path, db.limits)?;
+            let t = std::time::Instant::now();
+            let qg = scan_geometry(scan, db.params, db.max_range, sensor);
+            let q = Query::new(&qg, db.params);
             let regs: Vec<Option<Registration>> = places
                 .par_iter()
                 .map(|pl| {
@@ -211,8 +233,13 @@ pub fn localize_queries(
             order.sort_by_key(|&i| !regs[i].as_ref().is_some_and(|r| r.verified));
             let ordered: Vec<Option<&Registration>> = order.iter().map(|&i| regs[i].as_ref()).collect();
             let chosen = pose::choose(&ordered).map(|k| order[k]);
-            let nearest =
-                db.seq.frames.iter().map(|r| planar_distance(r.position(), f.position())).fold(f64::INFINITY, f64::min);
+            let (nearest_j, nearest) = db
+                .seq
+                .frames
+                .iter()
+                .map(|r| planar_distance(r.position(), f.position()))
+                .enumerate()
+                .fold((0, f64::INFINITY), |b, (j, d)| if d < b.1 { (j, d) } else { b });
             let mut qp = QueryPose {
                 frame: f.index,
                 nearest_place_m: nearest,
@@ -236,19 +263,35 @@ pub fn localize_queries(
             } else {
                 qp.reason = Some("no candidate could be registered".into());
             }
+            let pair = match qp.eligible.then(|| db.place(nearest_j, sensor)).transpose()? {
+                Some(Some(place)) => {
+                    let yaw = pose::yaw_guesses(&q, &place, 1)[0];
+                    let at = &db.seq.frames[nearest_j];
+                    let rel = se3::from_rows(&rows(&at.pose)).inverse() * truth;
+                    Some(Pair {
+                        source: f.path.clone(),
+                        target: at.path.clone(),
+                        init: se3::to_rows(&se3::yaw(yaw)),
+                        truth: se3::to_rows(&rel),
+                    })
+                }
+                _ => None,
+            };
             progress();
-            Ok((qp, records, ms))
+            Ok((qp, records, ms, pair))
         })
         .collect::<Result<_>>()?;
     let mut qs = Vec::new();
     let mut recs = Vec::new();
     let mut ms = Vec::new();
-    for (q, r, t) in out {
+    let mut pairs = Vec::new();
+    for (q, r, t, p) in out {
         qs.push(q);
         recs.extend(r);
         ms.push(t);
+        pairs.extend(p);
     }
-    Ok((qs, recs, ms))
+    Ok((qs, recs, ms, pairs))
 }
 
 fn percentiles(mut v: Vec<f64>) -> Vec<f64> {

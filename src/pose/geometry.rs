@@ -41,37 +41,46 @@ pub struct Geometry {
     pub points: Vec<[f32; 3]>,
 }
 
+/// Centroids of the occupied voxels of edge `voxel` (points within [`LIMIT_M`] of the sensor on
+/// every axis), ordered by voxel key.
+pub fn voxel_centroids(points: &[[f32; 3]], voxel: f32) -> Vec<[f32; 3]> {
+    centroids(points.iter().filter(|q| q.iter().all(|v| v.abs() < LIMIT_M)), voxel)
+}
+
+fn centroids<'a>(points: impl Iterator<Item = &'a [f32; 3]>, voxel: f32) -> Vec<[f32; 3]> {
+    let inv = 1.0 / voxel as f64;
+    let k = |v: f32| ((v as f64 * inv).floor() as i64 + (1 << 20)) as u64 & 0x1f_ffff;
+    let points: Vec<[f32; 3]> = points.copied().collect();
+    let mut keyed: Vec<(u64, u32)> =
+        points.iter().enumerate().map(|(i, q)| ((k(q[0]) << 42) | (k(q[1]) << 21) | k(q[2]), i as u32)).collect();
+    keyed.sort_unstable();
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < keyed.len() {
+        let key = keyed[i].0;
+        let (mut s, mut n) = ([0f64; 3], 0usize);
+        while i < keyed.len() && keyed[i].0 == key {
+            for a in 0..3 {
+                s[a] += points[keyed[i].1 as usize][a] as f64;
+            }
+            n += 1;
+            i += 1;
+        }
+        out.push([(s[0] / n as f64) as f32, (s[1] / n as f64) as f32, (s[2] / n as f64) as f32]);
+    }
+    out
+}
+
 impl Geometry {
     /// The voxel-downsampled cloud: centroids of occupied voxels, in a fixed order (by voxel key),
     /// so the same scan always gives the same bytes.
     pub fn from_points(points: &[[f32; 3]], p: &GeometryParams) -> Geometry {
-        let inv = 1.0 / p.voxel as f64;
         let (r0, r1) = (p.min_range * p.min_range, p.max_range.min(LIMIT_M) * p.max_range.min(LIMIT_M));
-        let mut keyed: Vec<(u64, u32)> = Vec::with_capacity(points.len());
-        for (i, q) in points.iter().enumerate() {
+        let kept = points.iter().filter(|q| {
             let r2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
-            if !(r2 >= r0 && r2 < r1) || q.iter().any(|v| v.abs() >= LIMIT_M) {
-                continue;
-            }
-            let k = |v: f32| ((v as f64 * inv).floor() as i64 + (1 << 20)) as u64 & 0x1f_ffff;
-            keyed.push(((k(q[0]) << 42) | (k(q[1]) << 21) | k(q[2]), i as u32));
-        }
-        keyed.sort_unstable();
-        let mut out = Vec::new();
-        let mut i = 0;
-        while i < keyed.len() {
-            let key = keyed[i].0;
-            let (mut s, mut n) = ([0f64; 3], 0usize);
-            while i < keyed.len() && keyed[i].0 == key {
-                let q = points[keyed[i].1 as usize];
-                for a in 0..3 {
-                    s[a] += q[a] as f64;
-                }
-                n += 1;
-                i += 1;
-            }
-            out.push([(s[0] / n as f64) as f32, (s[1] / n as f64) as f32, (s[2] / n as f64) as f32]);
-        }
+            r2 >= r0 && r2 < r1 && q.iter().all(|v| v.abs() < LIMIT_M)
+        });
+        let mut out = centroids(kept, p.voxel);
         if out.len() > p.max_points && p.max_points > 0 {
             let stride = out.len() as f64 / p.max_points as f64;
             out = (0..p.max_points).map(|j| out[(j as f64 * stride) as usize]).collect();

@@ -1,7 +1,8 @@
 //! Point-to-plane ICP (Chen and Medioni 1992) of a query cloud onto a place's geometry.
 //!
-//! The target keeps a k-d tree (kiddo) of its points and a normal per point from its
-//! [`NORMAL_NEIGHBOURS`] nearest neighbours (the smallest eigenvector of their covariance). Each
+//! The target keeps its points in a voxel hash ([`VoxelGrid`]) with a normal per point from its
+//! [`NORMAL_NEIGHBOURS`] nearest neighbours (the smallest eigenvector of their covariance), and a
+//! coarse level ([`COARSE_VOXEL`] centroids) for the stages with long correspondences. Each
 //! iteration moves the query by the current estimate `T` (query -> place), pairs every point
 //! with its nearest target point within the stage's correspondence distance, and solves the
 //! Gauss-Newton step of `sum w (n . (T p - q))^2` over a right perturbation `T exp(xi)` with
@@ -9,78 +10,188 @@
 //! which is what lets a guess metres and degrees off converge. The Hessian `H = sum J^T J` of
 //! the last iteration, divided by the residual variance, is the estimate's information matrix.
 
+use super::grid::VoxelGrid;
 use super::se3::{self, Iso};
-use kiddo::immutable::float::kdtree::ImmutableKdTree;
-use kiddo::SquaredEuclidean;
-use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{Matrix6, Vector3, Vector6};
 use rayon::prelude::*;
-use std::num::NonZero;
 
 /// Neighbours a target normal is fitted to.
 pub const NORMAL_NEIGHBOURS: usize = 10;
 /// Neighbours further than this do not shape a normal, metres.
 const NORMAL_RADIUS: f32 = 2.0;
+/// The fine level's cell edge: stages with a correspondence distance up to this search the
+/// place's own points (at most 8 cells a search).
+pub const FINE_CELL: f32 = 0.8;
+/// The coarse level: the place's points averaged over voxels of this edge (metres), with normals
+/// from the fine points within it, in cells of [`COARSE_CELL`]; the stages beyond [`FINE_CELL`]
+/// search it.
+pub const COARSE_VOXEL: f32 = 1.2;
+pub const COARSE_CELL: f32 = 3.0;
 
-type Tree = ImmutableKdTree<f32, u32, 3, 32>;
-
-/// A place's geometry prepared for registration: points, their normals and a k-d tree.
-pub struct Target {
+/// Points with their normals and a voxel hash of them.
+pub struct Level {
     pub points: Vec<[f32; 3]>,
     /// Unit normals; `None` where the neighbourhood is too sparse or not a surface.
     pub normals: Vec<Option<[f32; 3]>>,
-    tree: Tree,
+    grid: VoxelGrid,
+}
+
+/// A place's geometry prepared for registration: its points with normals (the fine level) and a
+/// coarser copy for the first stages.
+pub struct Target {
+    pub fine: Level,
+    pub coarse: Level,
+}
+
+/// The normal of a neighbourhood (the smallest eigenvector of its covariance), if it is a
+/// surface: the smallest spread well below the middle one.
+fn normal_of(near: &[(f32, [f32; 3])]) -> Option<[f32; 3]> {
+    if near.len() < 5 {
+        return None;
+    }
+    let n = near.len() as f64;
+    let mut mean = [0f64; 3];
+    for (_, q) in near {
+        for a in 0..3 {
+            mean[a] += q[a] as f64 / n;
+        }
+    }
+    let mut c = [[0f64; 3]; 3];
+    for (_, q) in near {
+        let d = [q[0] as f64 - mean[0], q[1] as f64 - mean[1], q[2] as f64 - mean[2]];
+        for r in 0..3 {
+            for k in r..3 {
+                c[r][k] += d[r] * d[k];
+            }
+        }
+    }
+    let (l0, l1) = smallest_eigenvalues(&c);
+    if l0.is_nan() || l0 > 0.3 * l1 || l1 <= 0.0 {
+        return None;
+    }
+    // the null direction of C - l0 I: the longest cross product of two of its rows
+    let m = |r: usize, k: usize| {
+        let v = if r <= k { c[r][k] } else { c[k][r] };
+        if r == k {
+            v - l0
+        } else {
+            v
+        }
+    };
+    let rows: [[f64; 3]; 3] = std::array::from_fn(|r| std::array::from_fn(|k| m(r, k)));
+    let cross =
+        |a: &[f64; 3], b: &[f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let norm2 = |v: &[f64; 3]| v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+    let best = [cross(&rows[0], &rows[1]), cross(&rows[0], &rows[2]), cross(&rows[1], &rows[2])]
+        .into_iter()
+        .max_by(|a, b| norm2(a).total_cmp(&norm2(b)))?;
+    let len = norm2(&best).sqrt();
+    (len > 0.0 && len.is_finite()).then(|| [(best[0] / len) as f32, (best[1] / len) as f32, (best[2] / len) as f32])
+}
+
+/// The two smallest eigenvalues of a symmetric 3 x 3 matrix (upper triangle given), ascending,
+/// in closed form (the trigonometric solution of the characteristic cubic).
+fn smallest_eigenvalues(c: &[[f64; 3]; 3]) -> (f64, f64) {
+    let q = (c[0][0] + c[1][1] + c[2][2]) / 3.0;
+    let p1 = c[0][1] * c[0][1] + c[0][2] * c[0][2] + c[1][2] * c[1][2];
+    let p2 = (c[0][0] - q).powi(2) + (c[1][1] - q).powi(2) + (c[2][2] - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    if p == 0.0 || !p.is_finite() {
+        return (q, q);
+    }
+    let b = |r: usize, k: usize| {
+        let v = if r <= k { c[r][k] } else { c[k][r] };
+        (if r == k { v - q } else { v }) / p
+    };
+    let det = b(0, 0) * (b(1, 1) * b(2, 2) - b(1, 2) * b(2, 1)) - b(0, 1) * (b(1, 0) * b(2, 2) - b(1, 2) * b(2, 0))
+        + b(0, 2) * (b(1, 0) * b(2, 1) - b(1, 1) * b(2, 0));
+    let phi = (det / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
+    let largest = q + 2.0 * p * phi.cos();
+    let smallest = q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos();
+    (smallest, 3.0 * q - largest - smallest)
+}
+
+fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+}
+
+/// The `k` nearest points to `p` within `r` (p itself included when it is one of them).
+fn k_nearest(grid: &VoxelGrid, p: &[f32; 3], k: usize, r: f32, out: &mut Vec<(f32, [f32; 3])>) {
+    out.clear();
+    grid.visit(p, r, |_, q| {
+        let d = d2(p, q);
+        if d <= r * r {
+            out.push((d, *q));
+        }
+    });
+    if out.len() > k {
+        out.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+        out.truncate(k);
+    }
+}
+
+impl Level {
+    fn new(points: Vec<[f32; 3]>, normals: Vec<Option<[f32; 3]>>, cell: f32) -> Level {
+        Level { grid: VoxelGrid::new(&points, cell), points, normals }
+    }
+
+    /// The nearest point within `d` of `p`: (index, squared distance).
+    #[inline]
+    fn nearest(&self, p: &[f32; 3], d: f32) -> Option<(usize, f32)> {
+        self.grid.nearest(p, d)
+    }
 }
 
 impl Target {
     pub fn new(points: Vec<[f32; 3]>) -> Target {
-        let tree = Tree::new_from_slice(&points);
-        let normals = points
+        let grid = VoxelGrid::new(&points, FINE_CELL);
+        // the 10 nearest within 2 m: those within a cell edge when there are 10 of them, else
+        // the wider search
+        let normals: Vec<Option<[f32; 3]>> = points
             .par_iter()
-            .map(|p| {
+            .map_init(Vec::new, |near, p| {
                 if points.len() < NORMAL_NEIGHBOURS {
                     return None;
                 }
-                let nn = tree.nearest_n::<SquaredEuclidean>(p, NonZero::new(NORMAL_NEIGHBOURS).unwrap());
-                let near: Vec<Vector3<f64>> = nn
-                    .iter()
-                    .filter(|n| n.distance <= NORMAL_RADIUS * NORMAL_RADIUS)
-                    .map(|n| {
-                        let q = points[n.item as usize];
-                        Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
-                    })
-                    .collect();
-                if near.len() < 5 {
-                    return None;
+                k_nearest(&grid, p, NORMAL_NEIGHBOURS, FINE_CELL, near);
+                if near.len() < NORMAL_NEIGHBOURS {
+                    k_nearest(&grid, p, NORMAL_NEIGHBOURS, NORMAL_RADIUS, near);
                 }
-                let mean = near.iter().sum::<Vector3<f64>>() / near.len() as f64;
-                let mut c = Matrix3::zeros();
-                for q in &near {
-                    let d = q - mean;
-                    c += d * d.transpose();
-                }
-                let e = c.symmetric_eigen();
-                let mut idx = [0usize, 1, 2];
-                idx.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
-                // a surface: the smallest spread well below the middle one
-                if e.eigenvalues[idx[0]] > 0.3 * e.eigenvalues[idx[1]] {
-                    return None;
-                }
-                let n = e.eigenvectors.column(idx[0]);
-                Some([n[0] as f32, n[1] as f32, n[2] as f32])
+                normal_of(near)
             })
             .collect();
-        Target { points, normals, tree }
+        let fine = Level { points, normals, grid };
+        // the coarse level: voxel centroids, each with the normal of the fine points around it
+        let centroids = super::geometry::voxel_centroids(&fine.points, COARSE_VOXEL);
+        let coarse_normals: Vec<Option<[f32; 3]>> = centroids
+            .par_iter()
+            .map_init(Vec::new, |near, c| {
+                k_nearest(&fine.grid, c, usize::MAX, COARSE_VOXEL, near);
+                normal_of(near)
+            })
+            .collect();
+        let coarse = Level::new(centroids, coarse_normals, COARSE_CELL);
+        Target { fine, coarse }
     }
 
-    /// The nearest target point to `p`: (index, squared distance).
-    pub fn nearest(&self, p: &[f32; 3]) -> (usize, f32) {
-        let n = self.tree.nearest_one::<SquaredEuclidean>(p);
-        (n.item as usize, n.distance)
+    /// The place's points (the fine level).
+    pub fn points(&self) -> &[[f32; 3]] {
+        &self.fine.points
     }
 
     /// Bytes this target holds in memory (for the cache's bound).
     pub fn heap_bytes(&self) -> usize {
-        self.points.len() * (12 + 16 + 24)
+        let level = |l: &Level| l.points.len() * (12 + 16) + l.grid.heap_bytes();
+        level(&self.fine) + level(&self.coarse)
+    }
+
+    /// The level a stage with correspondence distance `d` searches.
+    fn level(&self, d: f32) -> &Level {
+        if d > FINE_CELL {
+            &self.coarse
+        } else {
+            &self.fine
+        }
     }
 }
 
@@ -95,11 +206,19 @@ pub struct IcpParams {
     /// `translation_eps` metres.
     pub rotation_eps: f64,
     pub translation_eps: f64,
+    /// The stages before the last end on steps this many times larger (the next stage refines).
+    pub coarse_eps_scale: f64,
 }
 
 impl Default for IcpParams {
     fn default() -> Self {
-        IcpParams { stages: vec![3.0, 1.5, 0.75, 0.4], max_iterations: 20, rotation_eps: 1e-4, translation_eps: 1e-3 }
+        IcpParams {
+            stages: vec![3.0, 1.5, 0.75, 0.4],
+            max_iterations: 10,
+            rotation_eps: 1e-4,
+            translation_eps: 1e-3,
+            coarse_eps_scale: 10.0,
+        }
     }
 }
 
@@ -142,7 +261,7 @@ impl Acc {
     }
 }
 
-fn linearize(source: &[[f32; 3]], target: &Target, t: &Iso, max_d: f32, huber: f64) -> Acc {
+fn linearize(source: &[[f32; 3]], target: &Level, t: &Iso, max_d: f32, huber: f64) -> Acc {
     let r = t.rotation.to_rotation_matrix();
     let rt = r.transpose();
     let tv = t.translation.vector;
@@ -154,10 +273,7 @@ fn linearize(source: &[[f32; 3]], target: &Target, t: &Iso, max_d: f32, huber: f
                 let pv = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                 let pw = r * pv + tv;
                 let pf = [pw[0] as f32, pw[1] as f32, pw[2] as f32];
-                let (i, d2) = target.nearest(&pf);
-                if d2 > max_d * max_d {
-                    continue;
-                }
+                let Some((i, _)) = target.nearest(&pf, max_d) else { continue };
                 let Some(n) = target.normals[i] else { continue };
                 let n = Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64);
                 let q = target.points[i];
@@ -187,10 +303,11 @@ pub fn align(source: &[[f32; 3]], target: &Target, init: Iso, p: &IcpParams) -> 
     let mut converged = false;
     for (si, &d) in p.stages.iter().enumerate() {
         let huber = (d as f64 / 4.0).max(0.05);
+        let scale = if si + 1 == p.stages.len() { 1.0 } else { p.coarse_eps_scale };
         converged = false;
         for _ in 0..p.max_iterations {
             iterations += 1;
-            last = linearize(source, target, &t, d, huber);
+            last = linearize(source, target.level(d), &t, d, huber);
             if last.n < 6 {
                 return IcpResult {
                     transform: t,
@@ -207,14 +324,14 @@ pub fn align(source: &[[f32; 3]], target: &Target, init: Iso, p: &IcpParams) -> 
             let xi = -ch.solve(&last.b);
             t *= se3::exp(&xi);
             let (rot, tr) = (Vector3::new(xi[0], xi[1], xi[2]).norm(), Vector3::new(xi[3], xi[4], xi[5]).norm());
-            if rot < p.rotation_eps && tr < p.translation_eps {
+            if rot < p.rotation_eps * scale && tr < p.translation_eps * scale {
                 converged = true;
                 break;
             }
         }
         if si + 1 == p.stages.len() && converged {
             // the final linearization at the converged estimate
-            last = linearize(source, target, &t, d, huber);
+            last = linearize(source, target.level(d), &t, d, huber);
         }
     }
     let rmse = if last.n > 0 { (last.sq / last.n as f64).sqrt() } else { f64::INFINITY };
@@ -233,10 +350,64 @@ pub fn fitness(source: &[[f32; 3]], target: &Target, t: &Iso, d: f32) -> f64 {
                 .iter()
                 .filter(|p| {
                     let pw = t * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                    target.nearest(&[pw.x as f32, pw.y as f32, pw.z as f32]).1 <= d * d
+                    target.fine.grid.any_within(&[pw.x as f32, pw.y as f32, pw.z as f32], d)
                 })
                 .count()
         })
         .sum();
     hits as f64 / source.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Matrix3;
+
+    #[test]
+    fn closed_form_eigenvalues_and_normals_match_nalgebra() {
+        let mut s = 11u64;
+        let mut next = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 33) as f64 / (1u64 << 31) as f64 - 0.5
+        };
+        for trial in 0..500 {
+            // a noisy plane of random orientation, or a random blob
+            let n = Vector3::new(next(), next(), next()).normalize();
+            let u = n.cross(&Vector3::new(next(), next(), next())).normalize();
+            let v = n.cross(&u);
+            let flat = if trial % 3 == 0 { 1.0 } else { 0.02 };
+            let near: Vec<(f32, [f32; 3])> = (0..12)
+                .map(|_| {
+                    let p = u * next() * 2.0 + v * next() * 2.0 + n * next() * flat + Vector3::new(30.0, -4.0, 1.0);
+                    (0.0, [p[0] as f32, p[1] as f32, p[2] as f32])
+                })
+                .collect();
+            let pts: Vec<Vector3<f64>> =
+                near.iter().map(|q| Vector3::new(q.1[0] as f64, q.1[1] as f64, q.1[2] as f64)).collect();
+            let mean = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+            let mut c = Matrix3::zeros();
+            for q in &pts {
+                c += (q - mean) * (q - mean).transpose();
+            }
+            let e = c.symmetric_eigen();
+            let mut ev: Vec<(f64, usize)> = e.eigenvalues.iter().copied().zip(0..3).collect();
+            ev.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let upper = [[c[(0, 0)], c[(0, 1)], c[(0, 2)]], [0.0, c[(1, 1)], c[(1, 2)]], [0.0, 0.0, c[(2, 2)]]];
+            let (l0, l1) = smallest_eigenvalues(&upper);
+            let scale = ev[2].0;
+            assert!(
+                (l0 - ev[0].0).abs() <= 1e-9 * scale && (l1 - ev[1].0).abs() <= 1e-9 * scale,
+                "{l0} {l1} vs {ev:?}"
+            );
+            let want = e.eigenvectors.column(ev[0].1);
+            match normal_of(&near) {
+                Some(got) => {
+                    assert!(ev[0].0 <= 0.3 * ev[1].0);
+                    let dot = (got[0] as f64 * want[0] + got[1] as f64 * want[1] + got[2] as f64 * want[2]).abs();
+                    assert!(dot > 1.0 - 1e-5, "normal {got:?} against {want:?}");
+                }
+                None => assert!(ev[0].0 > 0.3 * ev[1].0, "a surface refused: {ev:?}"),
+            }
+        }
+    }
 }

@@ -4,9 +4,11 @@
 //! look-alike place. For each candidate this module:
 //!
 //! 1. guesses the relative yaw from polar height grids ([`yaw`]: the few best column shifts),
-//! 2. registers the query onto the place's geometry from each guess by coarse-to-fine
-//!    point-to-plane ICP on a subset of the query's points ([`icp`]), keeps the guess that fits
-//!    best and refines it on a larger subset,
+//! 2. registers the query onto the place's geometry by coarse-to-fine point-to-plane ICP
+//!    ([`icp`], correspondences from voxel hashes, [`grid`]): each guess in turn through the
+//!    coarsest stage on a small subset of the query's points until one converges and fits, then
+//!    the one that fits best through every stage on a larger subset and the last stage on a
+//!    larger one still,
 //! 3. verifies the result ([`Rules`]): converged, enough correspondences, the fraction of query
 //!    points with a place point within [`Rules::fitness_distance`] after alignment, the
 //!    point-to-plane RMSE, and a constraint in every horizontal and vertical direction (a
@@ -16,6 +18,7 @@
 //! the figures and the commands.
 
 pub mod geometry;
+pub mod grid;
 pub mod icp;
 pub mod se3;
 pub mod yaw;
@@ -66,6 +69,12 @@ pub struct PoseParams {
     pub rules: Rules,
     /// Yaw guesses registered per candidate.
     pub yaw_hypotheses: usize,
+    /// Query points each guess is tried with (an even subset), and iterations at most.
+    pub guess_points: usize,
+    pub guess_iterations: u32,
+    /// A guess that converges with at least this fitness (within 1 m, on the guess points) is
+    /// taken without trying the rest.
+    pub accept_guess: f64,
     /// Query points the coarse stages use (an even subset).
     pub coarse_points: usize,
     /// Query points the final stage uses (an even subset; fitness counts all of them).
@@ -79,8 +88,11 @@ impl Default for PoseParams {
             icp: IcpParams::default(),
             rules: Rules::default(),
             yaw_hypotheses: 3,
-            coarse_points: 2000,
-            fine_points: 8000,
+            guess_points: 500,
+            guess_iterations: 10,
+            accept_guess: 0.75,
+            coarse_points: 1000,
+            fine_points: 4000,
         }
     }
 }
@@ -88,6 +100,7 @@ impl Default for PoseParams {
 /// A query prepared for registration.
 pub struct Query {
     pub points: Vec<[f32; 3]>,
+    guess: Vec<[f32; 3]>,
     coarse: Vec<[f32; 3]>,
     fine: Vec<[f32; 3]>,
     grid: yaw::PolarGrid,
@@ -107,6 +120,7 @@ impl Query {
         let points = g.points.clone();
         Query {
             grid: yaw::PolarGrid::new(&points),
+            guess: subset(&points, p.guess_points),
             coarse: subset(&points, p.coarse_points),
             fine: subset(&points, p.fine_points),
             points,
@@ -167,45 +181,71 @@ pub fn unregistrable(query: &Query, place: Option<&Place>, rules: &Rules) -> Opt
             rules.min_points
         ));
     }
-    if place.target.points.len() < rules.min_points {
+    if place.target.points().len() < rules.min_points {
         return Some(format!(
             "the place's geometry has {} points (at least {} needed)",
-            place.target.points.len(),
+            place.target.points().len(),
             rules.min_points
         ));
     }
     None
 }
 
+/// The yaw guesses for a query and a place, best first: rotations about z (radians).
+pub fn yaw_guesses(query: &Query, place: &Place, n: usize) -> Vec<f64> {
+    yaw::hypotheses(&query.grid, &place.grid, n).into_iter().map(|(y, _)| y).collect()
+}
+
 /// Registers `query` onto `place` (see the module documentation) and verifies the result.
 pub fn register(query: &Query, place: &Place, p: &PoseParams) -> Registration {
+    let guesses: Vec<Iso> = yaw_guesses(query, place, p.yaw_hypotheses).into_iter().map(se3::yaw).collect();
+    register_from(query, place, &guesses, p)
+}
+
+/// [`register`] from given initial guesses (query -> place) instead of the yaw stage's: each
+/// through the coarsest stage on a small subset, in order, until one converges and fits; the one
+/// that fits best goes on.
+pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PoseParams) -> Registration {
+    assert!(!guesses.is_empty(), "at least one initial guess");
     let rules = &p.rules;
-    let guesses = yaw::hypotheses(&query.grid, &place.grid, p.yaw_hypotheses);
-    // each guess through the coarsest stage on the subset; the one that then fits best (within
-    // that stage's distance) goes on through the rest of the stages, then once more on all points
-    let (first, rest) = p.icp.stages.split_first().map_or((3.0, &[][..]), |(f, r)| (*f, r));
+    // each guess through the coarsest stage on the small subset; the one that fits best (within
+    // a third of that stage's distance) goes on through every stage on the coarse subset, then
+    // the last stage once more on the fine one
+    let first = p.icp.stages.first().copied().unwrap_or(3.0);
     let stage = |stages: Vec<f32>| IcpParams { stages, ..p.icp.clone() };
-    let mut best: Option<(f64, f64, icp::IcpResult)> = None;
-    for &(yaw, _) in &guesses {
-        let r = icp::align(&query.coarse, &place.target, se3::yaw(yaw), &stage(vec![first]));
-        let f = icp::fitness(&query.coarse, &place.target, &r.transform, rules.fitness_distance.max(first / 3.0));
+    let trial = IcpParams { stages: vec![first], max_iterations: p.guess_iterations, ..p.icp.clone() };
+    let mut best: Option<(Iso, f64, icp::IcpResult)> = None;
+    for &init in guesses {
+        let r = icp::align(&query.guess, &place.target, init, &trial);
+        let f = icp::fitness(&query.guess, &place.target, &r.transform, rules.fitness_distance.max(first / 3.0));
+        let done = r.converged && f >= p.accept_guess;
         if best.as_ref().is_none_or(|b| f > b.1) {
-            best = Some((yaw, f, r));
+            best = Some((init, f, r));
+        }
+        if done {
+            break;
         }
     }
-    let (yaw, _, mut coarse) = best.expect("at least one yaw guess");
-    if !rest.is_empty() {
-        let iterations = coarse.iterations;
-        coarse = icp::align(&query.coarse, &place.target, coarse.transform, &stage(rest.to_vec()));
-        coarse.iterations += iterations;
-    }
-    let fine = stage(vec![*p.icp.stages.last().unwrap_or(&0.4)]);
-    let r = icp::align(&query.fine, &place.target, coarse.transform, &fine);
+    let (init, _, mut coarse) = best.expect("at least one guess");
+    let yaw = init.rotation.euler_angles().2;
+    let iterations = coarse.iterations;
+    coarse = icp::align(&query.coarse, &place.target, coarse.transform, &stage(p.icp.stages.clone()));
+    coarse.iterations += iterations;
+    // a registration that did not settle on the coarse subset is not refined (not verified)
+    let settled = coarse.converged;
+    let r = if settled {
+        let fine = stage(vec![*p.icp.stages.last().unwrap_or(&0.4)]);
+        icp::align(&query.fine, &place.target, coarse.transform, &fine)
+    } else {
+        coarse.clone()
+    };
     let fitness = icp::fitness(&query.points, &place.target, &r.transform, rules.fitness_distance);
     let constraint = weakest_translation(&r.hessian, r.inliers);
     let sigma2 = r.rmse.max(0.02).powi(2);
     let information = g2o_order(&(r.hessian / sigma2));
-    let reason = if r.inliers < rules.min_inliers {
+    let reason = if !settled {
+        Some(format!("ICP did not converge in {} iterations on the coarse subset", coarse.iterations))
+    } else if r.inliers < rules.min_inliers {
         Some(format!("{} correspondences (at least {} needed)", r.inliers, rules.min_inliers))
     } else if constraint < rules.min_constraint {
         Some(format!(
@@ -227,7 +267,7 @@ pub fn register(query: &Query, place: &Place, p: &PoseParams) -> Registration {
         fitness,
         rmse: r.rmse,
         converged: r.converged,
-        iterations: coarse.iterations + r.iterations,
+        iterations: if settled { coarse.iterations + r.iterations } else { coarse.iterations },
         inliers: r.inliers,
         constraint,
         information,

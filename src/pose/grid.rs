@@ -1,0 +1,221 @@
+//! A voxel hash of points for the bounded nearest-neighbour searches of registration: the points
+//! grouped by a cubic cell, the occupied cells in an open-addressing table. The nearest point
+//! within `d` of a query lies in the cells that the cube of half-edge `d` around it touches: at
+//! most 8 when `d` does not exceed the cell edge, which is how the registration uses it. The
+//! answer is exact (the distance a k-d tree finds), only bounded.
+
+/// Cell coordinates are kept within this magnitude (a key holds 21 bits an axis); a query whose
+/// cube leaves it finds nothing there.
+const COORD_LIMIT: i64 = (1 << 20) - 2;
+const EMPTY: u64 = u64::MAX;
+
+#[derive(Clone, Debug)]
+pub struct VoxelGrid {
+    cell: f32,
+    inv: f32,
+    /// Open-addressing table: key per slot (EMPTY when free) and the cell's index.
+    keys: Vec<u64>,
+    cells: Vec<u32>,
+    shift: u32,
+    /// `starts[c]..starts[c + 1]` are cell c's entries in `points` / `ids`.
+    starts: Vec<u32>,
+    points: Vec<[f32; 3]>,
+    ids: Vec<u32>,
+}
+
+fn key(c: [i64; 3]) -> u64 {
+    let k = |v: i64| ((v + (1 << 20)) as u64) & 0x1f_ffff;
+    (k(c[0]) << 42) | (k(c[1]) << 21) | k(c[2])
+}
+
+impl VoxelGrid {
+    /// Groups `points` (finite, within about a million cells of the origin) by cells of edge
+    /// `cell` metres.
+    pub fn new(points: &[[f32; 3]], cell: f32) -> VoxelGrid {
+        assert!(cell > 0.0 && cell.is_finite(), "cell edge {cell}");
+        let inv = 1.0 / cell;
+        let mut keyed: Vec<(u64, u32)> = points
+            .iter()
+            .enumerate()
+            .filter_map(|(i, p)| {
+                let c = Self::coords(inv, p)?;
+                Some((key(c), i as u32))
+            })
+            .collect();
+        keyed.sort_unstable();
+        let mut starts = Vec::new();
+        let mut cell_keys = Vec::new();
+        for (j, &(k, _)) in keyed.iter().enumerate() {
+            if cell_keys.last() != Some(&k) {
+                cell_keys.push(k);
+                starts.push(j as u32);
+            }
+        }
+        starts.push(keyed.len() as u32);
+        let slots = (cell_keys.len() * 2).next_power_of_two().max(16);
+        let shift = 64 - slots.trailing_zeros();
+        let (mut keys, mut cells) = (vec![EMPTY; slots], vec![0u32; slots]);
+        for (c, &k) in cell_keys.iter().enumerate() {
+            let mut s = Self::slot(k, shift);
+            while keys[s] != EMPTY {
+                s = (s + 1) & (slots - 1);
+            }
+            keys[s] = k;
+            cells[s] = c as u32;
+        }
+        VoxelGrid {
+            cell,
+            inv,
+            keys,
+            cells,
+            shift,
+            starts,
+            points: keyed.iter().map(|&(_, i)| points[i as usize]).collect(),
+            ids: keyed.iter().map(|&(_, i)| i).collect(),
+        }
+    }
+
+    #[inline]
+    fn slot(k: u64, shift: u32) -> usize {
+        (k.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> shift) as usize
+    }
+
+    #[inline]
+    fn coords(inv: f32, p: &[f32; 3]) -> Option<[i64; 3]> {
+        let mut c = [0i64; 3];
+        for a in 0..3 {
+            let v = (p[a] * inv).floor();
+            if v.is_nan() || v.abs() > COORD_LIMIT as f32 {
+                return None;
+            }
+            c[a] = v as i64;
+        }
+        Some(c)
+    }
+
+    /// The cell's entries, if it is occupied.
+    #[inline]
+    fn lookup(&self, c: [i64; 3]) -> Option<std::ops::Range<usize>> {
+        let k = key(c);
+        let mask = self.keys.len() - 1;
+        let mut s = Self::slot(k, self.shift);
+        loop {
+            let here = self.keys[s];
+            if here == k {
+                let cell = self.cells[s] as usize;
+                return Some(self.starts[cell] as usize..self.starts[cell + 1] as usize);
+            }
+            if here == EMPTY {
+                return None;
+            }
+            s = (s + 1) & mask;
+        }
+    }
+
+    /// The cell edge, metres.
+    pub fn cell(&self) -> f32 {
+        self.cell
+    }
+
+    /// The nearest point within `d` of `p`: (its index in the points given to `new`, squared
+    /// distance). Ties go to the point first in cell order.
+    #[inline]
+    pub fn nearest(&self, p: &[f32; 3], d: f32) -> Option<(usize, f32)> {
+        let mut best = (u32::MAX, d * d);
+        self.visit(p, d, |i, q| {
+            let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
+            if d2 <= best.1 && (d2 < best.1 || best.0 == u32::MAX) {
+                best = (i, d2);
+            }
+        });
+        (best.0 != u32::MAX).then_some((best.0 as usize, best.1))
+    }
+
+    /// Whether some point lies within `d` of `p`.
+    #[inline]
+    pub fn any_within(&self, p: &[f32; 3], d: f32) -> bool {
+        self.nearest(p, d).is_some()
+    }
+
+    /// Calls `f(index, point)` for every point in the cells the cube of half-edge `d` around `p`
+    /// touches (a superset of the points within `d`).
+    #[inline]
+    pub fn visit(&self, p: &[f32; 3], d: f32, mut f: impl FnMut(u32, &[f32; 3])) {
+        // widened by a little so that f32 rounding never leaves a point at distance d outside
+        let e = d * (1.0 + 1e-5) + 1e-6;
+        let lo = [p[0] - e, p[1] - e, p[2] - e];
+        let hi = [p[0] + e, p[1] + e, p[2] + e];
+        let (Some(a), Some(b)) = (Self::coords(self.inv, &lo), Self::coords(self.inv, &hi)) else {
+            return;
+        };
+        for x in a[0]..=b[0] {
+            for y in a[1]..=b[1] {
+                for z in a[2]..=b[2] {
+                    if let Some(r) = self.lookup([x, y, z]) {
+                        for j in r {
+                            f(self.ids[j], &self.points[j]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Bytes held.
+    pub fn heap_bytes(&self) -> usize {
+        self.keys.len() * 12 + self.starts.len() * 4 + self.points.len() * 16
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cloud(n: usize, seed: u64, scale: f32) -> Vec<[f32; 3]> {
+        let mut s = seed | 1;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        };
+        (0..n).map(|_| [next() * scale, next() * scale, next() * scale * 0.2]).collect()
+    }
+
+    fn brute(points: &[[f32; 3]], p: &[f32; 3], d: f32) -> Option<f32> {
+        points
+            .iter()
+            .map(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2))
+            .filter(|&d2| d2 <= d * d)
+            .min_by(f32::total_cmp)
+    }
+
+    #[test]
+    fn nearest_within_equals_brute_force_for_radii_below_and_above_the_cell() {
+        for (seed, cell) in [(1u64, 0.8f32), (2, 0.3), (3, 3.0)] {
+            let pts = cloud(3000, seed, 20.0);
+            let grid = VoxelGrid::new(&pts, cell);
+            for (i, q) in cloud(500, seed ^ 77, 22.0).iter().enumerate() {
+                let d = [0.2f32, 0.5, 0.8, 1.7, 3.0][i % 5];
+                let got = grid.nearest(q, d);
+                let want = brute(&pts, q, d);
+                assert_eq!(got.map(|g| g.1), want, "query {q:?} within {d} (cell {cell})");
+                if let Some((j, d2)) = got {
+                    assert_eq!(brute(&pts[j..j + 1], q, d), Some(d2));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn far_and_non_finite_queries_find_nothing() {
+        let grid = VoxelGrid::new(&cloud(100, 5, 5.0), 0.8);
+        assert!(grid.nearest(&[1e9, 0.0, 0.0], 0.5).is_none());
+        assert!(grid.nearest(&[f32::NAN, 0.0, 0.0], 0.5).is_none());
+        assert!(grid.nearest(&[f32::INFINITY, 0.0, 0.0], 0.5).is_none());
+        assert!(VoxelGrid::new(&[], 0.8).nearest(&[0.0; 3], 1.0).is_none());
+        // points beyond the key range are left out, not wrapped onto others
+        let g = VoxelGrid::new(&[[1e8, 0.0, 0.0], [0.1, 0.1, 0.1]], 0.8);
+        assert_eq!(g.nearest(&[0.0, 0.0, 0.0], 0.5).map(|h| h.0), Some(1));
+    }
+}
