@@ -10,6 +10,7 @@ mod common;
 
 use chromiumoxide::browser::{Browser, BrowserConfig};
 use chromiumoxide::cdp::browser_protocol::dom::SetFileInputFilesParams;
+use chromiumoxide::cdp::browser_protocol::input::{DispatchMouseEventParams, DispatchMouseEventType, MouseButton};
 use chromiumoxide::layout::Point;
 use chromiumoxide::page::ScreenshotParams;
 use common::server::Server;
@@ -160,6 +161,41 @@ async fn the_map_page_draws_every_place_opens_one_and_localizes_a_scan() {
     wait_for(&page, "[...document.querySelectorAll('#panel img')].every(i => i.complete && i.naturalWidth > 0)", 10)
         .await;
     shot(&page, "place.png").await;
+
+    // a drag pans the map: the drawn places follow the mouse (a CSS transform while it moves),
+    // then are drawn again where they were dragged to
+    let mouse = |kind: DispatchMouseEventType, x: f64, y: f64| {
+        DispatchMouseEventParams::builder()
+            .r#type(kind)
+            .x(x)
+            .y(y)
+            .button(MouseButton::Left)
+            .click_count(1)
+            .build()
+            .unwrap()
+    };
+    let (x0, y0) = (point.x, point.y);
+    page.execute(mouse(DispatchMouseEventType::MousePressed, x0, y0)).await.unwrap();
+    for k in 1..=5 {
+        let f = k as f64 / 5.0;
+        page.execute(mouse(DispatchMouseEventType::MouseMoved, x0 - 100.0 * f, y0 + 60.0 * f)).await.unwrap();
+    }
+    let moving = eval(&page, "document.getElementById('gl').style.transform").await;
+    assert!(moving.as_str().unwrap_or("").starts_with("translate("), "during a drag the drawing moves: {moving}");
+    page.execute(mouse(DispatchMouseEventType::MouseReleased, x0 - 100.0, y0 + 60.0)).await.unwrap();
+    wait_for(
+        &page,
+        "document.getElementById('gl').style.transform === '' && overlapd.state.drawn.cx === overlapd.state.cx",
+        30,
+    )
+    .await;
+    let moved = eval(&page, &format!("overlapd.screenOf({id})")).await;
+    let (dx, dy) = (moved["x"].as_f64().unwrap() - x0, moved["y"].as_f64().unwrap() - y0);
+    assert!(
+        (dx + 100.0).abs() < 1.0 && (dy - 60.0).abs() < 1.0,
+        "the place moved by ({dx}, {dy}), dragged by (-100, 60)"
+    );
+    assert_eq!(eval(&page, "document.getElementById('panel').hidden").await, Value::Bool(false), "a drag is no click");
 
     // a scan given to the page: its candidates and the estimate
     let scan = s2.join("velodyne").join("000010.bin");

@@ -131,10 +131,32 @@ impl VoxelGrid {
         (best.0 != u32::MAX).then_some((best.0 as usize, best.1))
     }
 
-    /// Whether some point lies within `d` of `p`.
+    /// Whether some point lies within `d` of `p` (stops at the first).
     #[inline]
     pub fn any_within(&self, p: &[f32; 3], d: f32) -> bool {
-        self.nearest(p, d).is_some()
+        let e = d * (1.0 + 1e-5) + 1e-6;
+        let (Some(a), Some(b)) = (
+            Self::coords(self.inv, &[p[0] - e, p[1] - e, p[2] - e]),
+            Self::coords(self.inv, &[p[0] + e, p[1] + e, p[2] + e]),
+        ) else {
+            return false;
+        };
+        let d2 = d * d;
+        for x in a[0]..=b[0] {
+            for y in a[1]..=b[1] {
+                for z in a[2]..=b[2] {
+                    if let Some(r) = self.lookup([x, y, z]) {
+                        if self.points[r]
+                            .iter()
+                            .any(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2) <= d2)
+                        {
+                            return true;
+                        }
+                    }
+                }
+            }
+        }
+        false
     }
 
     /// Calls `f(index, point)` for every point in the cells the cube of half-edge `d` around `p`
@@ -199,6 +221,7 @@ mod tests {
                 let d = [0.2f32, 0.5, 0.8, 1.7, 3.0][i % 5];
                 let got = grid.nearest(q, d);
                 let want = brute(&pts, q, d);
+                assert_eq!(grid.any_within(q, d), want.is_some());
                 assert_eq!(got.map(|g| g.1), want, "query {q:?} within {d} (cell {cell})");
                 if let Some((j, d2)) = got {
                     assert_eq!(brute(&pts[j..j + 1], q, d), Some(d2));

@@ -329,6 +329,11 @@ pub fn align(source: &[[f32; 3]], target: &Target, init: Iso, p: &IcpParams) -> 
                 break;
             }
         }
+        if !converged && si + 1 < p.stages.len() {
+            // a coarse stage that does not settle in its iterations: the finer ones will not
+            // rescue it (not converged)
+            break;
+        }
         if si + 1 == p.stages.len() && converged {
             // the final linearization at the converged estimate
             last = linearize(source, target.level(d), &t, d, huber);

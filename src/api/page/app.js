@@ -14,6 +14,9 @@ const st = {
   maps: [], map: null, n: 0, ids: new Float64Array(0), x: new Float32Array(0), y: new Float32Array(0),
   sess: new Uint32Array(0), sessions: [], origin: [0, 0], lastId: 0,
   cx: 0, cy: 0, ppm: 1, hover: -1, selected: -1, answer: null, places: new Map(), drawnAt: 0,
+  // the view the WebGL canvas was last drawn at; while a pan or zoom is in progress the canvas
+  // is moved by a CSS transform from it to the current view, and drawn again when it settles
+  drawn: null,
 };
 const $ = (id) => document.getElementById(id);
 let gl, prog, posBuf, sessBuf, vao, uni = {};
@@ -74,9 +77,10 @@ function initGL() {
   const fs = `#version 300 es
     precision mediump float;
     in vec3 color; out vec4 frag;
+    uniform float round;
     void main() {
       vec2 d = gl_PointCoord - vec2(0.5);
-      if (dot(d, d) > 0.25) discard;
+      if (round > 0.5 && dot(d, d) > 0.25) discard;
       frag = vec4(color, 1.0);
     }`;
   const sh = (type, src) => {
@@ -90,7 +94,7 @@ function initGL() {
   gl.attachShader(prog, sh(gl.FRAGMENT_SHADER, fs));
   gl.linkProgram(prog);
   if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(prog));
-  for (const u of ['center', 'scale', 'size', 'palette']) uni[u] = gl.getUniformLocation(prog, u);
+  for (const u of ['center', 'scale', 'size', 'palette', 'round']) uni[u] = gl.getUniformLocation(prog, u);
   vao = gl.createVertexArray();
   gl.bindVertexArray(vao);
   posBuf = gl.createBuffer();
@@ -145,11 +149,30 @@ function fit() {
   st.ppm = 0.9 * Math.min(c.clientWidth / Math.max(x1 - x0, 10), c.clientHeight / Math.max(y1 - y0, 10));
 }
 
-let frame = 0;
+let frame = 0, overlayFrame = 0, settleTimer = 0;
+// Everything drawn again (the places and the overlay), on the next animation frame.
 function redraw() { if (!frame) frame = requestAnimationFrame(draw); }
+// The overlay alone (hover, selection, answers: a few shapes), on the next animation frame.
+function redrawOverlay() {
+  if (!overlayFrame) overlayFrame = requestAnimationFrame(() => { overlayFrame = 0; drawOverlay(); });
+}
+
+// A pan or zoom in progress: the drawn places move with a CSS transform (no WebGL draw, so a
+// million places pan as smoothly as ten), the overlay is drawn at the current view, and the
+// places are drawn again once the view has been still for a moment.
+function preview() {
+  const d = st.drawn;
+  if (!d) { redraw(); return; }
+  const k = st.ppm / d.ppm, tx = (d.cx - st.cx) * st.ppm, ty = -(d.cy - st.cy) * st.ppm;
+  $('gl').style.transform = `translate(${tx}px, ${ty}px) scale(${k})`;
+  redrawOverlay();
+  clearTimeout(settleTimer);
+  settleTimer = setTimeout(redraw, 150);
+}
 
 function draw() {
   frame = 0;
+  clearTimeout(settleTimer);
   resize();
   const c = $('gl');
   gl.viewport(0, 0, c.width, c.height);
@@ -160,10 +183,17 @@ function draw() {
     gl.bindVertexArray(vao);
     gl.uniform2f(uni.center, st.cx, st.cy);
     gl.uniform2f(uni.scale, 2 * st.ppm / c.clientWidth, 2 * st.ppm / c.clientHeight);
-    gl.uniform1f(uni.size, Math.max(4, Math.min(10, st.ppm * 1.5)) * (window.devicePixelRatio || 1));
+    // smaller square points for a crowded map (every fragment of a point is shaded, and the
+    // round cut-out costs a discard per fragment)
+    const css = Math.max(st.n > 200000 ? 2 : 4, Math.min(10, st.ppm * 1.5));
+    gl.uniform1f(uni.size, css * (window.devicePixelRatio || 1));
+    gl.uniform1f(uni.round, css >= 4 ? 1 : 0);
     gl.uniform3fv(uni.palette, PALETTE.flat());
     gl.drawArrays(gl.POINTS, 0, st.n);
   }
+  // the new drawing and the reset transform reach the screen together
+  c.style.transform = '';
+  st.drawn = { cx: st.cx, cy: st.cy, ppm: st.ppm };
   drawOverlay();
   const s = $('status');
   s.dataset.drawn = String(st.n);
@@ -254,7 +284,7 @@ function poseText(p) {
 }
 
 async function openPlace(i) {
-  st.selected = i; redraw();
+  st.selected = i; redrawOverlay();
   const id = st.ids[i];
   const body = $('panel-body');
   body.innerHTML = '';
@@ -286,7 +316,7 @@ async function openPlace(i) {
 }
 
 function showAnswer(a) {
-  st.answer = a; redraw();
+  st.answer = a; redrawOverlay();
   const body = $('panel-body');
   body.innerHTML = '';
   $('panel').hidden = false;
@@ -382,26 +412,28 @@ async function start() {
   v.addEventListener('mousedown', (e) => { drag = { x: e.clientX, y: e.clientY, moved: false }; });
   window.addEventListener('mouseup', (e) => {
     if (drag && !drag.moved) {
-      const r = v.getBoundingClientRect();
+      const r = $('view').getBoundingClientRect();
       const i = pick(e.clientX - r.left, e.clientY - r.top, 10);
       if (i >= 0) openPlace(i);
+    } else if (drag) {
+      redraw();
     }
     drag = null;
   });
   let tipFor = -1;
   v.addEventListener('mousemove', (e) => {
-    const r = v.getBoundingClientRect();
+    const r = $('view').getBoundingClientRect();
     if (drag) {
       const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
       if (Math.abs(dx) + Math.abs(dy) > 2) drag.moved = true;
       st.cx -= dx / st.ppm; st.cy += dy / st.ppm;
       drag.x = e.clientX; drag.y = e.clientY;
-      redraw();
+      preview();
       return;
     }
     const i = pick(e.clientX - r.left, e.clientY - r.top, 8);
     const tip = $('tip');
-    if (i !== st.hover) { st.hover = i; redraw(); }
+    if (i !== st.hover) { st.hover = i; redrawOverlay(); }
     if (i < 0) { tip.hidden = true; tipFor = -1; return; }
     tip.style.left = `${e.clientX - r.left + 14}px`; tip.style.top = `${e.clientY - r.top + 10}px`;
     tip.hidden = false;
@@ -414,16 +446,16 @@ async function start() {
   });
   v.addEventListener('wheel', (e) => {
     e.preventDefault();
-    const r = v.getBoundingClientRect();
+    const r = $('view').getBoundingClientRect();
     const [mx, my] = toMap(e.clientX - r.left, e.clientY - r.top);
     const f = Math.exp(-e.deltaY * 0.0015);
     st.ppm = Math.min(2000, Math.max(1e-4, st.ppm * f));
     const [nx, ny] = toMap(e.clientX - r.left, e.clientY - r.top);
     st.cx += mx - nx; st.cy += my - ny;
-    redraw();
+    preview();
   }, { passive: false });
   window.addEventListener('resize', redraw);
-  $('close').addEventListener('click', () => { $('panel').hidden = true; st.selected = -1; redraw(); });
+  $('close').addEventListener('click', () => { $('panel').hidden = true; st.selected = -1; redrawOverlay(); });
   $('scan').addEventListener('change', (e) => { const f = e.target.files[0]; if (f) localize(f); e.target.value = ''; });
   const main = $('view');
   main.addEventListener('dragover', (e) => { e.preventDefault(); $('drop').hidden = false; });
@@ -458,7 +490,7 @@ window.overlapd = {
   screenOf(id) {
     const i = st.ids.indexOf(id);
     if (i < 0) return null;
-    const r = $('gl').getBoundingClientRect();
+    const r = $('view').getBoundingClientRect();
     const [x, y] = toScreen(st.x[i], st.y[i]);
     return { x: r.left + x, y: r.top + y };
   },
