@@ -3,7 +3,8 @@
 //! fleet's drives: 40 sessions, each a 25 000-place loop), served by the real `overlapd serve`,
 //! and the page opened on it. Prints one JSON object: milliseconds from navigation to every place
 //! drawn (three loads, median), the place array's bytes, and the frame times of a 2-second pan
-//! (median and worst, from requestAnimationFrame).
+//! (median and worst, from requestAnimationFrame) and the milliseconds from the release until
+//! the places are drawn again at the new view.
 //!
 //! `cargo bench --bench page` (needs /usr/bin/chromium, or OVERLAPD_CHROMIUM).
 
@@ -135,7 +136,23 @@ async fn main() {
         tokio::time::sleep(Duration::from_millis(16)).await;
     }
     page.execute(mouse(DispatchMouseEventType::MouseReleased, 400.0, 400.0)).await.unwrap();
+    let released = Instant::now();
     let frames: Vec<f64> = page.evaluate("window.__frames").await.unwrap().into_value().unwrap();
+    // then every place drawn again where the pan left the view
+    loop {
+        let settled = page
+            .evaluate("(s => !document.getElementById('gl').style.transform && s.drawn && s.drawn.cx === s.cx && s.drawn.cy === s.cy)(overlapd.state)")
+            .await
+            .ok()
+            .and_then(|v| v.into_value::<bool>().ok())
+            .unwrap_or(false);
+        if settled {
+            break;
+        }
+        assert!(released.elapsed() < Duration::from_secs(120), "the view did not settle in 120 s");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let settle_ms = released.elapsed().as_secs_f64() * 1e3;
     let mut dt: Vec<f64> = frames.windows(2).map(|w| w[1] - w[0]).collect();
     dt.sort_by(f64::total_cmp);
     // the layout's size: a 32-byte header, the session names, then 20 bytes a place
@@ -149,6 +166,7 @@ async fn main() {
             "navigation_to_drawn_ms": {"median": loads[1], "all": loads},
             "place_array_bytes_about": bytes,
             "pan_frame_ms": {"frames": dt.len(), "median": dt.get(dt.len() / 2), "p95": dt.get(dt.len() * 95 / 100), "worst": dt.last()},
+            "release_to_redrawn_ms": settle_ms,
         })
     );
     browser.close().await.unwrap();

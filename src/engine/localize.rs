@@ -45,6 +45,76 @@ impl Localized {
 /// Neighbour pairs a closure search loads and registers at once.
 const CLOSURE_CHUNK: usize = 16;
 
+/// Memory a closure pass may hold in prepared places (about 1 MB each for a 0.4 m kitti64 scan).
+const CLOSURE_PASS_BYTES: usize = 1 << 30;
+
+/// The prepared places of one closure pass. Every pair is known before the first is registered,
+/// so when the pass holds more than its budget the places whose next use is furthest away go
+/// first (Belady's rule), and a place no later chunk needs goes at once: each place is prepared
+/// once when the pass's working set fits in the budget.
+struct PassPlaces {
+    /// The chunks (ascending) that still need each place.
+    uses: std::collections::HashMap<u64, std::collections::VecDeque<usize>>,
+    held: std::collections::HashMap<u64, (Option<Arc<Place>>, usize)>,
+    bytes: usize,
+    budget: usize,
+    prepared: usize,
+}
+
+impl PassPlaces {
+    fn new(chunks: &[Vec<u64>], budget: usize) -> PassPlaces {
+        let mut uses: std::collections::HashMap<u64, std::collections::VecDeque<usize>> = Default::default();
+        for (c, ids) in chunks.iter().enumerate() {
+            for &id in ids {
+                let u = uses.entry(id).or_default();
+                if u.back() != Some(&c) {
+                    u.push_back(c);
+                }
+            }
+        }
+        PassPlaces { uses, held: Default::default(), bytes: 0, budget, prepared: 0 }
+    }
+
+    fn get(&self, id: u64) -> Option<Arc<Place>> {
+        self.held.get(&id).and_then(|(p, _)| p.clone())
+    }
+
+    fn missing<'a>(&'a self, ids: &'a [u64]) -> impl Iterator<Item = u64> + 'a {
+        ids.iter().copied().filter(|id| !self.held.contains_key(id))
+    }
+
+    fn hold(&mut self, id: u64, place: Option<Arc<Place>>) {
+        let bytes = place.as_ref().map_or(0, |p| p.heap_bytes());
+        self.bytes += bytes;
+        self.prepared += place.is_some() as usize;
+        self.held.insert(id, (place, bytes));
+    }
+
+    /// After chunk `c`: forgets the places no later chunk needs, then the furthest-needed ones
+    /// while over the budget.
+    fn done(&mut self, c: usize) {
+        let mut next: Vec<(usize, u64)> = Vec::new();
+        for (&id, u) in self.uses.iter_mut() {
+            while u.front().is_some_and(|&k| k <= c) {
+                u.pop_front();
+            }
+            if self.held.contains_key(&id) {
+                next.push((u.front().copied().unwrap_or(usize::MAX), id));
+            }
+        }
+        next.sort_unstable_by(|a, b| b.cmp(a));
+        for (at, id) in next {
+            if at != usize::MAX && self.bytes <= self.budget {
+                break;
+            }
+            if let Some((_, b)) = self.held.remove(&id) {
+                self.bytes -= b;
+            }
+        }
+        self.uses.retain(|_, u| !u.is_empty());
+    }
+}
+
 /// How loop closures are searched.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ClosureParams {
@@ -155,13 +225,21 @@ impl Engine {
         if let Some(p) = self.geometry_cache.lock().unwrap().get(&id) {
             return Ok(Some(p.clone()));
         }
+        let place = self.prepare_geometry(id).await?;
+        if let Some(p) = &place {
+            self.geometry_cache.lock().unwrap().put(id, p.clone());
+        }
+        Ok(place)
+    }
+
+    /// A place's geometry read from the store and prepared, not cached.
+    async fn prepare_geometry(self: &Arc<Self>, id: u64) -> Result<Option<Arc<Place>>> {
         let Some(bytes) = self.store.geometry(id).await? else { return Ok(None) };
         let g = Geometry::decode(&format!("place {id}"), &bytes)?;
         let e = self.clone();
         let place = tokio::task::spawn_blocking(move || Arc::new(e.search_pool.install(|| Place::new(&g))))
             .await
             .map_err(|e| Error::Internal(format!("geometry task: {e}")))?;
-        self.geometry_cache.lock().unwrap().put(id, place.clone());
         Ok(Some(place))
     }
 
@@ -193,6 +271,7 @@ impl Engine {
             let data: Vec<f32> = (0..st.index.len()).flat_map(|r| st.index.row(r).to_vec()).collect();
             (st.rows.clone(), data)
         };
+        let started = std::time::Instant::now();
         let index = crate::index::Index::from_rows(data.clone());
         // the nearest rows of every place at once (the batched search), filtered per place after
         let wide = (p.k + 2 * p.min_gap as usize + 1).min(rows.len().max(1)).min(256);
@@ -225,14 +304,38 @@ impl Engine {
         }
         let mut stats = ClosureStats { places: rows.len(), ..Default::default() };
         let mut out = Vec::new();
+        let search_s = started.elapsed().as_secs_f64();
+        let (mut load_s, mut register_s) = (0f64, 0f64);
         // a chunk of pairs at a time: their geometry loaded at once, then registered in parallel
-        for chunk in pairs.chunks(CLOSURE_CHUNK) {
-            let load = |id: u64| self.place_geometry(id);
-            let a = futures_util::future::try_join_all(chunk.iter().map(|&(_, j, _)| load(rows[j].0))).await?;
-            let b = futures_util::future::try_join_all(chunk.iter().map(|&(i, _, _)| load(rows[i].0))).await?;
+        let chunks: Vec<&[(usize, usize, f32)]> = pairs.chunks(CLOSURE_CHUNK).collect();
+        let chunk_ids: Vec<Vec<u64>> =
+            chunks.iter().map(|ch| ch.iter().flat_map(|&(i, j, _)| [rows[i].0, rows[j].0]).collect()).collect();
+        let mut held = PassPlaces::new(&chunk_ids, CLOSURE_PASS_BYTES);
+        for (c, chunk) in chunks.iter().enumerate() {
+            let t = std::time::Instant::now();
+            let mut want: Vec<u64> = held.missing(&chunk_ids[c]).collect();
+            want.sort_unstable();
+            want.dedup();
+            let got = futures_util::future::try_join_all(want.iter().map(|&id| async move {
+                // a place a localize prepared lately is not prepared again
+                let cached = self.geometry_cache.lock().unwrap().peek(&id).cloned();
+                match cached {
+                    Some(p) => Ok(Some(p)),
+                    None => self.prepare_geometry(id).await,
+                }
+            }))
+            .await?;
+            for (id, p) in want.into_iter().zip(got) {
+                held.hold(id, p);
+            }
+            load_s += t.elapsed().as_secs_f64();
+            let t = std::time::Instant::now();
             // (position in the chunk, earlier place, later place)
-            let jobs: Vec<(usize, Arc<Place>, Arc<Place>)> =
-                a.into_iter().zip(b).enumerate().filter_map(|(k, (a, b))| Some((k, a?, b?))).collect();
+            let jobs: Vec<(usize, Arc<Place>, Arc<Place>)> = chunk
+                .iter()
+                .enumerate()
+                .filter_map(|(k, &(i, j, _))| Some((k, held.get(rows[j].0)?, held.get(rows[i].0)?)))
+                .collect();
             stats.without_geometry += chunk.len() - jobs.len();
             let e = self.clone();
             let regs: Vec<(usize, Option<Registration>)> = tokio::task::spawn_blocking(move || {
@@ -250,6 +353,8 @@ impl Engine {
             })
             .await
             .map_err(|e| Error::Internal(format!("registration task: {e}")))?;
+            register_s += t.elapsed().as_secs_f64();
+            held.done(c);
             for (k, r) in regs {
                 let Some(r) = r else { continue };
                 let (i, j, d) = chunk[k];
@@ -268,6 +373,18 @@ impl Engine {
                 }
             }
         }
+        tracing::info!(
+            map,
+            places = stats.places,
+            pairs = pairs.len(),
+            registered = stats.registered,
+            verified = stats.verified,
+            prepared = held.prepared,
+            search_s,
+            load_s,
+            register_s,
+            "closures"
+        );
         Ok((out, stats))
     }
 }
@@ -291,4 +408,58 @@ pub fn g2o_edges(closures: &[Closure]) -> String {
         s.push('\n');
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn place(seed: u32) -> Arc<Place> {
+        let points = (0..200u32)
+            .map(|k| {
+                let a = (k * 37 + seed) as f32 * 0.1;
+                [10.0 * a.cos(), 10.0 * a.sin(), (k % 7) as f32 * 0.3]
+            })
+            .collect();
+        Arc::new(Place::new(&Geometry { voxel: 0.4, points }))
+    }
+
+    #[test]
+    fn a_pass_keeps_a_place_until_its_last_use_when_it_fits() {
+        let chunks = vec![vec![1, 2], vec![2, 3], vec![1, 3]];
+        let mut h = PassPlaces::new(&chunks, usize::MAX);
+        for id in [1, 2] {
+            h.hold(id, Some(place(id as u32)));
+        }
+        h.done(0);
+        assert!(h.get(1).is_some() && h.get(2).is_some());
+        assert_eq!(h.missing(&chunks[1]).collect::<Vec<_>>(), vec![3]);
+        h.hold(3, Some(place(3)));
+        h.done(1);
+        // 2 is not needed again
+        assert!(h.get(2).is_none() && h.get(1).is_some() && h.get(3).is_some());
+        assert_eq!(h.missing(&chunks[2]).count(), 0);
+        h.done(2);
+        assert!(h.held.is_empty() && h.bytes == 0);
+        assert_eq!(h.prepared, 3);
+    }
+
+    #[test]
+    fn over_its_budget_a_pass_forgets_the_place_needed_last() {
+        let chunks = vec![vec![1, 2], vec![2], vec![1]];
+        let one = place(1).heap_bytes();
+        let mut h = PassPlaces::new(&chunks, one);
+        h.hold(1, Some(place(1)));
+        h.hold(2, Some(place(2)));
+        h.done(0);
+        // 1 is needed in chunk 2, 2 in chunk 1: 1 goes
+        assert!(h.get(1).is_none() && h.get(2).is_some());
+        assert!(h.bytes <= one);
+        // a place without geometry is remembered as such, at no cost
+        let mut h = PassPlaces::new(&[vec![5], vec![5]], 0);
+        h.hold(5, None);
+        h.done(0);
+        assert_eq!(h.missing(&[5]).count(), 0);
+        assert_eq!(h.prepared, 0);
+    }
 }

@@ -7,6 +7,7 @@
 
 use crate::error::{Error, Result};
 use crate::scan::{PointCloud, RangeImage, SensorProfile};
+use rayon::prelude::*;
 
 /// Version byte of the encoded geometry.
 pub const GEOMETRY_VERSION: u8 = 1;
@@ -51,9 +52,11 @@ fn centroids<'a>(points: impl Iterator<Item = &'a [f32; 3]>, voxel: f32) -> Vec<
     let inv = 1.0 / voxel as f64;
     let k = |v: f32| ((v as f64 * inv).floor() as i64 + (1 << 20)) as u64 & 0x1f_ffff;
     let points: Vec<[f32; 3]> = points.copied().collect();
+    // keys and their sort on the pool (a scan's 100 000 points are a few milliseconds of the pose
+    // stage); (key, index) pairs are distinct, so the order is the same on any number of threads
     let mut keyed: Vec<(u64, u32)> =
-        points.iter().enumerate().map(|(i, q)| ((k(q[0]) << 42) | (k(q[1]) << 21) | k(q[2]), i as u32)).collect();
-    keyed.sort_unstable();
+        points.par_iter().enumerate().map(|(i, q)| ((k(q[0]) << 42) | (k(q[1]) << 21) | k(q[2]), i as u32)).collect();
+    keyed.par_sort_unstable();
     let mut out = Vec::new();
     let mut i = 0;
     while i < keyed.len() {

@@ -6,7 +6,7 @@
 //! 1. guesses the relative yaw from polar height grids ([`yaw`]: the few best column shifts),
 //! 2. registers the query onto the place's geometry by coarse-to-fine point-to-plane ICP
 //!    ([`icp`], correspondences from voxel hashes, [`grid`]): each guess in turn through the
-//!    coarsest stage on a small subset of the query's points until one converges and fits, then
+//!    coarsest stage on a small subset of the query's points until one fits, then
 //!    the one that fits best through every stage on a larger subset and the last stage on a
 //!    larger one still,
 //! 3. verifies the result ([`Rules`]): converged, enough correspondences, the fraction of query
@@ -72,8 +72,8 @@ pub struct PoseParams {
     /// Query points each guess is tried with (an even subset), and iterations at most.
     pub guess_points: usize,
     pub guess_iterations: u32,
-    /// A guess that converges with at least this fitness (within 1 m, on the guess points) is
-    /// taken without trying the rest.
+    /// A guess whose trial ends with at least this fitness (within 1 m, on the guess points) is
+    /// taken without trying the rest (converged or not: the coarse stages go on from it).
     pub accept_guess: f64,
     /// Query points the coarse stages use (an even subset).
     pub coarse_points: usize,
@@ -88,7 +88,7 @@ impl Default for PoseParams {
             icp: IcpParams::default(),
             rules: Rules::default(),
             yaw_hypotheses: 3,
-            guess_points: 500,
+            guess_points: 400,
             guess_iterations: 10,
             accept_guess: 0.75,
             coarse_points: 1000,
@@ -203,7 +203,7 @@ pub fn register(query: &Query, place: &Place, p: &PoseParams) -> Registration {
 }
 
 /// [`register`] from given initial guesses (query -> place) instead of the yaw stage's: each
-/// through the coarsest stage on a small subset, in order, until one converges and fits; the one
+/// through the coarsest stage on a small subset, in order, until one fits; the one
 /// that fits best goes on.
 pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PoseParams) -> Registration {
     assert!(!guesses.is_empty(), "at least one initial guess");
@@ -218,7 +218,7 @@ pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PosePara
     for &init in guesses {
         let r = icp::align(&query.guess, &place.target, init, &trial);
         let f = icp::fitness(&query.guess, &place.target, &r.transform, rules.fitness_distance.max(first / 3.0));
-        let done = r.converged && f >= p.accept_guess;
+        let done = f >= p.accept_guess;
         if best.as_ref().is_none_or(|b| f > b.1) {
             best = Some((init, f, r));
         }
@@ -239,19 +239,23 @@ pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PosePara
     } else {
         coarse.clone()
     };
-    let fitness = icp::fitness(&query.points, &place.target, &r.transform, rules.fitness_distance);
+    // (a registration that did not settle is refused whatever it fits: its fitness, which only
+    // ranks it among the refused, is counted on the fine subset)
+    let counted = if settled { &query.points } else { &query.fine };
+    let fitness = icp::fitness(counted, &place.target, &r.transform, rules.fitness_distance);
     let constraint = weakest_translation(&r.hessian, r.inliers);
     let sigma2 = r.rmse.max(0.02).powi(2);
     let information = g2o_order(&(r.hessian / sigma2));
-    let reason = if !settled {
-        Some(format!("ICP did not converge in {} iterations on the coarse subset", coarse.iterations))
-    } else if r.inliers < rules.min_inliers {
+    // a degenerate scene first: it is why such a registration slides and does not settle
+    let reason = if r.inliers < rules.min_inliers {
         Some(format!("{} correspondences (at least {} needed)", r.inliers, rules.min_inliers))
     } else if constraint < rules.min_constraint {
         Some(format!(
             "degenerate: the weakest direction holds {:.4} of the constraint (at least {}; a corridor or open ground)",
             constraint, rules.min_constraint
         ))
+    } else if !settled {
+        Some(format!("ICP did not converge in {} iterations on the coarse subset", coarse.iterations))
     } else if !r.converged {
         Some(format!("ICP did not converge in {} iterations", r.iterations))
     } else if fitness < rules.min_fitness {
