@@ -82,7 +82,7 @@ pub struct Args {
     /// a localize asks for a pose [default: 5].
     #[arg(long, env = "OVERLAPD_POSE_CANDIDATES")]
     pub pose_candidates: Option<usize>,
-    /// Places whose prepared geometry (points, normals, k-d tree; about 1.5 MB each) stays in
+    /// Places whose prepared geometry (points, normals, voxel hashes; about 1 MB each) stays in
     /// memory for registration [default: 256].
     #[arg(long, env = "OVERLAPD_GEOMETRY_CACHE")]
     pub geometry_cache: Option<usize>,

@@ -65,7 +65,7 @@ pub struct EngineConfig {
     pub pose: crate::pose::PoseParams,
     /// The best candidates (by descriptor distance) registered when a pose is asked for.
     pub pose_candidates: usize,
-    /// Places whose prepared geometry (points, normals, k-d tree) is kept in memory.
+    /// Places whose prepared geometry (points, normals, voxel hashes; about 1 MB each) is kept in memory.
     pub geometry_cache: usize,
 }
 
