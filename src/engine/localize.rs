@@ -91,16 +91,16 @@ impl PassPlaces {
     }
 
     /// After chunk `c`: forgets the places no later chunk needs, then the furthest-needed ones
-    /// while over the budget.
+    /// while over the budget. Only the places held are looked at (a few thousand at most, where
+    /// the map may hold millions).
     fn done(&mut self, c: usize) {
-        let mut next: Vec<(usize, u64)> = Vec::new();
-        for (&id, u) in self.uses.iter_mut() {
+        let mut next: Vec<(usize, u64)> = Vec::with_capacity(self.held.len());
+        for &id in self.held.keys() {
+            let u = self.uses.get_mut(&id).expect("a held place has uses");
             while u.front().is_some_and(|&k| k <= c) {
                 u.pop_front();
             }
-            if self.held.contains_key(&id) {
-                next.push((u.front().copied().unwrap_or(usize::MAX), id));
-            }
+            next.push((u.front().copied().unwrap_or(usize::MAX), id));
         }
         next.sort_unstable_by(|a, b| b.cmp(a));
         for (at, id) in next {
@@ -110,8 +110,10 @@ impl PassPlaces {
             if let Some((_, b)) = self.held.remove(&id) {
                 self.bytes -= b;
             }
+            if at == usize::MAX {
+                self.uses.remove(&id);
+            }
         }
-        self.uses.retain(|_, u| !u.is_empty());
     }
 }
 
