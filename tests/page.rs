@@ -175,6 +175,7 @@ async fn the_map_page_draws_every_place_opens_one_and_localizes_a_scan() {
             .unwrap()
     };
     let (x0, y0) = (point.x, point.y);
+    assert_eq!(eval(&page, "document.getElementById('tip').hidden").await, Value::Bool(false), "the place's label");
     page.execute(mouse(DispatchMouseEventType::MousePressed, x0, y0)).await.unwrap();
     for k in 1..=5 {
         let f = k as f64 / 5.0;
@@ -182,6 +183,11 @@ async fn the_map_page_draws_every_place_opens_one_and_localizes_a_scan() {
     }
     let moving = eval(&page, "document.getElementById('gl').style.transform").await;
     assert!(moving.as_str().unwrap_or("").starts_with("translate("), "during a drag the drawing moves: {moving}");
+    assert_eq!(
+        eval(&page, "document.getElementById('tip').hidden").await,
+        Value::Bool(true),
+        "the hover label does not stay behind while the places move"
+    );
     page.execute(mouse(DispatchMouseEventType::MouseReleased, x0 - 100.0, y0 + 60.0)).await.unwrap();
     wait_for(
         &page,

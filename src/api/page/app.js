@@ -421,11 +421,16 @@ async function start() {
     drag = null;
   });
   let tipFor = -1;
+  // a pan or zoom moves the places from under the hover label: it goes until the next hover
+  const unhover = () => {
+    $('tip').hidden = true; tipFor = -1;
+    if (st.hover >= 0) { st.hover = -1; redrawOverlay(); }
+  };
   v.addEventListener('mousemove', (e) => {
     const r = $('view').getBoundingClientRect();
     if (drag) {
       const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
-      if (Math.abs(dx) + Math.abs(dy) > 2) drag.moved = true;
+      if (Math.abs(dx) + Math.abs(dy) > 2) { drag.moved = true; unhover(); }
       st.cx -= dx / st.ppm; st.cy += dy / st.ppm;
       drag.x = e.clientX; drag.y = e.clientY;
       preview();
@@ -446,6 +451,7 @@ async function start() {
   });
   v.addEventListener('wheel', (e) => {
     e.preventDefault();
+    unhover();
     const r = $('view').getBoundingClientRect();
     const [mx, my] = toMap(e.clientX - r.left, e.clientY - r.top);
     const f = Math.exp(-e.deltaY * 0.0015);
