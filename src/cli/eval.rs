@@ -513,14 +513,16 @@ fn pose_eval(
     }
     let p = a.out.join("poses.csv");
     std::fs::write(&p, csv).with_context(|| format!("writing {}", p.display()))?;
-    let mut csv = String::from("query_frame,foreign,place_frame,rank,fitness,rmse,constraint,inliers,converged,verified,translation_error_m,rotation_error_deg\n");
+    let mut csv = String::from("query_frame,foreign,place_frame,rank,guess_fitness,coarse_fitness,fitness,rmse,constraint,inliers,converged,verified,translation_error_m,rotation_error_deg,reason\n");
     for (r, is_foreign) in records.iter().map(|r| (r, false)).chain(foreign_records.iter().map(|r| (r, true))) {
         csv.push_str(&format!(
-            "{},{},{},{},{:.4},{:.4},{:.5},{},{},{},{:.4},{:.4}\n",
+            "{},{},{},{},{:.4},{},{:.4},{:.4},{:.5},{},{},{},{:.4},{:.4},\"{}\"\n",
             r.query_frame,
             is_foreign,
             r.place_frame,
             r.rank,
+            r.guess_fitness,
+            opt(r.coarse_fitness),
             r.fitness,
             r.rmse,
             r.constraint,
@@ -528,7 +530,8 @@ fn pose_eval(
             r.converged,
             r.verified,
             r.translation_error_m,
-            r.rotation_error_deg
+            r.rotation_error_deg,
+            r.reason.clone().unwrap_or_default().replace('"', "'")
         ));
     }
     let p = a.out.join("registrations.csv");

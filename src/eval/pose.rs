@@ -66,6 +66,9 @@ pub struct CandidateRecord {
     pub query_frame: usize,
     pub place_frame: usize,
     pub rank: usize,
+    /// The kept yaw guess's trial fitness ([`Registration::guess_fitness`]).
+    pub guess_fitness: f64,
+    pub coarse_fitness: Option<f64>,
     pub fitness: f64,
     pub rmse: f64,
     pub constraint: f64,
@@ -74,6 +77,7 @@ pub struct CandidateRecord {
     pub verified: bool,
     pub translation_error_m: f64,
     pub rotation_error_deg: f64,
+    pub reason: Option<String>,
 }
 
 /// The pose evaluation's figures.
@@ -217,6 +221,9 @@ pub fn localize_queries(
                         query_frame: f.index,
                         place_frame: db.seq.frames[j].index,
                         rank,
+                        guess_fitness: r.guess_fitness,
+                        coarse_fitness: r.coarse_fitness,
+                        reason: r.reason.clone(),
                         fitness: r.fitness,
                         rmse: r.rmse,
                         constraint: r.constraint,

@@ -50,13 +50,87 @@ pub fn voxel_centroids(points: &[[f32; 3]], voxel: f32) -> Vec<[f32; 3]> {
 
 fn centroids<'a>(points: impl Iterator<Item = &'a [f32; 3]>, voxel: f32) -> Vec<[f32; 3]> {
     let inv = 1.0 / voxel as f64;
+    // floor without a libm call (this crate is not built for SSE4.1's round): the coordinates
+    // are finite and within LIMIT_M
+    let k = |v: f32| {
+        let x = v as f64 * inv;
+        let t = x as i64;
+        ((t - (x < t as f64) as i64) + (1 << 20)) as u64 & 0x1f_ffff
+    };
+    // one pass over the points into an open-addressing table of the occupied voxels (sums in the
+    // points' order), then the voxels sorted by key: the same centroids, bit for bit, as sorting
+    // every point by its key, in a fraction of the time (a scan has 100 000 points and some
+    // 15 000 voxels)
+    // sized for the points there may be, up to a scan's usual voxels (it grows beyond)
+    let (lo, hi) = points.size_hint();
+    let mut slots: Vec<u32> = vec![u32::MAX; (2 * hi.unwrap_or(lo).clamp(32, 1 << 15)).next_power_of_two()];
+    let mut mask = slots.len() - 1;
+    // (key, sums, count) per occupied voxel, in the order first met
+    let mut voxels: Vec<(u64, [f64; 3], u32)> = Vec::new();
+    let add = |v: &mut (u64, [f64; 3], u32), q: &[f32; 3]| {
+        for (s, x) in v.1.iter_mut().zip(q) {
+            *s += *x as f64;
+        }
+        v.2 += 1;
+    };
+    // a scan's consecutive points often share a voxel
+    let mut last = usize::MAX;
+    for q in points {
+        let key = (k(q[0]) << 42) | (k(q[1]) << 21) | k(q[2]);
+        if let Some(v) = voxels.get_mut(last).filter(|v| v.0 == key) {
+            add(v, q);
+            continue;
+        }
+        let mut h = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 32) as usize & mask;
+        loop {
+            let s = slots[h];
+            if s == u32::MAX {
+                slots[h] = voxels.len() as u32;
+                last = voxels.len();
+                voxels.push((key, [q[0] as f64, q[1] as f64, q[2] as f64], 1));
+                break;
+            }
+            let v = &mut voxels[s as usize];
+            if v.0 == key {
+                add(v, q);
+                last = s as usize;
+                break;
+            }
+            h = (h + 1) & mask;
+        }
+        if 2 * voxels.len() > slots.len() {
+            // more than half full (the iterator's size was not known): twice the table, refilled
+            slots = vec![u32::MAX; 2 * slots.len()];
+            mask = slots.len() - 1;
+            for (i, v) in voxels.iter().enumerate() {
+                let mut h = (v.0.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 32) as usize & mask;
+                while slots[h] != u32::MAX {
+                    h = (h + 1) & mask;
+                }
+                slots[h] = i as u32;
+            }
+        }
+    }
+    // keys are distinct: the order is the same however it is sorted
+    let mut order: Vec<(u64, u32)> = voxels.iter().enumerate().map(|(i, v)| (v.0, i as u32)).collect();
+    order.par_sort_unstable();
+    order
+        .iter()
+        .map(|&(_, i)| {
+            let (_, s, n) = &voxels[i as usize];
+            std::array::from_fn(|a| (s[a] / *n as f64) as f32)
+        })
+        .collect()
+}
+
+/// [`voxel_centroids`] by sorting every point by its voxel key (the reference for the table).
+#[cfg(test)]
+fn centroids_by_sort(points: &[[f32; 3]], voxel: f32) -> Vec<[f32; 3]> {
+    let inv = 1.0 / voxel as f64;
     let k = |v: f32| ((v as f64 * inv).floor() as i64 + (1 << 20)) as u64 & 0x1f_ffff;
-    let points: Vec<[f32; 3]> = points.copied().collect();
-    // keys and their sort on the pool (a scan's 100 000 points are a few milliseconds of the pose
-    // stage); (key, index) pairs are distinct, so the order is the same on any number of threads
     let mut keyed: Vec<(u64, u32)> =
-        points.par_iter().enumerate().map(|(i, q)| ((k(q[0]) << 42) | (k(q[1]) << 21) | k(q[2]), i as u32)).collect();
-    keyed.par_sort_unstable();
+        points.iter().enumerate().map(|(i, q)| ((k(q[0]) << 42) | (k(q[1]) << 21) | k(q[2]), i as u32)).collect();
+    keyed.sort_unstable();
     let mut out = Vec::new();
     let mut i = 0;
     while i < keyed.len() {
@@ -215,6 +289,28 @@ mod tests {
         huge[3..7].copy_from_slice(&u32::MAX.to_le_bytes());
         assert!(Geometry::decode("t", &huge).unwrap_err().to_string().contains("holds"));
         assert!(Geometry::from_xyz_bytes("c", &[0u8; 13], &GeometryParams::default()).is_err());
+    }
+
+    #[test]
+    fn the_table_gives_the_sorted_centroids_bit_for_bit() {
+        let mut seed = 5u64;
+        let mut next = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 33) as f32 / (1u64 << 31) as f32 - 0.5
+        };
+        // clustered and spread points, negative coordinates, voxel boundaries, a filtered
+        // iterator (no size hint: the table grows)
+        for (n, spread) in [(0usize, 1.0f32), (1, 1.0), (50, 0.3), (5000, 4.0), (60_000, 150.0)] {
+            let pts: Vec<[f32; 3]> =
+                (0..n).map(|_| [next() * spread, next() * spread, next() * spread * 0.1]).collect();
+            let want = centroids_by_sort(&pts, 0.4);
+            assert_eq!(voxel_centroids(&pts, 0.4), want, "{n} points");
+            let kept: Vec<[f32; 3]> = pts.iter().copied().filter(|q| q[0] > -1e9).collect();
+            assert_eq!(centroids(pts.iter().filter(|q| q[0] > -1e9), 0.4), centroids_by_sort(&kept, 0.4));
+        }
+        let grid: Vec<[f32; 3]> =
+            (0..1000).map(|i| [(i % 10) as f32 * 0.4, (i / 10 % 10) as f32 * 0.4, (i / 100) as f32 * -0.4]).collect();
+        assert_eq!(voxel_centroids(&grid, 0.4), centroids_by_sort(&grid, 0.4));
     }
 
     #[test]

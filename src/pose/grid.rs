@@ -142,14 +142,24 @@ impl VoxelGrid {
             return false;
         };
         let d2 = d * d;
+        let near = |r: std::ops::Range<usize>| {
+            self.points[r].iter().any(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2) <= d2)
+        };
+        // the point's own cell first: where a point that fits mostly finds its neighbour
+        let home = Self::coords(self.inv, p);
+        if let Some(r) = home.and_then(|c| self.lookup(c)) {
+            if near(r) {
+                return true;
+            }
+        }
         for x in a[0]..=b[0] {
             for y in a[1]..=b[1] {
                 for z in a[2]..=b[2] {
+                    if Some([x, y, z]) == home {
+                        continue;
+                    }
                     if let Some(r) = self.lookup([x, y, z]) {
-                        if self.points[r]
-                            .iter()
-                            .any(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2) <= d2)
-                        {
+                        if near(r) {
                             return true;
                         }
                     }

@@ -7,8 +7,8 @@
 //! 2. registers the query onto the place's geometry by coarse-to-fine point-to-plane ICP
 //!    ([`icp`], correspondences from voxel hashes, [`grid`]): each guess in turn through the
 //!    coarsest stage on a small subset of the query's points until one fits, then
-//!    the one that fits best through every stage on a larger subset and the last stage on a
-//!    larger one still,
+//!    the one that fits best through every stage on a larger subset and, when that settles and
+//!    fits ([`PoseParams::min_coarse_fitness`]), the last stage on a larger one still,
 //! 3. verifies the result ([`Rules`]): converged, enough correspondences, the fraction of query
 //!    points with a place point within [`Rules::fitness_distance`] after alignment, the
 //!    point-to-plane RMSE, and a constraint in every horizontal and vertical direction (a
@@ -79,6 +79,10 @@ pub struct PoseParams {
     pub coarse_points: usize,
     /// Query points the final stage uses (an even subset; fitness counts all of them).
     pub fine_points: usize,
+    /// A registration whose coarse stages end with less than this fitness (within
+    /// [`Rules::fitness_distance`], on the coarse subset) is not refined: it is refused without
+    /// the final stage. Right registrations end the coarse stages at 0.6 or more (docs/pose.md).
+    pub min_coarse_fitness: f64,
 }
 
 impl Default for PoseParams {
@@ -93,6 +97,7 @@ impl Default for PoseParams {
             accept_guess: 0.75,
             coarse_points: 1000,
             fine_points: 4000,
+            min_coarse_fitness: 0.5,
         }
     }
 }
@@ -152,6 +157,12 @@ pub struct Registration {
     pub relative: Iso,
     /// The yaw guess the kept registration started from, degrees.
     pub yaw_guess_deg: f64,
+    /// That guess's trial fitness (within a third of the first stage's distance, on the guess
+    /// points).
+    pub guess_fitness: f64,
+    /// The fitness (within [`Rules::fitness_distance`]) on the coarse subset after the coarse
+    /// stages, when they settled (what [`PoseParams::min_coarse_fitness`] gates).
+    pub coarse_fitness: Option<f64>,
     pub fitness: f64,
     pub rmse: f64,
     pub converged: bool,
@@ -226,23 +237,31 @@ pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PosePara
             break;
         }
     }
-    let (init, _, mut coarse) = best.expect("at least one guess");
+    let (init, guess_fitness, mut coarse) = best.expect("at least one guess");
     let yaw = init.rotation.euler_angles().2;
     let iterations = coarse.iterations;
     coarse = icp::align(&query.coarse, &place.target, coarse.transform, &stage(p.icp.stages.clone()));
     coarse.iterations += iterations;
-    // a registration that did not settle on the coarse subset is not refined (not verified)
+    // a registration that did not settle on the coarse subset, or fits too little there, is not
+    // refined (not verified)
     let settled = coarse.converged;
-    let r = if settled {
+    let coarse_fitness =
+        settled.then(|| icp::fitness(&query.coarse, &place.target, &coarse.transform, rules.fitness_distance));
+    let refined = coarse_fitness.is_some_and(|f| f >= p.min_coarse_fitness);
+    let r = if refined {
         let fine = stage(vec![*p.icp.stages.last().unwrap_or(&0.4)]);
         icp::align(&query.fine, &place.target, coarse.transform, &fine)
     } else {
         coarse.clone()
     };
-    // (a registration that did not settle is refused whatever it fits: its fitness, which only
-    // ranks it among the refused, is counted on the fine subset)
-    let counted = if settled { &query.points } else { &query.fine };
-    let fitness = icp::fitness(counted, &place.target, &r.transform, rules.fitness_distance);
+    // (a registration that was not refined is refused whatever it fits: its fitness, which only
+    // ranks it among the refused, is the coarse subset's, or the fine subset's when it did not
+    // settle)
+    let fitness = match coarse_fitness {
+        _ if refined => icp::fitness(&query.points, &place.target, &r.transform, rules.fitness_distance),
+        Some(f) => f,
+        None => icp::fitness(&query.fine, &place.target, &r.transform, rules.fitness_distance),
+    };
     let constraint = weakest_translation(&r.hessian, r.inliers);
     let sigma2 = r.rmse.max(0.02).powi(2);
     let information = g2o_order(&(r.hessian / sigma2));
@@ -256,6 +275,11 @@ pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PosePara
         ))
     } else if !settled {
         Some(format!("ICP did not converge in {} iterations on the coarse subset", coarse.iterations))
+    } else if !refined {
+        Some(format!(
+            "fitness {fitness:.3} on the coarse subset after the coarse stages, below {} (within {} m): not refined",
+            p.min_coarse_fitness, rules.fitness_distance
+        ))
     } else if !r.converged {
         Some(format!("ICP did not converge in {} iterations", r.iterations))
     } else if fitness < rules.min_fitness {
@@ -268,10 +292,12 @@ pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PosePara
     Registration {
         relative: r.transform,
         yaw_guess_deg: yaw.to_degrees(),
+        guess_fitness,
+        coarse_fitness,
         fitness,
         rmse: r.rmse,
         converged: r.converged,
-        iterations: if settled { coarse.iterations + r.iterations } else { coarse.iterations },
+        iterations: if refined { coarse.iterations + r.iterations } else { coarse.iterations },
         inliers: r.inliers,
         constraint,
         information,
