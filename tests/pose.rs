@@ -168,3 +168,22 @@ fn too_few_points_or_no_geometry_is_said() {
     let full = Query::new(&Geometry::from_points(&pts, &p.geometry), &p);
     assert!(pose::unregistrable(&full, None, &p.rules).unwrap().contains("no stored geometry"));
 }
+
+#[test]
+fn the_gate_before_the_last_stage_refuses_by_the_coarse_fit() {
+    // a real second scan 0.69 m on: verified by default, with a coarse fitness above the gate
+    let p = PoseParams::default();
+    let place = Place::new(&Geometry::from_points(&golden_points("000000"), &p.geometry));
+    let query = Query::new(&Geometry::from_points(&golden_points("000001"), &p.geometry), &p);
+    let r = pose::register(&query, &place, &p);
+    assert!(r.verified, "{:?}", r.reason);
+    let cf = r.coarse_fitness.expect("the coarse stages settled");
+    assert!(cf >= p.min_coarse_fitness && cf > 0.6, "coarse fitness {cf}");
+    // the same pair with a gate no registration passes: refused without the last stage, its
+    // fitness the coarse subset's
+    let strict = PoseParams { min_coarse_fitness: 1.01, ..PoseParams::default() };
+    let r = pose::register(&query, &place, &strict);
+    assert!(!r.verified);
+    assert!(r.reason.as_deref().is_some_and(|m| m.contains("not refined")), "{:?}", r.reason);
+    assert_eq!(Some(r.fitness), r.coarse_fitness);
+}
