@@ -65,6 +65,7 @@ fn centroids<'a>(points: impl Iterator<Item = &'a [f32; 3]>, voxel: f32) -> Vec<
     let (lo, hi) = points.size_hint();
     let mut slots: Vec<u32> = vec![u32::MAX; (2 * hi.unwrap_or(lo).clamp(32, 1 << 15)).next_power_of_two()];
     let mut mask = slots.len() - 1;
+    let home = |key: u64, mask: usize| (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 32) as usize & mask;
     // (key, sums, count) per occupied voxel, in the order first met
     let mut voxels: Vec<(u64, [f64; 3], u32)> = Vec::new();
     let add = |v: &mut (u64, [f64; 3], u32), q: &[f32; 3]| {
@@ -81,7 +82,7 @@ fn centroids<'a>(points: impl Iterator<Item = &'a [f32; 3]>, voxel: f32) -> Vec<
             add(v, q);
             continue;
         }
-        let mut h = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 32) as usize & mask;
+        let mut h = home(key, mask);
         loop {
             let s = slots[h];
             if s == u32::MAX {
@@ -103,7 +104,7 @@ fn centroids<'a>(points: impl Iterator<Item = &'a [f32; 3]>, voxel: f32) -> Vec<
             slots = vec![u32::MAX; 2 * slots.len()];
             mask = slots.len() - 1;
             for (i, v) in voxels.iter().enumerate() {
-                let mut h = (v.0.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 32) as usize & mask;
+                let mut h = home(v.0, mask);
                 while slots[h] != u32::MAX {
                     h = (h + 1) & mask;
                 }
@@ -299,7 +300,8 @@ mod tests {
             (seed >> 33) as f32 / (1u64 << 31) as f32 - 0.5
         };
         // clustered and spread points, negative coordinates, voxel boundaries, a filtered
-        // iterator (no size hint: the table grows)
+        // iterator; 60 000 points over 150 m fill more voxels than the table starts with, so it
+        // grows
         for (n, spread) in [(0usize, 1.0f32), (1, 1.0), (50, 0.3), (5000, 4.0), (60_000, 150.0)] {
             let pts: Vec<[f32; 3]> =
                 (0..n).map(|_| [next() * spread, next() * spread, next() * spread * 0.1]).collect();
