@@ -187,3 +187,26 @@ fn the_gate_before_the_last_stage_refuses_by_the_coarse_fit() {
     assert!(r.reason.as_deref().is_some_and(|m| m.contains("not refined")), "{:?}", r.reason);
     assert_eq!(Some(r.fitness), r.coarse_fitness);
 }
+
+#[test]
+fn a_query_ten_metres_behind_its_place_is_found_by_the_second_pass() {
+    // a reverse revisit 9.5 m behind the place and a lane over: beyond the coarsest stage's
+    // reach from the place's origin, within it from the guess 10 m behind
+    let p = PoseParams::default();
+    let pts = golden_points("000000");
+    let truth = transform(178.0, -9.5, 1.0);
+    let q = moved(&pts, &truth, &mut Rng(3), 0.02);
+    let place = Place::new(&Geometry::from_points(&pts, &p.geometry));
+    let query = Query::new(&Geometry::from_points(&q, &p.geometry), &p);
+    let one = pose::register_candidates(&query, &[Some(&place), None], &p);
+    let first = one[0].as_ref().unwrap();
+    assert!(!first.verified, "one pass verified it: {:?}", se3::errors(&truth, &first.relative));
+    assert!(one[1].as_ref().unwrap_err().contains("no stored geometry"));
+    let two = pose::register_candidates(&query, &[Some(&place), None], &p.clone().with_retry(true));
+    let r = two[0].as_ref().unwrap();
+    assert!(r.verified, "{:?}", r.reason);
+    assert!(r.guess_offset_m < 0.0, "from the guess {} m along the heading", r.guess_offset_m);
+    let (dt, dr) = se3::errors(&truth, &r.relative);
+    assert!(dt < 0.10 && dr < 0.3, "off by {dt:.3} m {dr:.3} deg");
+    assert!(two[1].is_err());
+}

@@ -99,6 +99,14 @@ pub struct Args {
     /// With --pose: candidates registered per query (the server's --pose-candidates).
     #[arg(long, default_value_t = 5)]
     pub pose_candidates: usize,
+    /// With --pose: when no candidate verifies, register each once more from guesses ahead of
+    /// and behind the place (the server's --pose-retry).
+    #[arg(long, requires = "pose")]
+    pub pose_retry: bool,
+    /// With --pose: run each query's pose stage this many times and time it by the fastest run
+    /// (for benchmarks on a busy machine; the answers are the same every run).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100), requires = "pose")]
+    pub pose_timing_runs: u32,
 }
 
 /// Scan Context descriptors of a sequence's scans.
@@ -446,7 +454,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     if let Some(r) = &pose_report {
-        print_pose(r);
+        print_pose(r, a.pose_timing_runs);
     }
     for (k, v) in &timings {
         println!("  {k:<16} {v:.2}");
@@ -468,15 +476,20 @@ fn pose_eval(
     limits: &overlapd::scan::DecodeLimits,
     step: usize,
 ) -> anyhow::Result<PoseReport> {
-    let params = overlapd::pose::PoseParams::default();
-    let ep = PoseEvalParams { candidates: a.pose_candidates.max(1), ..Default::default() };
+    let params = overlapd::pose::PoseParams::default().with_retry(a.pose_retry);
+    let ep = PoseEvalParams {
+        candidates: a.pose_candidates.max(1),
+        timing_runs: a.pose_timing_runs as usize,
+        ..Default::default()
+    };
     let pdb = PoseDatabase::new(db, &params, limits, model.preprocess.max_range);
     let sensor = &model.preprocess.sensor;
     let pb = super::common::progress(q.frames.len() as u64, "pose");
-    let (own, records, mut ms, pairs) = localize_queries(&pdb, q, ranked, sensor, &ep, false, &|| pb.inc(1))?;
+    let (own, records, ms, pairs) = localize_queries(&pdb, q, ranked, sensor, &ep, false, &|| pb.inc(1))?;
     pb.finish_and_clear();
     let mut foreign = Vec::new();
     let mut foreign_records = Vec::new();
+    let mut foreign_ms = Vec::new();
     for dir in &a.foreign_seq {
         let fs = Sequence::open(dir, PoseFrame::Absolute, None)?;
         let mut fq = fs.clone();
@@ -492,13 +505,13 @@ fn pose_eval(
         pb.finish_and_clear();
         foreign.extend(f);
         foreign_records.extend(r);
-        ms.extend(m);
+        foreign_ms.extend(m);
     }
-    let mut csv = String::from("query_frame,foreign,nearest_place_m,eligible,place_frame,verified,translation_error_m,rotation_error_deg,fitness,reason\n");
+    let mut csv = String::from("query_frame,foreign,nearest_place_m,eligible,place_frame,verified,translation_error_m,rotation_error_deg,fitness,pose_ms,reason\n");
     let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.4}"));
     for (qp, is_foreign) in own.iter().map(|q| (q, false)).chain(foreign.iter().map(|q| (q, true))) {
         csv.push_str(&format!(
-            "{},{},{:.3},{},{},{},{},{},{},\"{}\"\n",
+            "{},{},{:.3},{},{},{},{},{},{},{:.3},\"{}\"\n",
             qp.frame,
             is_foreign,
             qp.nearest_place_m,
@@ -508,20 +521,22 @@ fn pose_eval(
             opt(qp.translation_error_m),
             opt(qp.rotation_error_deg),
             opt(qp.fitness),
+            qp.pose_ms,
             qp.reason.clone().unwrap_or_default().replace('"', "'")
         ));
     }
     let p = a.out.join("poses.csv");
     std::fs::write(&p, csv).with_context(|| format!("writing {}", p.display()))?;
-    let mut csv = String::from("query_frame,foreign,place_frame,rank,guess_fitness,coarse_fitness,fitness,rmse,constraint,inliers,converged,verified,translation_error_m,rotation_error_deg,reason\n");
+    let mut csv = String::from("query_frame,foreign,place_frame,rank,guess_fitness,guess_offset_m,coarse_fitness,fitness,rmse,constraint,inliers,converged,verified,translation_error_m,rotation_error_deg,reason\n");
     for (r, is_foreign) in records.iter().map(|r| (r, false)).chain(foreign_records.iter().map(|r| (r, true))) {
         csv.push_str(&format!(
-            "{},{},{},{},{:.4},{},{:.4},{:.4},{:.5},{},{},{},{:.4},{:.4},\"{}\"\n",
+            "{},{},{},{},{:.4},{},{},{:.4},{:.4},{:.5},{},{},{},{:.4},{:.4},\"{}\"\n",
             r.query_frame,
             is_foreign,
             r.place_frame,
             r.rank,
             r.guess_fitness,
+            r.guess_offset_m,
             opt(r.coarse_fitness),
             r.fitness,
             r.rmse,
@@ -548,10 +563,10 @@ fn pose_eval(
     let p = a.out.join("pairs.json");
     std::fs::write(&p, serde_json::to_vec(&serde_json::json!({ "pairs": pairs }))?)
         .with_context(|| format!("writing {}", p.display()))?;
-    Ok(overlapd::eval::pose::report(&own, &foreign, &ms, &ep))
+    Ok(overlapd::eval::pose::report(&own, &foreign, &ms, &foreign_ms, &ep))
 }
 
-fn print_pose(r: &PoseReport) {
+fn print_pose(r: &PoseReport, timing_runs: u32) {
     let f = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
     let p = |v: &[f64], unit: &str| {
         if v.is_empty() {
@@ -579,7 +594,11 @@ fn print_pose(r: &PoseReport) {
             r.foreign_verified, r.foreign_queries
         );
     }
-    println!("  pose stage per query (all candidates): median {} ms", f(r.pose_ms_median));
+    let runs = if timing_runs > 1 { format!(" (each the fastest of {timing_runs} runs)") } else { String::new() };
+    println!("  pose stage per query (all candidates): median {} ms{runs}", f(r.pose_ms_median));
+    if r.foreign_queries > 0 {
+        println!("  pose stage per query from another city: median {} ms", f(r.foreign_pose_ms_median));
+    }
 }
 
 fn model_label(model: Option<&Model>) -> String {
@@ -639,8 +658,12 @@ fn write_report(
     }
     if let Some(p) = pose {
         report["pose"] = serde_json::to_value(p)?;
-        report["pose"]["protocol"] =
-            serde_json::to_value(PoseEvalParams { candidates: a.pose_candidates, ..Default::default() })?;
+        report["pose"]["protocol"] = serde_json::to_value(PoseEvalParams {
+            candidates: a.pose_candidates,
+            timing_runs: a.pose_timing_runs as usize,
+            ..Default::default()
+        })?;
+        report["pose"]["protocol"]["retry"] = a.pose_retry.into();
     }
     let p = a.out.join("report.json");
     std::fs::write(&p, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", p.display()))?;

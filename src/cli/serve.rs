@@ -82,6 +82,11 @@ pub struct Args {
     /// a localize asks for a pose [default: 5].
     #[arg(long, env = "OVERLAPD_POSE_CANDIDATES")]
     pub pose_candidates: Option<usize>,
+    /// When no candidate verifies, register each once more from guesses 5 and 10 m ahead of and
+    /// behind the place (a revisit in the other lane and direction), at some three times the
+    /// cost of such a query [default: false].
+    #[arg(long, env = "OVERLAPD_POSE_RETRY", num_args = 0..=1, default_missing_value = "true")]
+    pub pose_retry: Option<bool>,
     /// Places whose prepared geometry (points, normals, voxel hashes; about 1 MB each) stays in
     /// memory for registration [default: 256].
     #[arg(long, env = "OVERLAPD_GEOMETRY_CACHE")]
@@ -112,6 +117,7 @@ struct FileConfig {
     max_points: Option<usize>,
     threads: Option<usize>,
     pose_candidates: Option<usize>,
+    pose_retry: Option<bool>,
     geometry_cache: Option<usize>,
 }
 
@@ -178,7 +184,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             stream_idle,
             max_streams: a.max_streams.or(f.max_streams).unwrap_or(4),
             search_threads: threads,
-            pose: overlapd::pose::PoseParams::default(),
+            pose: overlapd::pose::PoseParams::default().with_retry(a.pose_retry.or(f.pose_retry).unwrap_or(false)),
             pose_candidates: a.pose_candidates.or(f.pose_candidates).unwrap_or(5).max(1),
             geometry_cache: a.geometry_cache.or(f.geometry_cache).unwrap_or(256).max(1),
         })

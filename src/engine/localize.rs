@@ -171,16 +171,16 @@ pub struct ClosureStats {
     pub verified: usize,
 }
 
-fn check(query: &Query, place: Option<&Place>, place_pose: &[f64; 16], p: &pose::PoseParams) -> PoseCheck {
-    if let Some(why) = pose::unregistrable(query, place, &p.rules) {
-        return PoseCheck::not_registered(why);
-    }
-    let r = pose::register(query, place.expect("checked"), p);
-    PoseCheck {
-        map_pose: Some(pose::map_pose(place_pose, &r.relative)),
-        verified: r.verified,
-        reason: r.reason.clone(),
-        registration: Some(r),
+/// A registration (or why there is none) as a candidate's answer.
+fn check(r: std::result::Result<Registration, String>, place_pose: &[f64; 16]) -> PoseCheck {
+    match r {
+        Err(why) => PoseCheck::not_registered(why),
+        Ok(r) => PoseCheck {
+            map_pose: Some(pose::map_pose(place_pose, &r.relative)),
+            verified: r.verified,
+            reason: r.reason.clone(),
+            registration: Some(r),
+        },
     }
 }
 
@@ -201,7 +201,12 @@ impl Engine {
         let checks: Vec<PoseCheck> = tokio::task::spawn_blocking(move || {
             e.search_pool.install(|| {
                 let q = Query::new(&query, &e.pose);
-                places.par_iter().zip(poses.par_iter()).map(|(pl, pp)| check(&q, pl.as_deref(), pp, &e.pose)).collect()
+                let places: Vec<Option<&Place>> = places.iter().map(|p| p.as_deref()).collect();
+                pose::register_candidates(&q, &places, &e.pose)
+                    .into_iter()
+                    .zip(&poses)
+                    .map(|(r, pp)| check(r, pp))
+                    .collect()
             })
         })
         .await

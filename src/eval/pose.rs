@@ -15,7 +15,6 @@ use crate::eval::dataset::{planar_distance, Pose, Sequence};
 use crate::pose::{self, se3, Geometry, Place, PoseParams, Query, Registration};
 use crate::scan::{decode_file, DecodeLimits, Decoded};
 use crate::{Error, Result};
-use rayon::prelude::*;
 use serde::Serialize;
 use std::sync::{Arc, OnceLock};
 
@@ -29,6 +28,9 @@ pub struct PoseEvalParams {
     pub wrong_deg: f64,
     /// Candidates registered per query (the server's --pose-candidates).
     pub candidates: usize,
+    /// Times each query's pose stage runs; the fastest run is its time (the registrations are
+    /// the same every time).
+    pub timing_runs: usize,
 }
 
 impl Default for PoseEvalParams {
@@ -40,6 +42,7 @@ impl Default for PoseEvalParams {
             wrong_m: 2.0,
             wrong_deg: 5.0,
             candidates: 5,
+            timing_runs: 1,
         }
     }
 }
@@ -58,6 +61,8 @@ pub struct QueryPose {
     pub rotation_error_deg: Option<f64>,
     pub fitness: Option<f64>,
     pub reason: Option<String>,
+    /// The pose stage's milliseconds (the fastest of the timing runs).
+    pub pose_ms: f64,
 }
 
 /// One registration of one candidate, for measuring the verification thresholds.
@@ -68,6 +73,8 @@ pub struct CandidateRecord {
     pub rank: usize,
     /// The kept yaw guess's trial fitness ([`Registration::guess_fitness`]).
     pub guess_fitness: f64,
+    /// The kept guess's offset along the place's heading ([`Registration::guess_offset_m`]).
+    pub guess_offset_m: f64,
     pub coarse_fitness: Option<f64>,
     pub fitness: f64,
     pub rmse: f64,
@@ -97,7 +104,10 @@ pub struct PoseReport {
     pub foreign_verified: usize,
     /// Median milliseconds per query of the pose stage as the server runs it: the decoded scan's
     /// geometry and every candidate's registration, with the places already prepared (cached).
+    /// The map's own queries.
     pub pose_ms_median: Option<f64>,
+    /// The same for the queries from another city (none verifies: each takes the second pass).
+    pub foreign_pose_ms_median: Option<f64>,
 }
 
 /// An eligible query and its nearest map place, for registering the pair outside the pose stage
@@ -193,18 +203,19 @@ pub fn localize_queries(
             let cands: Vec<usize> = cands.iter().copied().take(ep.candidates).collect();
             let places: Vec<Option<Arc<Place>>> = cands.iter().map(|&j| db.place(j, sensor)).collect::<Result<_>>()?;
             let scan = decode_file(&f.path, db.limits)?;
-            let t = std::time::Instant::now();
-            let qg = scan_geometry(scan, db.params, db.max_range, sensor);
-            let q = Query::new(&qg, db.params);
-            let regs: Vec<Option<Registration>> = places
-                .par_iter()
-                .map(|pl| {
-                    pose::unregistrable(&q, pl.as_deref(), &db.params.rules)
-                        .is_none()
-                        .then(|| pose::register(&q, pl.as_deref().unwrap(), db.params))
-                })
-                .collect();
-            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let stage = || {
+                let t = std::time::Instant::now();
+                let qg = scan_geometry(scan.clone(), db.params, db.max_range, sensor);
+                let q = Query::new(&qg, db.params);
+                let refs: Vec<Option<&Place>> = places.iter().map(|p| p.as_deref()).collect();
+                let regs: Vec<Option<Registration>> =
+                    pose::register_candidates(&q, &refs, db.params).into_iter().map(|r| r.ok()).collect();
+                (q, regs, t.elapsed().as_secs_f64() * 1e3)
+            };
+            let (q, regs, mut ms) = stage();
+            for _ in 1..ep.timing_runs {
+                ms = ms.min(stage().2);
+            }
             let truth = se3::from_rows(&rows(&f.pose));
             let err = |j: usize, r: &Registration| {
                 let est = se3::from_rows(&rows(&db.seq.frames[j].pose)) * r.relative;
@@ -222,6 +233,7 @@ pub fn localize_queries(
                         place_frame: db.seq.frames[j].index,
                         rank,
                         guess_fitness: r.guess_fitness,
+                        guess_offset_m: r.guess_offset_m,
                         coarse_fitness: r.coarse_fitness,
                         reason: r.reason.clone(),
                         fitness: r.fitness,
@@ -257,6 +269,7 @@ pub fn localize_queries(
                 rotation_error_deg: None,
                 fitness: None,
                 reason: None,
+                pose_ms: ms,
             };
             if let Some(i) = chosen {
                 let r = regs[i].as_ref().unwrap();
@@ -310,7 +323,13 @@ fn percentiles(mut v: Vec<f64>) -> Vec<f64> {
 }
 
 /// The figures of a pose evaluation.
-pub fn report(own: &[QueryPose], foreign: &[QueryPose], ms: &[f64], ep: &PoseEvalParams) -> PoseReport {
+pub fn report(
+    own: &[QueryPose],
+    foreign: &[QueryPose],
+    own_ms: &[f64],
+    foreign_ms: &[f64],
+    ep: &PoseEvalParams,
+) -> PoseReport {
     let eligible: Vec<&QueryPose> = own.iter().filter(|q| q.eligible).collect();
     let ok = |q: &QueryPose| {
         q.verified
@@ -337,6 +356,7 @@ pub fn report(own: &[QueryPose], foreign: &[QueryPose], ms: &[f64], ep: &PoseEva
         rotation_error_deg: percentiles(ve.iter().map(|q| q.rotation_error_deg.unwrap()).collect()),
         foreign_queries: foreign.len(),
         foreign_verified: foreign.iter().filter(|q| q.verified).count(),
-        pose_ms_median: percentiles(ms.to_vec()).first().copied(),
+        pose_ms_median: percentiles(own_ms.to_vec()).first().copied(),
+        foreign_pose_ms_median: percentiles(foreign_ms.to_vec()).first().copied(),
     }
 }

@@ -83,6 +83,26 @@ pub struct PoseParams {
     /// [`Rules::fitness_distance`], on the coarse subset) is not refined: it is refused without
     /// the final stage. Right registrations end the coarse stages at 0.6 or more (docs/pose.md).
     pub min_coarse_fitness: f64,
+    /// When no candidate of a query verifies: offsets along each place's heading (metres) its
+    /// yaw guesses are tried from once more, nearest first. A query some metres ahead of or
+    /// behind its place (a revisit in the other direction and lane meets the places where the
+    /// first drive passed them) starts outside the coarsest stage's reach from the place's
+    /// origin, within it from one of these. Empty (the default): one pass; [`RETRY_OFFSETS_M`]
+    /// is the measured choice for `--pose-retry` (docs/pose.md: it costs a query that verifies
+    /// nowhere some three times the first pass).
+    pub retry_offsets_m: Vec<f64>,
+}
+
+/// The second pass's offsets along the place's heading with `--pose-retry`, metres: the
+/// coarsest stage reaches some 3 m, so a query up to about 12 m ahead or behind.
+pub const RETRY_OFFSETS_M: [f64; 4] = [-5.0, 5.0, -10.0, 10.0];
+
+impl PoseParams {
+    /// With or without the second pass ([`PoseParams::retry_offsets_m`]).
+    pub fn with_retry(mut self, retry: bool) -> Self {
+        self.retry_offsets_m = if retry { RETRY_OFFSETS_M.to_vec() } else { Vec::new() };
+        self
+    }
 }
 
 impl Default for PoseParams {
@@ -98,6 +118,7 @@ impl Default for PoseParams {
             coarse_points: 1000,
             fine_points: 4000,
             min_coarse_fitness: 0.5,
+            retry_offsets_m: Vec::new(),
         }
     }
 }
@@ -160,6 +181,9 @@ pub struct Registration {
     /// That guess's trial fitness (within a third of the first stage's distance, on the guess
     /// points).
     pub guess_fitness: f64,
+    /// That guess's translation along the place's heading (x), metres: 0 for the yaw stage's
+    /// guesses, the offset for the second pass's ([`PoseParams::retry_offsets_m`]).
+    pub guess_offset_m: f64,
     /// The fitness (within [`Rules::fitness_distance`]) on the coarse subset after the coarse
     /// stages, when they settled (what [`PoseParams::min_coarse_fitness`] gates).
     pub coarse_fitness: Option<f64>,
@@ -207,6 +231,45 @@ pub fn yaw_guesses(query: &Query, place: &Place, n: usize) -> Vec<f64> {
     yaw::hypotheses(&query.grid, &place.grid, n).into_iter().map(|(y, _)| y).collect()
 }
 
+/// Registers `query` onto each candidate place in parallel (an `Err` says why one could not be
+/// registered at all). When none verifies, each registered one is tried once more from its yaw
+/// guesses at [`PoseParams::retry_offsets_m`] along the place's heading, and a second
+/// registration that verifies replaces the first. The engine and `eval --pose` both register so.
+pub fn register_candidates(
+    query: &Query,
+    places: &[Option<&Place>],
+    p: &PoseParams,
+) -> Vec<std::result::Result<Registration, String>> {
+    use rayon::prelude::*;
+    let first: Vec<std::result::Result<Registration, String>> = places
+        .par_iter()
+        .map(|pl| match unregistrable(query, *pl, &p.rules) {
+            Some(why) => Err(why),
+            None => Ok(register(query, pl.expect("registrable"), p)),
+        })
+        .collect();
+    if p.retry_offsets_m.is_empty() || first.iter().any(|r| r.as_ref().is_ok_and(|r| r.verified)) {
+        return first;
+    }
+    places
+        .par_iter()
+        .zip(first)
+        .map(|(pl, r)| match (r, pl) {
+            (Ok(r), Some(place)) => {
+                let yaws = yaw_guesses(query, place, p.yaw_hypotheses);
+                let guesses: Vec<Iso> = p
+                    .retry_offsets_m
+                    .iter()
+                    .flat_map(|&x| yaws.iter().map(move |&y| se3::translation(x, 0.0, 0.0) * se3::yaw(y)))
+                    .collect();
+                let again = register_from(query, place, &guesses, p);
+                Ok(if again.verified { again } else { r })
+            }
+            (r, _) => r,
+        })
+        .collect()
+}
+
 /// Registers `query` onto `place` (see the module documentation) and verifies the result.
 pub fn register(query: &Query, place: &Place, p: &PoseParams) -> Registration {
     let guesses: Vec<Iso> = yaw_guesses(query, place, p.yaw_hypotheses).into_iter().map(se3::yaw).collect();
@@ -239,6 +302,7 @@ pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PosePara
     }
     let (init, guess_fitness, mut coarse) = best.expect("at least one guess");
     let yaw = init.rotation.euler_angles().2;
+    let guess_offset_m = init.translation.vector.x;
     let iterations = coarse.iterations;
     coarse = icp::align(&query.coarse, &place.target, coarse.transform, &stage(p.icp.stages.clone()));
     coarse.iterations += iterations;
@@ -293,6 +357,7 @@ pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PosePara
         relative: r.transform,
         yaw_guess_deg: yaw.to_degrees(),
         guess_fitness,
+        guess_offset_m,
         coarse_fitness,
         fitness,
         rmse: r.rmse,

@@ -29,6 +29,11 @@ pub fn yaw(yaw: f64) -> Iso {
     Iso::from_parts(Translation3::identity(), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw))
 }
 
+/// A translation by `(x, y, z)` metres.
+pub fn translation(x: f64, y: f64, z: f64) -> Iso {
+    Iso::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
+}
+
 /// `exp` of a twist `(w, v)`: rotation by the axis-angle `w`, then translation `v` (a
 /// first-order split, exact in the limit of the small steps the solver takes).
 pub fn exp(xi: &Vector6<f64>) -> Iso {
