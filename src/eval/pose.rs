@@ -106,7 +106,8 @@ pub struct PoseReport {
     /// geometry and every candidate's registration, with the places already prepared (cached).
     /// The map's own queries.
     pub pose_ms_median: Option<f64>,
-    /// The same for the queries from another city (none verifies: each takes the second pass).
+    /// The same for the queries from another city (none should verify: with the second pass
+    /// each takes it).
     pub foreign_pose_ms_median: Option<f64>,
 }
 
@@ -138,15 +139,15 @@ pub fn file_geometry(
     max_range: f32,
     sensor: &crate::scan::SensorProfile,
 ) -> Result<Geometry> {
-    Ok(scan_geometry(decode_file(path, limits)?, p, max_range, sensor))
+    Ok(scan_geometry(&decode_file(path, limits)?, p, max_range, sensor))
 }
 
 /// A decoded scan's geometry.
-fn scan_geometry(scan: Decoded, p: &PoseParams, max_range: f32, sensor: &crate::scan::SensorProfile) -> Geometry {
+fn scan_geometry(scan: &Decoded, p: &PoseParams, max_range: f32, sensor: &crate::scan::SensorProfile) -> Geometry {
     let gp = pose::GeometryParams { max_range: p.geometry.max_range.min(max_range), ..p.geometry };
     match scan {
-        Decoded::Cloud(c) => Geometry::from_cloud(&c, &gp),
-        Decoded::Image(img) => Geometry::from_range_image(&img, sensor, &gp),
+        Decoded::Cloud(c) => Geometry::from_cloud(c, &gp),
+        Decoded::Image(img) => Geometry::from_range_image(img, sensor, &gp),
     }
 }
 
@@ -205,7 +206,7 @@ pub fn localize_queries(
             let scan = decode_file(&f.path, db.limits)?;
             let stage = || {
                 let t = std::time::Instant::now();
-                let qg = scan_geometry(scan.clone(), db.params, db.max_range, sensor);
+                let qg = scan_geometry(&scan, db.params, db.max_range, sensor);
                 let q = Query::new(&qg, db.params);
                 let refs: Vec<Option<&Place>> = places.iter().map(|p| p.as_deref()).collect();
                 let regs: Vec<Option<Registration>> =
