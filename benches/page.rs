@@ -8,12 +8,11 @@
 //!
 //! `cargo bench --bench page` (needs /usr/bin/chromium, or OVERLAPD_CHROMIUM).
 
+#[path = "../tests/common/cdp.rs"]
+mod cdp;
 #[path = "../tests/common/server.rs"]
 mod server;
 
-use chromiumoxide::browser::{Browser, BrowserConfig};
-use chromiumoxide::cdp::browser_protocol::input::{DispatchMouseEventParams, DispatchMouseEventType, MouseButton};
-use futures_util::StreamExt;
 use overlapd::store::{NewPlace, PlaceMeta, StoreSpec};
 use std::time::{Duration, Instant};
 
@@ -26,7 +25,7 @@ fn unit(i: u64) -> Vec<f32> {
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() {
     let n: usize = std::env::var("OVERLAPD_BENCH_PLACES").ok().and_then(|v| v.parse().ok()).unwrap_or(1_000_000);
-    let exe = std::env::var_os("OVERLAPD_CHROMIUM").unwrap_or_else(|| "/usr/bin/chromium".into());
+    cdp::executable();
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     let t = Instant::now();
@@ -66,42 +65,22 @@ async fn main() {
     }
     let written_s = t.elapsed().as_secs_f64();
     let s = server::Server::start(&data, &[]);
-    let cfg = BrowserConfig::builder()
-        .chrome_executable(exe)
-        .no_sandbox()
-        .new_headless_mode()
-        .user_data_dir(tmp.path().join("profile"))
-        .window_size(1280, 800)
-        .viewport(None)
-        .args([
-            "--disable-gpu",
-            "--enable-unsafe-swiftshader",
-            "--use-angle=swiftshader",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
-        ])
-        .build()
-        .unwrap();
-    let (mut browser, mut handler) = Browser::launch(cfg).await.unwrap();
-    let events = tokio::spawn(async move { while handler.next().await.is_some() {} });
-    let page = browser.new_page("about:blank").await.unwrap();
+    let mut page = cdp::Browser::launch(&tmp.path().join("profile"));
     let url = format!("http://{}/#map=fleet", s.http);
     let mut loads = Vec::new();
     for i in 0..3 {
-        page.goto("about:blank").await.unwrap();
+        page.goto("about:blank");
         let t = Instant::now();
         // the navigation is not awaited: its load event may come after the places are drawn
         let _ = i;
-        let _ = page.evaluate(format!("location.href = {url:?}; 0")).await;
+        let _ = page.try_eval(&format!("location.href = {url:?}; 0"));
         loop {
             // while the page navigates its context comes and goes: an error is "not yet"
-            let v: String =
-                match page.evaluate("(s => (s && s.dataset.drawn) || '')(document.getElementById('status'))").await {
-                    Ok(r) => r.into_value().unwrap_or_default(),
-                    Err(_) => String::new(),
-                };
+            let v = page
+                .try_eval("(s => (s && s.dataset.drawn) || '')(document.getElementById('status'))")
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default();
             if v == n.to_string() {
                 break;
             }
@@ -112,40 +91,24 @@ async fn main() {
     }
     loads.sort_by(f64::total_cmp);
     // a pan: frame times while the mouse drags for 2 s
-    page.evaluate("window.__frames = []; (function f(t) { window.__frames.push(t); if (window.__frames.length < 100000) requestAnimationFrame(f); })(performance.now()); 0")
-        .await
-        .unwrap();
-    let mouse = |kind: DispatchMouseEventType, x: f64, y: f64| {
-        DispatchMouseEventParams::builder()
-            .r#type(kind)
-            .x(x)
-            .y(y)
-            .button(MouseButton::Left)
-            .click_count(1)
-            .build()
-            .unwrap()
-    };
-    page.execute(mouse(DispatchMouseEventType::MousePressed, 400.0, 400.0)).await.unwrap();
+    page.eval("window.__frames = []; (function f(t) { window.__frames.push(t); if (window.__frames.length < 100000) requestAnimationFrame(f); })(performance.now()); 0");
+    page.mouse("mousePressed", 400.0, 400.0, "left");
     let t = Instant::now();
     let mut k = 0.0;
     while t.elapsed() < Duration::from_secs(2) {
         k += 1.0;
-        page.execute(mouse(DispatchMouseEventType::MouseMoved, 400.0 + (k * 7.0) % 300.0, 400.0 + (k * 3.0) % 200.0))
-            .await
-            .unwrap();
+        page.mouse("mouseMoved", 400.0 + (k * 7.0) % 300.0, 400.0 + (k * 3.0) % 200.0, "left");
         tokio::time::sleep(Duration::from_millis(16)).await;
     }
-    page.execute(mouse(DispatchMouseEventType::MouseReleased, 400.0, 400.0)).await.unwrap();
+    page.mouse("mouseReleased", 400.0, 400.0, "left");
     let released = Instant::now();
-    let frames: Vec<f64> = page.evaluate("window.__frames").await.unwrap().into_value().unwrap();
+    let frames: Vec<f64> = serde_json::from_value(page.eval("window.__frames")).unwrap();
     // then every place drawn again where the pan left the view
     loop {
         let settled = page
-            .evaluate("(s => !document.getElementById('gl').style.transform && s.drawn && s.drawn.cx === s.cx && s.drawn.cy === s.cy)(overlapd.state)")
-            .await
+            .try_eval("(s => !document.getElementById('gl').style.transform && s.drawn && s.drawn.cx === s.cx && s.drawn.cy === s.cy)(overlapd.state)")
             .ok()
-            .and_then(|v| v.into_value::<bool>().ok())
-            .unwrap_or(false);
+            == Some(serde_json::Value::Bool(true));
         if settled {
             break;
         }
@@ -169,8 +132,6 @@ async fn main() {
             "release_to_redrawn_ms": settle_ms,
         })
     );
-    browser.close().await.unwrap();
-    let _ = browser.wait().await;
-    events.abort();
+    page.close();
     s.stop();
 }

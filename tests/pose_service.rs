@@ -94,6 +94,10 @@ fn a_localize_with_pose_is_verified_near_the_truth_and_survives_a_kill() {
             if c["verified"] == false {
                 assert!(c["reason"].is_string(), "{c}");
             }
+            // without --pose-retry every registration starts at the place's own position
+            if c["registration"].is_object() {
+                assert_eq!(c["registration"]["guess_offset_m"], 0.0, "{c}");
+            }
         }
         // candidates beyond --pose-candidates (5) are not registered and say so
         assert!(cands[5..]
@@ -138,6 +142,7 @@ fn a_localize_with_pose_is_verified_near_the_truth_and_survives_a_kill() {
         .arg(&b.frames[near[0]].path));
     let j: Value = serde_json::from_str(&out).unwrap();
     assert!(j["estimate"].is_object() && j["candidates"][0]["registration"].is_object(), "{out}");
+    assert!(j["candidates"][0]["registration"]["guess_offset_m"].is_f64(), "{out}");
     let table = run(overlapd()
         .args(["localize", "--server", &s.grpc_url(), "--map", "city", "--k", "3", "--pose"])
         .arg(&b.frames[near[0]].path));

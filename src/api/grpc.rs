@@ -68,6 +68,7 @@ fn pose_check_pb(p: &crate::engine::PoseCheck) -> pb::PoseCheck {
         iterations: r.map_or(0, |r| r.iterations),
         inliers: r.map_or(0, |r| r.inliers as u32),
         yaw_guess_deg: r.map_or(0.0, |r| r.yaw_guess_deg),
+        guess_offset_m: r.map_or(0.0, |r| r.guess_offset_m),
         constraint: r.map_or(0.0, |r| r.constraint),
         information: r.map(|r| r.information.to_vec()).unwrap_or_default(),
     }

@@ -245,6 +245,9 @@ pub struct RegistrationOut {
     pub inliers: usize,
     /// The relative yaw guess registration started from, degrees.
     pub yaw_guess_deg: f64,
+    /// The guess's translation along the place's heading, metres: 0 unless the second pass
+    /// (`serve --pose-retry`) registered from a guess moved along the road.
+    pub guess_offset_m: f64,
     /// The weakest translation direction's share of the constraint (0 in a corridor, 1/3 at best).
     pub constraint: f64,
     /// 6 x 6 information matrix of `relative_pose`, row-major, order x y z rx ry rz.
@@ -286,6 +289,7 @@ fn registration_out(p: &engine::PoseCheck) -> Option<RegistrationOut> {
         iterations: r.iterations,
         inliers: r.inliers,
         yaw_guess_deg: r.yaw_guess_deg,
+        guess_offset_m: r.guess_offset_m,
         constraint: r.constraint,
         information: r.information.to_vec(),
     })

@@ -252,7 +252,7 @@ pub fn localize(a: LocalizeArgs) -> anyhow::Result<()> {
                         j["verified"] = p.verified.into();
                         j["reason"] = if p.reason.is_empty() { serde_json::Value::Null } else { p.reason.clone().into() };
                         j["registration"] = if p.registered {
-                            serde_json::json!({"estimated_pose": p.pose, "relative_pose": p.relative_pose, "fitness": p.fitness, "rmse": p.rmse, "converged": p.converged, "iterations": p.iterations, "inliers": p.inliers, "yaw_guess_deg": p.yaw_guess_deg, "constraint": p.constraint, "information": p.information})
+                            serde_json::json!({"estimated_pose": p.pose, "relative_pose": p.relative_pose, "fitness": p.fitness, "rmse": p.rmse, "converged": p.converged, "iterations": p.iterations, "inliers": p.inliers, "yaw_guess_deg": p.yaw_guess_deg, "guess_offset_m": p.guess_offset_m, "constraint": p.constraint, "information": p.information})
                         } else {
                             serde_json::Value::Null
                         };
