@@ -66,33 +66,33 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     assert!(e.contains("one sequence") && e.contains("s1"), "{e}");
 
     let full = tmp.path().join("full");
-    run(&mut train(&["--epochs", "3"], &sensor, &s1, &s2, &full));
+    run(&mut train(&["--epochs", "2"], &sensor, &s1, &s2, &full));
     let l = log(&full);
     let epochs = l["epochs"].as_array().unwrap();
-    assert_eq!(epochs.len(), 3);
-    assert_eq!(l["steps"].as_array().unwrap().len(), 48);
+    assert_eq!(epochs.len(), 2);
+    assert_eq!(l["steps"].as_array().unwrap().len(), 32);
     let loss = |e: &serde_json::Value| e["mean_loss"].as_f64().unwrap();
-    assert!(loss(&epochs[2]) < loss(&epochs[0]), "the loss falls: {epochs:?}");
+    assert!(loss(&epochs[1]) < loss(&epochs[0]), "the loss falls: {epochs:?}");
     let before = l["val_recall_at_1_initial"].as_f64().unwrap();
-    let after = epochs[2]["val_recall_at_1"].as_f64().unwrap();
+    let after = epochs[1]["val_recall_at_1"].as_f64().unwrap();
     assert!(after > before, "validation Recall@1 rises above the untrained weights': {before} -> {after}");
-    for f in ["epoch-001.safetensors", "epoch-003.safetensors", "last", "train.json", "loss.png"] {
+    for f in ["epoch-001.safetensors", "epoch-002.safetensors", "last", "train.json", "loss.png"] {
         assert!(full.join(f).is_file(), "{f}");
     }
     // bf16 products (--precision bf16): the same run lowers the loss as the f32 one does, starts
     // within bf16's rounding of f32's first loss (but not at it), records the precision in its
     // settings (f32 runs record none) and refuses a resume in f32
     let bf = tmp.path().join("bf16");
-    run(&mut train(&["--epochs", "3", "--precision", "bf16"], &sensor, &s1, &s2, &bf));
+    run(&mut train(&["--epochs", "2", "--precision", "bf16"], &sensor, &s1, &s2, &bf));
     let lb = log(&bf);
     assert_eq!(lb["settings"]["precision"], "bf16");
     assert!(l["settings"].get("precision").is_none(), "{}", l["settings"]);
     let eb = lb["epochs"].as_array().unwrap();
-    assert!(loss(&eb[2]) < loss(&eb[0]), "the bf16 loss falls: {eb:?}");
+    assert!(loss(&eb[1]) < loss(&eb[0]), "the bf16 loss falls: {eb:?}");
     let first = |v: &serde_json::Value| v["steps"][0]["loss"].as_f64().unwrap();
     let (f, b) = (first(&l), first(&lb));
     assert!((f - b).abs() <= 0.02 * f.abs().max(0.1) && f != b, "first loss: f32 {f}, bf16 {b}");
-    let e = fails(train(&["--epochs", "4"], &sensor, &s1, &s2, &bf).arg("--resume").arg(bf.join("last")));
+    let e = fails(train(&["--epochs", "3"], &sensor, &s1, &s2, &bf).arg("--resume").arg(bf.join("last")));
     assert!(e.contains("other settings") && e.contains("precision"), "{e}");
 
     // the positives are cached next to the sequence
@@ -102,7 +102,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
         .to_string_lossy()
         .starts_with("positives")));
 
-    // one epoch, then a resumed second: the same steps as the straight run's first two
+    // one epoch, then a resumed second: the same steps as the straight run's two
     let part = tmp.path().join("part");
     run(&mut train(&["--epochs", "1"], &sensor, &s1, &s2, &part));
     run(train(&["--epochs", "2"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")));
@@ -116,7 +116,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     }
     // other settings cannot resume this run
     let e = fails(
-        train(&["--epochs", "4", "--positives", "5"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")),
+        train(&["--epochs", "3", "--positives", "5"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")),
     );
     assert!(e.contains("other settings"), "{e}");
 

@@ -70,6 +70,14 @@ impl Browser {
             "--disable-sync",
             "--no-first-run",
             "--no-default-browser-check",
+            // what Puppeteer passes too: no throttling of a page nobody looks at, and shared
+            // memory in the profile's filesystem when a container's /dev/shm is small
+            "--disable-background-timer-throttling",
+            "--disable-backgrounding-occluded-windows",
+            "--disable-renderer-backgrounding",
+            "--disable-dev-shm-usage",
+            "--hide-scrollbars",
+            "--mute-audio",
         ])
         .arg(format!("--user-data-dir={}", profile.display()))
         .arg("about:blank")
