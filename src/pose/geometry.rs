@@ -294,11 +294,8 @@ mod tests {
 
     #[test]
     fn the_table_gives_the_sorted_centroids_bit_for_bit() {
-        let mut seed = 5u64;
-        let mut next = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (seed >> 33) as f32 / (1u64 << 31) as f32 - 0.5
-        };
+        let mut uniform = crate::pose::test_uniform(5);
+        let mut next = || uniform() as f32;
         // clustered and spread points, negative coordinates, voxel boundaries, a filtered
         // iterator; 60 000 points over 150 m fill more voxels than the table starts with, so it
         // grows

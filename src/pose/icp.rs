@@ -370,11 +370,7 @@ mod tests {
 
     #[test]
     fn closed_form_eigenvalues_and_normals_match_nalgebra() {
-        let mut s = 11u64;
-        let mut next = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (s >> 33) as f64 / (1u64 << 31) as f64 - 0.5
-        };
+        let mut next = crate::pose::test_uniform(11);
         for trial in 0..500 {
             // a noisy plane of random orientation, or a random blob
             let n = Vector3::new(next(), next(), next()).normalize();

@@ -408,3 +408,14 @@ pub fn choose(regs: &[Option<&Registration>]) -> Option<usize> {
             .map(|(i, _)| i)
     })
 }
+
+/// A seeded stream of numbers in [-0.5, 0.5) for the pose module's tests (Knuth's MMIX LCG,
+/// its top 31 bits).
+#[cfg(test)]
+pub(crate) fn test_uniform(seed: u64) -> impl FnMut() -> f64 {
+    let mut s = seed;
+    move || {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (s >> 33) as f64 / (1u64 << 31) as f64 - 0.5
+    }
+}
