@@ -1,11 +1,12 @@
 //! Headless Chromium driven over the DevTools protocol on `--remote-debugging-pipe`: the browser
 //! reads commands from its fd 3 and writes answers and events to its fd 4, each a JSON message
 //! ended by a NUL byte (what Puppeteer's `pipe: true` does). One page, one command in flight at
-//! a time, events ignored: what the page's test and benchmark need, without a WebSocket client
+//! a time, the page's events kept only to wait for a load: what the page's test and benchmark need, without a WebSocket client
 //! or a generated protocol crate to compile.
 #![allow(dead_code)]
 
 use serde_json::{json, Value};
+use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Write};
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
 use std::os::unix::process::CommandExt;
@@ -44,7 +45,11 @@ pub struct Browser {
     next_id: u64,
     session: String,
     log: PathBuf,
+    /// The page's events received since the last navigation (at most [`EVENTS_KEPT`]).
+    events: VecDeque<Value>,
 }
+
+const EVENTS_KEPT: usize = 4096;
 
 impl Browser {
     /// Starts headless Chromium with a fresh profile in `profile` (its stderr goes to
@@ -115,12 +120,21 @@ impl Browser {
                 }
             }
         });
-        let mut b =
-            Browser { child, to: std::fs::File::from(to_browser_w), from, next_id: 0, session: String::new(), log };
+        let mut b = Browser {
+            child,
+            to: std::fs::File::from(to_browser_w),
+            from,
+            next_id: 0,
+            session: String::new(),
+            log,
+            events: VecDeque::new(),
+        };
         let target = b.browser_call("Target.createTarget", json!({"url": "about:blank"}));
         let id = target["targetId"].clone();
         let attached = b.browser_call("Target.attachToTarget", json!({"targetId": id, "flatten": true}));
         b.session = attached["sessionId"].as_str().expect("a session id").to_string();
+        // the page's lifecycle events, so that a navigation can wait for its load event
+        b.call("Page.enable", json!({}));
         b
     }
 
@@ -145,7 +159,7 @@ impl Browser {
                         None => Ok(v["result"].clone()),
                     };
                 }
-                Ok(_) => {} // an event, or the answer to nothing this client waits for
+                Ok(v) => self.keep_event(v),
                 Err(RecvTimeoutError::Timeout) => {
                     panic!("{method}: no answer from the browser in {COMMAND_TIMEOUT:?}; its log:\n{}", self.log_tail())
                 }
@@ -153,6 +167,15 @@ impl Browser {
                     panic!("{method}: the browser closed its pipe; its log:\n{}", self.log_tail())
                 }
             }
+        }
+    }
+
+    fn keep_event(&mut self, v: Value) {
+        if v.get("method").is_some() {
+            if self.events.len() == EVENTS_KEPT {
+                self.events.pop_front();
+            }
+            self.events.push_back(v);
         }
     }
 
@@ -175,14 +198,22 @@ impl Browser {
         self.try_call(method, params).unwrap_or_else(|e| panic!("{e}"))
     }
 
-    /// Loads `url` and waits for its document to finish loading.
+    /// Loads `url` and waits for its load event.
     pub fn goto(&mut self, url: &str) {
+        self.events.clear();
         let r = self.call("Page.navigate", json!({"url": url}));
         assert!(r.get("errorText").is_none(), "{url}: {}", r["errorText"]);
-        let t = Instant::now();
-        while self.try_eval("document.readyState").ok() != Some(Value::from("complete")) {
-            assert!(t.elapsed() < COMMAND_TIMEOUT, "{url} did not load in {COMMAND_TIMEOUT:?}");
-            std::thread::sleep(Duration::from_millis(20));
+        let loaded = |v: &Value| v["method"] == "Page.loadEventFired";
+        if self.events.iter().any(loaded) {
+            return;
+        }
+        let deadline = Instant::now() + COMMAND_TIMEOUT;
+        loop {
+            match self.from.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok(v) if loaded(&v) => return,
+                Ok(v) => self.keep_event(v),
+                Err(_) => panic!("{url} did not load in {COMMAND_TIMEOUT:?}; the browser's log:\n{}", self.log_tail()),
+            }
         }
     }
 
