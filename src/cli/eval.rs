@@ -485,11 +485,10 @@ fn pose_eval(
     let pdb = PoseDatabase::new(db, &params, limits, model.preprocess.max_range);
     let sensor = &model.preprocess.sensor;
     let pb = super::common::progress(q.frames.len() as u64, "pose");
-    let (own, records, ms, pairs) = localize_queries(&pdb, q, ranked, sensor, &ep, false, &|| pb.inc(1))?;
+    let (own, records, pairs) = localize_queries(&pdb, q, ranked, sensor, &ep, false, &|| pb.inc(1))?;
     pb.finish_and_clear();
     let mut foreign = Vec::new();
     let mut foreign_records = Vec::new();
-    let mut foreign_ms = Vec::new();
     for dir in &a.foreign_seq {
         let fs = Sequence::open(dir, PoseFrame::Absolute, None)?;
         let mut fq = fs.clone();
@@ -501,11 +500,10 @@ fn pose_eval(
             .map(|h| h.into_iter().map(|h| h.row).collect())
             .collect();
         let pb = super::common::progress(fq.frames.len() as u64, "foreign");
-        let (f, r, m, _) = localize_queries(&pdb, &fq, &ranked, sensor, &ep, true, &|| pb.inc(1))?;
+        let (f, r, _) = localize_queries(&pdb, &fq, &ranked, sensor, &ep, true, &|| pb.inc(1))?;
         pb.finish_and_clear();
         foreign.extend(f);
         foreign_records.extend(r);
-        foreign_ms.extend(m);
     }
     let mut csv = String::from("query_frame,foreign,nearest_place_m,eligible,place_frame,verified,translation_error_m,rotation_error_deg,fitness,pose_ms,reason\n");
     let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.4}"));
@@ -563,7 +561,7 @@ fn pose_eval(
     let p = a.out.join("pairs.json");
     std::fs::write(&p, serde_json::to_vec(&serde_json::json!({ "pairs": pairs }))?)
         .with_context(|| format!("writing {}", p.display()))?;
-    Ok(overlapd::eval::pose::report(&own, &foreign, &ms, &foreign_ms, &ep))
+    Ok(overlapd::eval::pose::report(&own, &foreign, &ep))
 }
 
 fn print_pose(r: &PoseReport, timing_runs: u32) {

@@ -176,9 +176,9 @@ impl<'a> PoseDatabase<'a> {
     }
 }
 
-/// Per-query outcomes, per-candidate registrations, per-query pose-stage milliseconds, and the
-/// eligible queries' pairs with their nearest places.
-pub type Localized = (Vec<QueryPose>, Vec<CandidateRecord>, Vec<f64>, Vec<Pair>);
+/// Per-query outcomes (with their pose-stage milliseconds), per-candidate registrations, and
+/// the eligible queries' pairs with their nearest places.
+pub type Localized = (Vec<QueryPose>, Vec<CandidateRecord>, Vec<Pair>);
 
 /// Localizes each query (`frames` of `queries`, with its ranked database candidates) and scores
 /// it; `foreign` marks queries from another city. Returns per-query outcomes and per-candidate
@@ -196,7 +196,7 @@ pub fn localize_queries(
     if ranked.len() != queries.frames.len() {
         return Err(Error::Internal(format!("{} rankings for {} queries", ranked.len(), queries.frames.len())));
     }
-    let out: Vec<(QueryPose, Vec<CandidateRecord>, f64, Option<Pair>)> = queries
+    let out: Vec<(QueryPose, Vec<CandidateRecord>, Option<Pair>)> = queries
         .frames
         .iter()
         .zip(ranked)
@@ -299,20 +299,18 @@ pub fn localize_queries(
                 _ => None,
             };
             progress();
-            Ok((qp, records, ms, pair))
+            Ok((qp, records, pair))
         })
         .collect::<Result<_>>()?;
     let mut qs = Vec::new();
     let mut recs = Vec::new();
-    let mut ms = Vec::new();
     let mut pairs = Vec::new();
-    for (q, r, t, p) in out {
+    for (q, r, p) in out {
         qs.push(q);
         recs.extend(r);
-        ms.push(t);
         pairs.extend(p);
     }
-    Ok((qs, recs, ms, pairs))
+    Ok((qs, recs, pairs))
 }
 
 fn percentiles(mut v: Vec<f64>) -> Vec<f64> {
@@ -324,13 +322,8 @@ fn percentiles(mut v: Vec<f64>) -> Vec<f64> {
 }
 
 /// The figures of a pose evaluation.
-pub fn report(
-    own: &[QueryPose],
-    foreign: &[QueryPose],
-    own_ms: &[f64],
-    foreign_ms: &[f64],
-    ep: &PoseEvalParams,
-) -> PoseReport {
+pub fn report(own: &[QueryPose], foreign: &[QueryPose], ep: &PoseEvalParams) -> PoseReport {
+    let median_ms = |qs: &[QueryPose]| percentiles(qs.iter().map(|q| q.pose_ms).collect()).first().copied();
     let eligible: Vec<&QueryPose> = own.iter().filter(|q| q.eligible).collect();
     let ok = |q: &QueryPose| {
         q.verified
@@ -357,7 +350,7 @@ pub fn report(
         rotation_error_deg: percentiles(ve.iter().map(|q| q.rotation_error_deg.unwrap()).collect()),
         foreign_queries: foreign.len(),
         foreign_verified: foreign.iter().filter(|q| q.verified).count(),
-        pose_ms_median: percentiles(own_ms.to_vec()).first().copied(),
-        foreign_pose_ms_median: percentiles(foreign_ms.to_vec()).first().copied(),
+        pose_ms_median: median_ms(own),
+        foreign_pose_ms_median: median_ms(foreign),
     }
 }
