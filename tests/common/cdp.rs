@@ -150,21 +150,27 @@ impl Browser {
         if let Err(e) = self.to.write_all(&bytes) {
             panic!("{method}: the browser's pipe is closed ({e}); its log:\n{}", self.log_tail());
         }
+        let v = self.receive(method, |v| v["id"] == id);
+        match v.get("error") {
+            Some(e) => Err(format!("{method}: {}", e["message"].as_str().unwrap_or("error"))),
+            None => Ok(v["result"].clone()),
+        }
+    }
+
+    /// The next message from the browser that `wanted` picks, keeping the events before it;
+    /// panics, naming `what` and showing the browser's log, after [`COMMAND_TIMEOUT`] or when
+    /// the browser closes its pipe.
+    fn receive(&mut self, what: &str, wanted: impl Fn(&Value) -> bool) -> Value {
         let deadline = Instant::now() + COMMAND_TIMEOUT;
         loop {
             match self.from.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-                Ok(v) if v["id"] == id => {
-                    return match v.get("error") {
-                        Some(e) => Err(format!("{method}: {}", e["message"].as_str().unwrap_or("error"))),
-                        None => Ok(v["result"].clone()),
-                    };
-                }
+                Ok(v) if wanted(&v) => return v,
                 Ok(v) => self.keep_event(v),
                 Err(RecvTimeoutError::Timeout) => {
-                    panic!("{method}: no answer from the browser in {COMMAND_TIMEOUT:?}; its log:\n{}", self.log_tail())
+                    panic!("{what}: no answer from the browser in {COMMAND_TIMEOUT:?}; its log:\n{}", self.log_tail())
                 }
                 Err(RecvTimeoutError::Disconnected) => {
-                    panic!("{method}: the browser closed its pipe; its log:\n{}", self.log_tail())
+                    panic!("{what}: the browser closed its pipe; its log:\n{}", self.log_tail())
                 }
             }
         }
@@ -204,16 +210,8 @@ impl Browser {
         let r = self.call("Page.navigate", json!({"url": url}));
         assert!(r.get("errorText").is_none(), "{url}: {}", r["errorText"]);
         let loaded = |v: &Value| v["method"] == "Page.loadEventFired";
-        if self.events.iter().any(loaded) {
-            return;
-        }
-        let deadline = Instant::now() + COMMAND_TIMEOUT;
-        loop {
-            match self.from.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-                Ok(v) if loaded(&v) => return,
-                Ok(v) => self.keep_event(v),
-                Err(_) => panic!("{url} did not load in {COMMAND_TIMEOUT:?}; the browser's log:\n{}", self.log_tail()),
-            }
+        if !self.events.iter().any(loaded) {
+            self.receive(&format!("{url}: its load event"), loaded);
         }
     }
 
