@@ -3,7 +3,7 @@
 //! and checkpoint weights, both variants and batches; and the fingerprint keeps the two apart.
 //! On every CPU: natively where it has AVX512-BF16, emulated elsewhere (the same sums).
 
-mod common;
+use crate::common;
 use common::*;
 use overlapd::model::{Model, Precision, WeightsSpec, Workspace};
 use overlapd::scan::{Preprocess, SensorProfile};

@@ -3,7 +3,7 @@
 //! batch-hard training on the two sessions as one group, resumed exactly; and the training recipe
 //! (`overlapd train --recipe models/city-kitti64.toml`) at a smoke test's size.
 
-mod common;
+use crate::common;
 use common::*;
 use overlapd::eval::dataset::{planar_distance, PoseFrame, Sequence};
 use std::path::{Path, PathBuf};

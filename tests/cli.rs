@@ -1,6 +1,6 @@
 //! The `overlapd` binary's project / describe / bench commands, run as a user runs them.
 
-mod common;
+use crate::common;
 use common::*;
 use std::path::Path;
 

@@ -1,7 +1,7 @@
 //! End to end: simulate a drive with a reverse revisit, evaluate loop closure with random
 //! weights, and compare with a control whose descriptors are shuffled (what chance gives).
 
-mod common;
+use crate::common;
 use common::*;
 use std::path::Path;
 

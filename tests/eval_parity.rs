@@ -1,6 +1,6 @@
 //! Overlap ground truth and the paper's metrics against the reference's own outputs.
 
-mod common;
+use crate::common;
 use common::*;
 use overlapd::eval::dataset::{PoseFrame, Sequence};
 use overlapd::eval::metrics::{loop_closure, Candidates};

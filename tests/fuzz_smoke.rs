@@ -3,7 +3,7 @@
 //! fixed number of mutations of each, through the same entry points `cargo fuzz` runs
 //! (`overlapd::fuzzing`). A panic fails the test; so does one input taking more than 2 s.
 
-mod common;
+use crate::common;
 use common::*;
 use overlapd::fuzzing;
 use std::io::{Read, Write};

@@ -2,7 +2,7 @@
 //! more: it is a function of the set of columns (permuting them, or repeating every one, leaves
 //! it unchanged), which is what lets training look at a subset of them (`train --keep-columns`).
 
-mod common;
+use crate::common;
 use overlapd::model::{Model, Network, Variant, Weights, WeightsSpec, Workspace, DESC_DIM};
 use overlapd::scan::{Preprocess, RangeImage, SensorProfile};
 use proptest::prelude::*;

@@ -1,7 +1,7 @@
 //! Descriptors and activations against the reference model's outputs in ../shared/golden, with
 //! random:SEED weights and with the real torch.save checkpoint.
 
-mod common;
+use crate::common;
 use common::*;
 use overlapd::model::{weights::random_tensor, Model, Variant, Weights, WeightsSpec, Workspace, DESC_DIM};
 use overlapd::scan::{Preprocess, SensorProfile};

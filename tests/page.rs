@@ -8,7 +8,7 @@
 
 #[path = "common/cdp.rs"]
 mod cdp;
-mod common;
+use crate::common;
 
 use cdp::Browser;
 use common::server::Server;

@@ -3,7 +3,7 @@
 //! pairs of scans against small_gicp's registration of them, and the cases that must not verify
 //! (a corridor, too few points, no geometry).
 
-mod common;
+use crate::common;
 
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use overlapd::pose::{self, se3, Geometry, Iso, Place, PoseParams, Query};

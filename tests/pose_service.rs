@@ -4,7 +4,7 @@
 //! keeps no geometry says so per candidate, descriptors uploaded with a cloud give loop
 //! closures (JSON and g2o) over REST and the CLI, and `overlapd localize --pose` prints the estimate.
 
-mod common;
+use crate::common;
 
 use common::server::Server;
 use common::{fails, golden_dir, overlapd, run, scan_path};

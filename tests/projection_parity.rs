@@ -1,6 +1,6 @@
 //! Range projection and png8 against the reference's own images in ../shared/golden.
 
-mod common;
+use crate::common;
 use common::*;
 use overlapd::scan::{self, DecodeLimits, Decoded, Preprocess, SensorProfile};
 

@@ -2,7 +2,7 @@
 //! with no flag naming weights (the shipped model), the first drive ingested, scans of the second
 //! localized: the right place comes back, and with `--pose` a verified pose where the scan was.
 
-mod common;
+use crate::common;
 use common::server::Server;
 use common::*;
 use overlapd::eval::dataset::{planar_distance, PoseFrame, Sequence};

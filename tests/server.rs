@@ -1,7 +1,7 @@
 //! The real `overlapd serve` binary on ephemeral loopback ports, on a temporary sled directory
 //! and on a throw-away PostgreSQL cluster (every test runs on both), driven by curl-like HTTP, the tonic client, the ingest/localize CLIs and grpcurl.
 
-mod common;
+use crate::common;
 use common::server::{Backend, Server};
 use common::*;
 use overlapd::api::pb;

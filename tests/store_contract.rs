@@ -3,7 +3,7 @@
 //! snapshot at load, and (PostgreSQL) the change feed paged by a small limit and seen from a
 //! second connection as another node sees it.
 
-mod common;
+use crate::common;
 use common::server::pg::Postgres;
 use common::unit;
 use overlapd::error::Error;

@@ -2,7 +2,7 @@
 //! second, check that the loss falls and validation Recall@1 rises above the untrained weights',
 //! that a resumed run continues where the first stopped, and that bad input is refused early.
 
-mod common;
+use crate::common;
 use common::*;
 use std::path::Path;
 use std::process::Command;
@@ -79,20 +79,27 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     for f in ["epoch-001.safetensors", "epoch-002.safetensors", "last", "train.json", "loss.png"] {
         assert!(full.join(f).is_file(), "{f}");
     }
-    // bf16 products (--precision bf16): the same run lowers the loss as the f32 one does, starts
-    // within bf16's rounding of f32's first loss (but not at it), records the precision in its
-    // settings (f32 runs record none) and refuses a resume in f32
+    // bf16 products (--precision bf16): an epoch of the same run follows the f32 one step by
+    // step within bf16's rounding (but not at f32's first loss exactly) and raises validation
+    // Recall@1 as it does, records the precision in its settings (f32 runs record none) and
+    // refuses a resume in f32
     let bf = tmp.path().join("bf16");
-    run(&mut train(&["--epochs", "2", "--precision", "bf16"], &sensor, &s1, &s2, &bf));
+    run(&mut train(&["--epochs", "1", "--precision", "bf16"], &sensor, &s1, &s2, &bf));
     let lb = log(&bf);
     assert_eq!(lb["settings"]["precision"], "bf16");
     assert!(l["settings"].get("precision").is_none(), "{}", l["settings"]);
-    let eb = lb["epochs"].as_array().unwrap();
-    assert!(loss(&eb[1]) < loss(&eb[0]), "the bf16 loss falls: {eb:?}");
-    let first = |v: &serde_json::Value| v["steps"][0]["loss"].as_f64().unwrap();
-    let (f, b) = (first(&l), first(&lb));
-    assert!((f - b).abs() <= 0.02 * f.abs().max(0.1) && f != b, "first loss: f32 {f}, bf16 {b}");
-    let e = fails(train(&["--epochs", "3"], &sensor, &s1, &s2, &bf).arg("--resume").arg(bf.join("last")));
+    let step_losses = |v: &serde_json::Value| -> Vec<f64> {
+        v["steps"].as_array().unwrap().iter().map(|s| s["loss"].as_f64().unwrap()).collect()
+    };
+    let (f, b) = (step_losses(&l), step_losses(&lb));
+    assert_eq!(b.len(), 16);
+    for (i, (x, y)) in f.iter().zip(&b).enumerate() {
+        assert!((x - y).abs() <= 0.01 * x.abs().max(0.1), "step {i}: f32 {x}, bf16 {y}");
+    }
+    assert_ne!(f[0], b[0], "bf16 products round: not f32's first loss");
+    let bf_after = lb["epochs"][0]["val_recall_at_1"].as_f64().unwrap();
+    assert!(bf_after > before, "bf16 raises validation Recall@1 too: {before} -> {bf_after}");
+    let e = fails(train(&["--epochs", "2"], &sensor, &s1, &s2, &bf).arg("--resume").arg(bf.join("last")));
     assert!(e.contains("other settings") && e.contains("precision"), "{e}");
 
     // the positives are cached next to the sequence
@@ -106,10 +113,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     let part = tmp.path().join("part");
     run(&mut train(&["--epochs", "1"], &sensor, &s1, &s2, &part));
     run(train(&["--epochs", "2"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")));
-    let steps = |v: &serde_json::Value| -> Vec<f64> {
-        v["steps"].as_array().unwrap().iter().map(|s| s["loss"].as_f64().unwrap()).collect()
-    };
-    let (a, b) = (steps(&log(&full)), steps(&log(&part)));
+    let (a, b) = (step_losses(&log(&full)), step_losses(&log(&part)));
     assert_eq!(b.len(), 32);
     for (i, (x, y)) in a.iter().zip(&b).enumerate() {
         assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "step {i}: {x} straight, {y} resumed");
@@ -137,7 +141,8 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     let shared = tmp.path().join("shared");
     let mut c = overlapd();
     c.arg("train").arg("--train").arg(&s1).arg(&s2).arg("--shared-frame").arg("--sensor").arg(&sensor);
-    run(c.arg("--out").arg(&shared).args(["--max-tuples", "2", "--epochs", "1"]));
+    // (positives within 10 m, not the default 30: a third of the overlaps to compute)
+    run(c.arg("--out").arg(&shared).args(["--max-tuples", "2", "--epochs", "1", "--gt-radius", "10"]));
     assert_eq!(log(&shared)["settings"]["shared_frame"], true);
     for dir in [&s1, &s2] {
         let cache = std::fs::read_dir(dir.join("overlapd-gt"))

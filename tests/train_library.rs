@@ -2,7 +2,7 @@
 //! the kept weights, the log with the recipe's hash and overrides), resumes, stops on its flag,
 //! and refuses bad recipes by name.
 
-mod common;
+use crate::common;
 use overlapd::model::{Variant, Weights, WeightsSpec};
 use overlapd::train::recipe::{self, Loaded};
 use overlapd::train::{self, Ending, Silent};

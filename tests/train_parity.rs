@@ -1,7 +1,7 @@
 //! Training parity with the reference (`../shared/golden/train.safetensors`): the loss, every
 //! gradient, and one Adam step.
 
-mod common;
+use crate::common;
 use common::*;
 use overlapd::model::tape::Tape;
 use overlapd::model::{Network, Variant, Weights, Workspace, DESC_DIM};

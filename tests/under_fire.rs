@@ -2,7 +2,7 @@
 //! streams together may hold, gzip that inflates, stalled streams, streams that switch maps.
 //! Peak memory is the server's own `VmHWM` from /proc.
 
-mod common;
+use crate::common;
 use common::server::{Backend, Server};
 use common::*;
 use overlapd::api::pb;

@@ -411,7 +411,11 @@ pub fn train(
         }
         let losses: Vec<f64> = log.steps.iter().filter(|s| s.epoch == epoch).map(|s| s.loss).collect();
         let mean_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
-        let val_recall_at_1 = val.as_ref().map(|v| v.recall_at_1(&trainer.net));
+        // the epoch's last step may just have been validated (--val-every): the same weights
+        let val_recall_at_1 = val.as_ref().map(|v| match log.val.last().filter(|l| l.step == trainer.adam.step) {
+            Some(l) => l.recall_at_1,
+            None => v.recall_at_1(&trainer.net),
+        });
         let e = EpochLog {
             epoch,
             mean_loss,
