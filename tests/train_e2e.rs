@@ -11,9 +11,13 @@ fn log(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("train.json")).unwrap()).unwrap()
 }
 
-fn train(args: &[&str], sensor: &Path, train: &Path, val: &Path, out: &Path) -> Command {
+/// `overlapd train` on `train` with the test's settings, validated on `val` when given.
+fn train(args: &[&str], sensor: &Path, train: &Path, val: Option<&Path>, out: &Path) -> Command {
     let mut c = overlapd();
-    c.arg("train").arg("--train").arg(train).arg("--val").arg(val).arg("--sensor").arg(sensor).arg("--out").arg(out);
+    c.arg("train").arg("--train").arg(train).arg("--sensor").arg(sensor).arg("--out").arg(out);
+    if let Some(val) = val {
+        c.arg("--val").arg(val);
+    }
     c.args(["--max-tuples", "16", "--lr", "1e-4", "--seed", "2"]).args(args);
     c
 }
@@ -48,10 +52,15 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     // bad input, refused before any work
     let no_poses = tmp.path().join("no-poses");
     std::fs::create_dir_all(no_poses.join("velodyne")).unwrap();
-    let e = fails(train(&[], &sensor, &no_poses, &s2, &tmp.path().join("x")).args(["--epochs", "1"]));
+    let e = fails(train(&[], &sensor, &no_poses, Some(&s2), &tmp.path().join("x")).args(["--epochs", "1"]));
     assert!(e.contains("poses"), "{e}");
-    let e =
-        fails(&mut train(&["--init", "random:7:kitti64", "--epochs", "1"], &sensor, &s1, &s2, &tmp.path().join("x")));
+    let e = fails(&mut train(
+        &["--init", "random:7:kitti64", "--epochs", "1"],
+        &sensor,
+        &s1,
+        Some(&s2),
+        &tmp.path().join("x"),
+    ));
     assert!(e.contains("kitti64") && e.contains("32 rows"), "{e}");
     let e = fails(
         overlapd()
@@ -66,7 +75,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     assert!(e.contains("one sequence") && e.contains("s1"), "{e}");
 
     let full = tmp.path().join("full");
-    run(&mut train(&["--epochs", "2"], &sensor, &s1, &s2, &full));
+    run(&mut train(&["--epochs", "2"], &sensor, &s1, Some(&s2), &full));
     let l = log(&full);
     let epochs = l["epochs"].as_array().unwrap();
     assert_eq!(epochs.len(), 2);
@@ -84,7 +93,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     // Recall@1 as it does, records the precision in its settings (f32 runs record none) and
     // refuses a resume in f32
     let bf = tmp.path().join("bf16");
-    run(&mut train(&["--epochs", "1", "--precision", "bf16"], &sensor, &s1, &s2, &bf));
+    run(&mut train(&["--epochs", "1", "--precision", "bf16"], &sensor, &s1, Some(&s2), &bf));
     let lb = log(&bf);
     assert_eq!(lb["settings"]["precision"], "bf16");
     assert!(l["settings"].get("precision").is_none(), "{}", l["settings"]);
@@ -99,7 +108,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     assert_ne!(f[0], b[0], "bf16 products round: not f32's first loss");
     let bf_after = lb["epochs"][0]["val_recall_at_1"].as_f64().unwrap();
     assert!(bf_after > before, "bf16 raises validation Recall@1 too: {before} -> {bf_after}");
-    let e = fails(train(&["--epochs", "2"], &sensor, &s1, &s2, &bf).arg("--resume").arg(bf.join("last")));
+    let e = fails(train(&["--epochs", "2"], &sensor, &s1, Some(&s2), &bf).arg("--resume").arg(bf.join("last")));
     assert!(e.contains("other settings") && e.contains("precision"), "{e}");
 
     // the positives are cached next to the sequence
@@ -109,10 +118,11 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
         .to_string_lossy()
         .starts_with("positives")));
 
-    // one epoch, then a resumed second: the same steps as the straight run's two
+    // one epoch, then a resumed second, neither validated: the same steps as the straight
+    // run's two (so validating does not touch the run either)
     let part = tmp.path().join("part");
-    run(&mut train(&["--epochs", "1"], &sensor, &s1, &s2, &part));
-    run(train(&["--epochs", "2"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")));
+    run(&mut train(&["--epochs", "1"], &sensor, &s1, None, &part));
+    run(train(&["--epochs", "2"], &sensor, &s1, None, &part).arg("--resume").arg(part.join("last")));
     let (a, b) = (step_losses(&log(&full)), step_losses(&log(&part)));
     assert_eq!(b.len(), 32);
     for (i, (x, y)) in a.iter().zip(&b).enumerate() {
@@ -120,7 +130,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     }
     // other settings cannot resume this run
     let e = fails(
-        train(&["--epochs", "3", "--positives", "5"], &sensor, &s1, &s2, &part).arg("--resume").arg(part.join("last")),
+        train(&["--epochs", "3", "--positives", "5"], &sensor, &s1, None, &part).arg("--resume").arg(part.join("last")),
     );
     assert!(e.contains("other settings"), "{e}");
 
