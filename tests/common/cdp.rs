@@ -1,12 +1,11 @@
 //! Headless Chromium driven over the DevTools protocol on `--remote-debugging-pipe`: the browser
 //! reads commands from its fd 3 and writes answers and events to its fd 4, each a JSON message
 //! ended by a NUL byte (what Puppeteer's `pipe: true` does). One page, one command in flight at
-//! a time, the page's events kept only to wait for a load: what the page's test and benchmark need, without a WebSocket client
-//! or a generated protocol crate to compile.
+//! a time, of the page's events only its load event noted: what the page's test and benchmark
+//! need, without a WebSocket client or a generated protocol crate to compile.
 #![allow(dead_code)]
 
 use serde_json::{json, Value};
-use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Write};
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
 use std::os::unix::process::CommandExt;
@@ -17,6 +16,11 @@ use std::time::{Duration, Instant};
 
 /// How long one command may take before the browser is taken to be stuck.
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// The page's load event (sent with `Page.enable`).
+fn is_load(v: &Value) -> bool {
+    v["method"] == "Page.loadEventFired"
+}
 
 /// The browser: Debian's `/usr/bin/chromium`, or `OVERLAPD_CHROMIUM`.
 pub fn executable() -> PathBuf {
@@ -45,11 +49,9 @@ pub struct Browser {
     next_id: u64,
     session: String,
     log: PathBuf,
-    /// The page's events received since the last navigation (at most [`EVENTS_KEPT`]).
-    events: VecDeque<Value>,
+    /// Whether the page's load event arrived since the last navigation.
+    loaded: bool,
 }
-
-const EVENTS_KEPT: usize = 4096;
 
 impl Browser {
     /// Starts headless Chromium with a fresh profile in `profile` (its stderr goes to
@@ -127,7 +129,7 @@ impl Browser {
             next_id: 0,
             session: String::new(),
             log,
-            events: VecDeque::new(),
+            loaded: false,
         };
         let target = b.browser_call("Target.createTarget", json!({"url": "about:blank"}));
         let id = target["targetId"].clone();
@@ -157,7 +159,7 @@ impl Browser {
         }
     }
 
-    /// The next message from the browser that `wanted` picks, keeping the events before it;
+    /// The next message from the browser that `wanted` picks, noting a load event before it;
     /// panics, naming `what` and showing the browser's log, after [`COMMAND_TIMEOUT`] or when
     /// the browser closes its pipe.
     fn receive(&mut self, what: &str, wanted: impl Fn(&Value) -> bool) -> Value {
@@ -165,7 +167,7 @@ impl Browser {
         loop {
             match self.from.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
                 Ok(v) if wanted(&v) => return v,
-                Ok(v) => self.keep_event(v),
+                Ok(v) => self.loaded |= is_load(&v),
                 Err(RecvTimeoutError::Timeout) => {
                     panic!("{what}: no answer from the browser in {COMMAND_TIMEOUT:?}; its log:\n{}", self.log_tail())
                 }
@@ -173,15 +175,6 @@ impl Browser {
                     panic!("{what}: the browser closed its pipe; its log:\n{}", self.log_tail())
                 }
             }
-        }
-    }
-
-    fn keep_event(&mut self, v: Value) {
-        if v.get("method").is_some() {
-            if self.events.len() == EVENTS_KEPT {
-                self.events.pop_front();
-            }
-            self.events.push_back(v);
         }
     }
 
@@ -206,12 +199,11 @@ impl Browser {
 
     /// Loads `url` and waits for its load event.
     pub fn goto(&mut self, url: &str) {
-        self.events.clear();
+        self.loaded = false;
         let r = self.call("Page.navigate", json!({"url": url}));
         assert!(r.get("errorText").is_none(), "{url}: {}", r["errorText"]);
-        let loaded = |v: &Value| v["method"] == "Page.loadEventFired";
-        if !self.events.iter().any(loaded) {
-            self.receive(&format!("{url}: its load event"), loaded);
+        if !self.loaded {
+            self.receive(&format!("{url}: its load event"), is_load);
         }
     }
 
