@@ -77,6 +77,11 @@ pub struct TrainLog {
 }
 
 impl TrainLog {
+    /// The validation Recall@1 of optimizer step `step`, when the last validation was of it.
+    pub fn validated_at(&self, step: u64) -> Option<f64> {
+        self.val.last().filter(|l| l.step == step).map(|l| l.recall_at_1)
+    }
+
     /// Reads `dir/train.json` (none or unreadable: an empty log).
     pub fn read(dir: &Path) -> TrainLog {
         std::fs::read_to_string(dir.join("train.json"))

@@ -398,7 +398,7 @@ pub fn train(
             Some(_) => {
                 // the last weights are validated too (with --lr-decay they are the most annealed),
                 // so a recipe choosing the best validated checkpoint can choose them
-                if let Some(v) = val.as_ref().filter(|_| log.val.last().is_none_or(|l| l.step != trainer.adam.step)) {
+                if let Some(v) = val.as_ref().filter(|_| log.validated_at(trainer.adam.step).is_none()) {
                     let row = validate(&trainer, v, epoch, pos.tuple);
                     progress.line(&row.line());
                     log.val.push(row);
@@ -412,10 +412,8 @@ pub fn train(
         let losses: Vec<f64> = log.steps.iter().filter(|s| s.epoch == epoch).map(|s| s.loss).collect();
         let mean_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
         // the epoch's last step may just have been validated (--val-every): the same weights
-        let val_recall_at_1 = val.as_ref().map(|v| match log.val.last().filter(|l| l.step == trainer.adam.step) {
-            Some(l) => l.recall_at_1,
-            None => v.recall_at_1(&trainer.net),
-        });
+        let val_recall_at_1 =
+            val.as_ref().map(|v| log.validated_at(trainer.adam.step).unwrap_or_else(|| v.recall_at_1(&trainer.net)));
         let e = EpochLog {
             epoch,
             mean_loss,
