@@ -1,13 +1,18 @@
 //! A voxel hash of points for the bounded nearest-neighbour searches of registration: the points
 //! grouped by a cubic cell, the occupied cells in an open-addressing table. The nearest point
-//! within `d` of a query lies in the cells that the cube of half-edge `d` around it touches: at
-//! most 8 when `d` does not exceed the cell edge, which is how the registration uses it. The
-//! answer is exact (the distance a k-d tree finds), only bounded.
+//! within `d` of a query lies in the cells that the cube of half-edge `d` around it touches: up to
+//! 8 when `d` is at most half the cell edge, up to 27 when it is at most the edge (the
+//! registration's longest searches). A search looks in the query's own cell first and skips every
+//! other cell farther away than the nearest point found so far, so that most searches that find
+//! a near neighbour look in a few cells. The answer is exact (the distance a k-d tree finds),
+//! only bounded.
 
 /// Cell coordinates are kept within this magnitude (a key holds 21 bits an axis); a query whose
 /// cube leaves it finds nothing there.
 const COORD_LIMIT: i64 = (1 << 20) - 2;
 const EMPTY: u64 = u64::MAX;
+/// Cells an axis a pruned search handles (a wider cube is searched whole).
+const SPAN: usize = 8;
 
 #[derive(Clone, Debug)]
 pub struct VoxelGrid {
@@ -84,11 +89,13 @@ impl VoxelGrid {
     fn coords(inv: f32, p: &[f32; 3]) -> Option<[i64; 3]> {
         let mut c = [0i64; 3];
         for a in 0..3 {
-            let v = (p[a] * inv).floor();
+            let v = p[a] * inv;
             if v.is_nan() || v.abs() > COORD_LIMIT as f32 {
                 return None;
             }
-            c[a] = v as i64;
+            // floor without a libm call (this crate is not built for SSE4.1's round)
+            let t = v as i64;
+            c[a] = t - (v < t as f32) as i64;
         }
         Some(c)
     }
@@ -117,51 +124,116 @@ impl VoxelGrid {
         self.cell
     }
 
+    /// The squared distance from `p` to each cell `a[k]..=b[k]` along each axis `k` (0 for the
+    /// cell `p` is in), or None when the cube spans more than [`SPAN`] cells on an axis. A little
+    /// short, so that f32 rounding never prunes a cell that holds a point within the bound.
+    #[inline]
+    fn slabs(&self, p: &[f32; 3], a: &[i64; 3], b: &[i64; 3], home: &[i64; 3]) -> Option<[[f32; SPAN]; 3]> {
+        let mut out = [[0f32; SPAN]; 3];
+        for k in 0..3 {
+            if b[k] - a[k] >= SPAN as i64 {
+                return None;
+            }
+            let slack = 1e-5 * (p[k].abs() + self.cell);
+            for (j, c) in (a[k]..=b[k]).enumerate() {
+                let f = if c < home[k] {
+                    p[k] - (c + 1) as f32 * self.cell
+                } else if c > home[k] {
+                    c as f32 * self.cell - p[k]
+                } else {
+                    0.0
+                };
+                let f = (f - slack).max(0.0);
+                out[k][j] = f * f;
+            }
+        }
+        Some(out)
+    }
+
+    /// The cells the cube of half-edge `d` around `p` touches (corners `a`, `b`) and the cell of
+    /// `p`, or None when the cube leaves the key range or `p` is not finite.
+    #[inline]
+    fn span(&self, p: &[f32; 3], d: f32) -> Option<([i64; 3], [i64; 3], [i64; 3])> {
+        // widened by a little so that f32 rounding never leaves a point at distance d outside
+        let e = d * (1.0 + 1e-5) + 1e-6;
+        let a = Self::coords(self.inv, &[p[0] - e, p[1] - e, p[2] - e])?;
+        let b = Self::coords(self.inv, &[p[0] + e, p[1] + e, p[2] + e])?;
+        let home = Self::coords(self.inv, p)?;
+        Some((a, b, home))
+    }
+
     /// The nearest point within `d` of `p`: (its index in the points given to `new`, squared
-    /// distance). Ties go to the point first in cell order.
+    /// distance). The cell of `p` is searched first, then each other cell the cube of half-edge
+    /// `d` touches unless it lies farther from `p` than the nearest point found so far. Of equal
+    /// distances the one found first is kept.
     #[inline]
     pub fn nearest(&self, p: &[f32; 3], d: f32) -> Option<(usize, f32)> {
+        let (a, b, home) = self.span(p, d)?;
         let mut best = (u32::MAX, d * d);
-        self.visit(p, d, |i, q| {
-            let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
-            if d2 <= best.1 && (d2 < best.1 || best.0 == u32::MAX) {
-                best = (i, d2);
+        let scan = |r: std::ops::Range<usize>, best: &mut (u32, f32)| {
+            for j in r {
+                let q = &self.points[j];
+                let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
+                if d2 < best.1 || (d2 == best.1 && best.0 == u32::MAX) {
+                    *best = (self.ids[j], d2);
+                }
             }
-        });
+        };
+        let Some(slab) = self.slabs(p, &a, &b, &home) else {
+            self.visit(p, d, |i, q| {
+                let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
+                if d2 < best.1 || (d2 == best.1 && best.0 == u32::MAX) {
+                    best = (i, d2);
+                }
+            });
+            return (best.0 != u32::MAX).then_some((best.0 as usize, best.1));
+        };
+        if let Some(r) = self.lookup(home) {
+            scan(r, &mut best);
+        }
+        for (i, x) in (a[0]..=b[0]).enumerate() {
+            for (j, y) in (a[1]..=b[1]).enumerate() {
+                let sxy = slab[0][i] + slab[1][j];
+                if sxy > best.1 {
+                    continue;
+                }
+                for (k, z) in (a[2]..=b[2]).enumerate() {
+                    if sxy + slab[2][k] > best.1 || [x, y, z] == home {
+                        continue;
+                    }
+                    if let Some(r) = self.lookup([x, y, z]) {
+                        scan(r, &mut best);
+                    }
+                }
+            }
+        }
         (best.0 != u32::MAX).then_some((best.0 as usize, best.1))
     }
 
-    /// Whether some point lies within `d` of `p` (stops at the first).
+    /// Whether some point lies within `d` of `p` (the cell of `p` first, then the other cells
+    /// within `d`; stops at the first).
     #[inline]
     pub fn any_within(&self, p: &[f32; 3], d: f32) -> bool {
-        let e = d * (1.0 + 1e-5) + 1e-6;
-        let (Some(a), Some(b)) = (
-            Self::coords(self.inv, &[p[0] - e, p[1] - e, p[2] - e]),
-            Self::coords(self.inv, &[p[0] + e, p[1] + e, p[2] + e]),
-        ) else {
+        let Some((a, b, home)) = self.span(p, d) else {
             return false;
         };
         let d2 = d * d;
         let near = |r: std::ops::Range<usize>| {
             self.points[r].iter().any(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2) <= d2)
         };
-        // the point's own cell first: where a point that fits mostly finds its neighbour
-        let home = Self::coords(self.inv, p);
-        if let Some(r) = home.and_then(|c| self.lookup(c)) {
-            if near(r) {
-                return true;
-            }
+        if self.lookup(home).is_some_and(near) {
+            return true;
         }
-        for x in a[0]..=b[0] {
-            for y in a[1]..=b[1] {
-                for z in a[2]..=b[2] {
-                    if Some([x, y, z]) == home {
+        let slab = self.slabs(p, &a, &b, &home);
+        for (i, x) in (a[0]..=b[0]).enumerate() {
+            for (j, y) in (a[1]..=b[1]).enumerate() {
+                for (k, z) in (a[2]..=b[2]).enumerate() {
+                    let far = slab.is_some_and(|s| s[0][i] + s[1][j] + s[2][k] > d2);
+                    if far || [x, y, z] == home {
                         continue;
                     }
-                    if let Some(r) = self.lookup([x, y, z]) {
-                        if near(r) {
-                            return true;
-                        }
+                    if self.lookup([x, y, z]).is_some_and(near) {
+                        return true;
                     }
                 }
             }

@@ -251,6 +251,12 @@ impl Acc {
     fn zero() -> Acc {
         Acc { h: Matrix6::zeros(), b: Vector6::zeros(), hu: Matrix6::zeros(), sq: 0.0, n: 0 }
     }
+    /// The full matrices from the lower triangles the rank-one updates keep.
+    fn mirrored(mut self) -> Acc {
+        self.h.fill_upper_triangle_with_lower_triangle();
+        self.hu.fill_upper_triangle_with_lower_triangle();
+        self
+    }
     fn add(mut self, o: Acc) -> Acc {
         self.h += o.h;
         self.b += o.b;
@@ -283,16 +289,17 @@ fn linearize(source: &[[f32; 3]], target: &Level, t: &Iso, max_d: f32, huber: f6
                 let jw = pv.cross(&nl);
                 let j = Vector6::new(jw[0], jw[1], jw[2], nl[0], nl[1], nl[2]);
                 let w = if res.abs() <= huber { 1.0 } else { huber / res.abs() };
-                let jj = j * j.transpose();
-                a.h += w * jj;
+                // symmetric rank-one updates of the lower triangles (mirrored once per sum)
+                a.h.syger(w, &j, &j, 1.0);
                 a.b += w * res * j;
-                a.hu += jj;
+                a.hu.syger(1.0, &j, &j, 1.0);
                 a.sq += res * res;
                 a.n += 1;
             }
             a
         })
         .reduce(Acc::zero, Acc::add)
+        .mirrored()
 }
 
 /// Aligns `source` (query points) to `target` from `init` (query -> place).

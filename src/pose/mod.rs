@@ -319,12 +319,11 @@ pub fn register_from(query: &Query, place: &Place, guesses: &[Iso], p: &PosePara
         coarse.clone()
     };
     // (a registration that was not refined is refused whatever it fits: its fitness, which only
-    // ranks it among the refused, is the coarse subset's, or the fine subset's when it did not
-    // settle)
+    // ranks it among the refused, is the coarse subset's, the one its stages ran on)
     let fitness = match coarse_fitness {
         _ if refined => icp::fitness(&query.points, &place.target, &r.transform, rules.fitness_distance),
         Some(f) => f,
-        None => icp::fitness(&query.fine, &place.target, &r.transform, rules.fitness_distance),
+        None => icp::fitness(&query.coarse, &place.target, &r.transform, rules.fitness_distance),
     };
     let constraint = weakest_translation(&r.hessian, r.inliers);
     let sigma2 = r.rmse.max(0.02).powi(2);

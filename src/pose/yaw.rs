@@ -12,7 +12,7 @@ pub const SECTORS: usize = 120;
 pub const MAX_RADIUS: f32 = 80.0;
 const LIDAR_HEIGHT: f32 = 2.0;
 
-/// A polar max-height grid, row-major by ring.
+/// A polar max-height grid, by sector (a sector's rings contiguous).
 pub struct PolarGrid {
     bins: Vec<f32>,
     norms: Vec<f32>,
@@ -30,11 +30,10 @@ impl PolarGrid {
             let ring = ((r / MAX_RADIUS * RINGS as f32) as usize).min(RINGS - 1);
             let az = p[1].atan2(p[0]).rem_euclid(std::f32::consts::TAU);
             let sector = ((az / std::f32::consts::TAU * SECTORS as f32) as usize).min(SECTORS - 1);
-            let b = &mut bins[ring * SECTORS + sector];
+            let b = &mut bins[sector * RINGS + ring];
             *b = b.max(p[2] + LIDAR_HEIGHT);
         }
-        let norms =
-            (0..SECTORS).map(|c| (0..RINGS).map(|r| bins[r * SECTORS + c].powi(2)).sum::<f32>().sqrt()).collect();
+        let norms = bins.chunks_exact(RINGS).map(|col| col.iter().map(|b| b * b).sum::<f32>().sqrt()).collect();
         PolarGrid { bins, norms }
     }
 
@@ -47,7 +46,8 @@ impl PolarGrid {
             if na == 0.0 || nb == 0.0 {
                 continue;
             }
-            let dot: f32 = (0..RINGS).map(|r| self.bins[r * SECTORS + c] * other.bins[r * SECTORS + o]).sum();
+            let (a, b) = (&self.bins[c * RINGS..(c + 1) * RINGS], &other.bins[o * RINGS..(o + 1) * RINGS]);
+            let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
             sum += dot / (na * nb);
             n += 1;
         }
