@@ -20,7 +20,7 @@ pub const NORMAL_NEIGHBOURS: usize = 10;
 /// Neighbours further than this do not shape a normal, metres.
 const NORMAL_RADIUS: f32 = 2.0;
 /// The fine level's cell edge: stages with a correspondence distance up to this search the
-/// place's own points (at most 8 cells a search).
+/// place's own points (a search's cube touches at most 27 cells).
 pub const FINE_CELL: f32 = 0.8;
 /// The coarse level: the place's points averaged over voxels of this edge (metres), with normals
 /// from the fine points within it, in cells of [`COARSE_CELL`]; the stages beyond [`FINE_CELL`]
