@@ -175,7 +175,8 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl(b: &Backend) {
         out_text.contains("poses: LiDAR poses (poses.txt through calib Tr) in the poses file's frame"),
         "{out_text}"
     );
-    // a second drive of the same streets, registered 60 m east: its poses land in the map frame
+    // a second drive of the same streets, registered 60 m east (sent gzipped): its poses land
+    // in the map frame
     let t = "1,0,0,60, 0,1,0,0, 0,0,1,0, 0,0,0,1";
     let out = cli(&[
         "ingest",
@@ -187,6 +188,8 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl(b: &Backend) {
         "east",
         "--drive-to-map",
         t,
+        "--compress",
+        "gzip",
         seq.to_str().unwrap(),
     ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -233,6 +236,25 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl(b: &Backend) {
     assert_eq!(c[0]["sequence"], 0, "frame 1 localizes to frame 0: {r}");
     assert_eq!(c[0]["pose"].as_array().unwrap().len(), 16);
     assert!(c[0]["session"] == "drive0" || c[0]["session"] == "east", "{r}");
+    // the same scan gzipped: the same answer
+    let gz = cli(&[
+        "localize",
+        "--server",
+        &server,
+        "--map",
+        "kitti",
+        "--k",
+        "3",
+        "--json",
+        "--compress",
+        "gzip",
+        scan_path("000001").to_str().unwrap(),
+    ]);
+    assert!(gz.status.success(), "{}", String::from_utf8_lossy(&gz.stderr));
+    let rg: serde_json::Value = serde_json::from_slice(&gz.stdout).unwrap();
+    assert_eq!(rg["candidates"], r["candidates"]);
+    let bad = cli(&["localize", "--server", &server, "--map", "kitti", "--compress", "zstd", "x.bin"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("gzip"));
 
     // the tonic client: bad inputs over gRPC
     let rt = tokio::runtime::Runtime::new().unwrap();

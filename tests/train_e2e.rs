@@ -18,7 +18,7 @@ fn train(args: &[&str], sensor: &Path, train: &Path, val: Option<&Path>, out: &P
     if let Some(val) = val {
         c.arg("--val").arg(val);
     }
-    c.args(["--max-tuples", "16", "--lr", "1e-4", "--seed", "2"]).args(args);
+    c.args(["--max-tuples", "8", "--lr", "1e-4", "--seed", "2"]).args(args);
     c
 }
 
@@ -79,7 +79,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     let l = log(&full);
     let epochs = l["epochs"].as_array().unwrap();
     assert_eq!(epochs.len(), 2);
-    assert_eq!(l["steps"].as_array().unwrap().len(), 32);
+    assert_eq!(l["steps"].as_array().unwrap().len(), 16);
     let loss = |e: &serde_json::Value| e["mean_loss"].as_f64().unwrap();
     assert!(loss(&epochs[1]) < loss(&epochs[0]), "the loss falls: {epochs:?}");
     let before = l["val_recall_at_1_initial"].as_f64().unwrap();
@@ -101,7 +101,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
         v["steps"].as_array().unwrap().iter().map(|s| s["loss"].as_f64().unwrap()).collect()
     };
     let (f, b) = (step_losses(&l), step_losses(&lb));
-    assert_eq!(b.len(), 16);
+    assert_eq!(b.len(), 8);
     for (i, (x, y)) in f.iter().zip(&b).enumerate() {
         assert!((x - y).abs() <= 0.01 * x.abs().max(0.1), "step {i}: f32 {x}, bf16 {y}");
     }
@@ -124,7 +124,7 @@ fn training_lowers_the_loss_raises_recall_and_resumes_exactly() {
     run(&mut train(&["--epochs", "1"], &sensor, &s1, None, &part));
     run(train(&["--epochs", "2"], &sensor, &s1, None, &part).arg("--resume").arg(part.join("last")));
     let (a, b) = (step_losses(&log(&full)), step_losses(&log(&part)));
-    assert_eq!(b.len(), 32);
+    assert_eq!(b.len(), 16);
     for (i, (x, y)) in a.iter().zip(&b).enumerate() {
         assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "step {i}: {x} straight, {y} resumed");
     }

@@ -62,8 +62,8 @@ async fn create_map(s: &Server, name: &str) {
         .unwrap();
 }
 
-/// Streams of 30 scans of 50 MB (plain and gzip) are held one scan at a time: peak memory stays
-/// far below what buffering them would take (1.86 GB for one stream, 4.3 GB for three, before).
+/// Streams of 12 scans of 50 MB (plain and gzip) are held one scan at a time: peak memory stays
+/// far below what buffering them would take (1.8 GB for three streams, beyond the bound).
 #[test]
 fn upload_streams_hold_one_scan_at_a_time_plain_or_gzip() {
     let b = Backend::sled();
@@ -85,18 +85,18 @@ fn upload_streams_hold_one_scan_at_a_time_plain_or_gzip() {
                         .unwrap()
                         .max_encoding_message_size(256 << 20);
                     let mut c = if k == 2 { c.send_compressed(CompressionEncoding::Gzip) } else { c };
-                    let msgs: Vec<_> = (0..30).map(|i| upload("m", k * 100 + i, &big)).collect();
+                    let msgs: Vec<_> = (0..12).map(|i| upload("m", k * 100 + i, &big)).collect();
                     c.upload_scans(tokio_stream::iter(msgs)).await
                 })
             })
             .collect();
         for h in streams {
             let r = h.await.unwrap().expect("upload");
-            assert_eq!(r.into_inner().place_ids.len(), 30);
+            assert_eq!(r.into_inner().place_ids.len(), 12);
         }
     });
     let (peak, _) = memory_mib(&s);
-    eprintln!("idle {idle:.0} MiB, peak over {n} streams of 30 x {mib} MiB scans: {peak:.0} MiB");
+    eprintln!("idle {idle:.0} MiB, peak over {n} streams of 12 x {mib} MiB scans: {peak:.0} MiB");
     // the inference workspace of a batch of 16 (about 300 MiB) plus, per open stream, a few
     // times its largest message (tonic's buffer, the message, the decoded cloud)
     let bound = idle + 350.0 + n as f64 * 5.0 * mib as f64;

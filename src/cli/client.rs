@@ -34,8 +34,36 @@ pub struct IngestArgs {
     /// map of one drive: every drive would start at the origin).
     #[arg(long, conflicts_with_all = ["drive_to_map"])]
     pub first_frame: bool,
+    #[command(flatten)]
+    pub compress: Compress,
     /// A sequence in the KITTI odometry layout (velodyne/, poses.txt, calib.txt, times.txt).
     pub seq_dir: PathBuf,
+}
+
+/// How scans travel to the server.
+#[derive(clap::Args, Debug, Clone, Copy)]
+pub struct Compress {
+    /// Compress each scan message: gzip sends a KITTI scan in about three quarters of its bytes
+    /// (a simulated one in 0.92) for about 0.1 CPU-seconds per scan, so it pays only on a slow
+    /// link; on a LAN or loopback it is what limits the upload rate.
+    #[arg(long = "compress", value_enum, default_value_t = Compression::None)]
+    pub how: Compression,
+}
+
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Compression {
+    None,
+    Gzip,
+}
+
+impl Compress {
+    fn places(self, ch: Channel) -> pb::places_client::PlacesClient<Channel> {
+        let c = pb::places_client::PlacesClient::new(ch).max_encoding_message_size(64 << 20);
+        match self.how {
+            Compression::None => c,
+            Compression::Gzip => c.send_compressed(CompressionEncoding::Gzip),
+        }
+    }
 }
 
 /// The rigid transform `--drive-to-map` gives.
@@ -68,6 +96,8 @@ pub struct LocalizeArgs {
     /// Estimate and verify the scan's 6-DoF pose against the best candidates' stored geometry.
     #[arg(long)]
     pub pose: bool,
+    #[command(flatten)]
+    pub compress: Compress,
     /// The scan: KITTI .bin or .pcd.
     pub scan: PathBuf,
 }
@@ -174,9 +204,7 @@ pub fn ingest(a: IngestArgs) -> anyhow::Result<()> {
             }
             Err(s) => return Err(status(s)),
         }
-        let mut places = pb::places_client::PlacesClient::new(ch)
-            .send_compressed(CompressionEncoding::Gzip)
-            .max_encoding_message_size(64 << 20);
+        let mut places = a.compress.places(ch);
         let pb_bar = super::common::progress(seq.frames.len() as u64, "ingest");
         let (tx, rx) = tokio::sync::mpsc::channel::<pb::ScanUpload>(8);
         let frames = seq.frames.clone();
@@ -235,7 +263,7 @@ pub fn localize(a: LocalizeArgs) -> anyhow::Result<()> {
     let bytes = scan_bytes(&a.scan)?;
     rt()?.block_on(async move {
         let ch = connect(&a.server).await?;
-        let mut places = pb::places_client::PlacesClient::new(ch).send_compressed(CompressionEncoding::Gzip).max_encoding_message_size(64 << 20);
+        let mut places = a.compress.places(ch);
         let r = places
             .localize(pb::LocalizeRequest { map: a.map.clone(), query: Some(pb::localize_request::Query::Scan(bytes)), k: Some(a.k), estimate_pose: a.pose, ..Default::default() })
             .await
