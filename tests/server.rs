@@ -218,41 +218,24 @@ fn ingest_kitti_and_localize_over_grpc_and_grpcurl(b: &Backend) {
         seq.to_str().unwrap(),
     ]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("not rigid"));
-    let out = cli(&[
-        "localize",
-        "--server",
-        &server,
-        "--map",
-        "kitti",
-        "--k",
-        "3",
-        "--json",
-        scan_path("000001").to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // frame 1's top 3 as JSON, sent as `extra` says
+    let localize = |extra: &[&str]| -> serde_json::Value {
+        let scan = scan_path("000001");
+        let mut args = vec!["localize", "--server", &server, "--map", "kitti", "--k", "3", "--json"];
+        args.extend_from_slice(extra);
+        args.push(scan.to_str().unwrap());
+        let out = cli(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let r = localize(&[]);
     let c = r["candidates"].as_array().unwrap();
     assert_eq!(c.len(), 3);
     assert_eq!(c[0]["sequence"], 0, "frame 1 localizes to frame 0: {r}");
     assert_eq!(c[0]["pose"].as_array().unwrap().len(), 16);
     assert!(c[0]["session"] == "drive0" || c[0]["session"] == "east", "{r}");
     // the same scan gzipped: the same answer
-    let gz = cli(&[
-        "localize",
-        "--server",
-        &server,
-        "--map",
-        "kitti",
-        "--k",
-        "3",
-        "--json",
-        "--compress",
-        "gzip",
-        scan_path("000001").to_str().unwrap(),
-    ]);
-    assert!(gz.status.success(), "{}", String::from_utf8_lossy(&gz.stderr));
-    let rg: serde_json::Value = serde_json::from_slice(&gz.stdout).unwrap();
-    assert_eq!(rg["candidates"], r["candidates"]);
+    assert_eq!(localize(&["--compress", "gzip"])["candidates"], r["candidates"]);
     let bad = cli(&["localize", "--server", &server, "--map", "kitti", "--compress", "zstd", "x.bin"]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("gzip"));
 

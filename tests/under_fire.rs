@@ -69,7 +69,7 @@ fn upload_streams_hold_one_scan_at_a_time_plain_or_gzip() {
     let b = Backend::sled();
     let s = Server::on(&b, &["--weights", "random:7", "--max-message-mib", "64"]);
     let (_, idle) = memory_mib(&s);
-    let (n, mib) = (3u64, 50usize);
+    let (n, per_stream, mib) = (3u64, 12u64, 50usize);
     let big = repeated_block_scan(mib << 20 >> 4); // 3.3 M points
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
@@ -85,18 +85,18 @@ fn upload_streams_hold_one_scan_at_a_time_plain_or_gzip() {
                         .unwrap()
                         .max_encoding_message_size(256 << 20);
                     let mut c = if k == 2 { c.send_compressed(CompressionEncoding::Gzip) } else { c };
-                    let msgs: Vec<_> = (0..12).map(|i| upload("m", k * 100 + i, &big)).collect();
+                    let msgs: Vec<_> = (0..per_stream).map(|i| upload("m", k * 100 + i, &big)).collect();
                     c.upload_scans(tokio_stream::iter(msgs)).await
                 })
             })
             .collect();
         for h in streams {
             let r = h.await.unwrap().expect("upload");
-            assert_eq!(r.into_inner().place_ids.len(), 12);
+            assert_eq!(r.into_inner().place_ids.len() as u64, per_stream);
         }
     });
     let (peak, _) = memory_mib(&s);
-    eprintln!("idle {idle:.0} MiB, peak over {n} streams of 12 x {mib} MiB scans: {peak:.0} MiB");
+    eprintln!("idle {idle:.0} MiB, peak over {n} streams of {per_stream} x {mib} MiB scans: {peak:.0} MiB");
     // the inference workspace of a batch of 16 (about 300 MiB) plus, per open stream, a few
     // times its largest message (tonic's buffer, the message, the decoded cloud)
     let bound = idle + 350.0 + n as f64 * 5.0 * mib as f64;
