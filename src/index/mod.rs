@@ -1,12 +1,12 @@
 //! Exact top-k search by L2 distance over a map's descriptors, with filters.
 //!
-//! One contiguous row-major `f32` matrix of descriptors, and beside it a reduced copy (one signed
-//! byte per value and a per-row scale, `reduced.rs`) that the searches scan instead: a quarter of
-//! the memory traffic, with a proven bound on each approximate distance. A search keeps the k
+//! One contiguous row-major `f32` matrix of descriptors, and beside it a reduced copy (seven bits
+//! per value and a per-row scale, `reduced.rs`) that the searches scan instead: a quarter of the
+//! memory traffic and integer products, with a proven bound on each approximate distance. A search keeps the k
 //! smallest upper bounds and every row whose lower bound is within the k-th of them, then ranks
 //! those rows by their exact `f32` distance, so every path returns exactly what
 //! [`naive_search`] returns. A single query splits the rows across threads; a batch of queries
-//! takes the rows in cache-sized blocks that every query in the batch reuses. Ties are broken by
+//! splits them likewise and scans each part for every query of the batch at once. Ties are broken by
 //! row, lower first. Distances are squared L2 inside; the APIs report L2.
 
 mod reduced;
@@ -16,6 +16,7 @@ use reduced::{Query, Reduced};
 use crate::model::DESC_DIM;
 use rayon::prelude::*;
 use std::ops::Range;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// One search hit: the row in the index and the squared L2 distance.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -115,29 +116,63 @@ impl Pruner {
         }
     }
 
-    /// Takes a block of rows from `start` with their bounds.
+    /// Takes one row with its bounds.
     #[inline]
-    fn offer(&mut self, start: usize, lower: &[f64], upper: &[f64], filter: &Filter<'_>) {
-        let mut t = self.threshold();
-        for (i, (&lo, &hi)) in lower.iter().zip(upper).enumerate() {
-            if lo > t || !filter.admits(start + i) {
-                continue;
-            }
-            self.cands.push((start + i, lo));
-            if self.uppers.len() < self.k {
-                self.uppers.push(Bound(hi));
-            } else if hi < t {
-                self.uppers.pop();
-                self.uppers.push(Bound(hi));
-            }
-            t = self.threshold();
+    fn offer(&mut self, row: usize, lo: f64, hi: f64, filter: &Filter<'_>) {
+        let t = self.threshold();
+        if lo > t || !filter.admits(row) {
+            return;
+        }
+        self.cands.push((row, lo));
+        if self.uppers.len() < self.k {
+            self.uppers.push(Bound(hi));
+        } else if hi < t {
+            self.uppers.pop();
+            self.uppers.push(Bound(hi));
         }
         if self.cands.len() >= self.prune_at {
+            let t = self.threshold();
             self.cands.retain(|c| c.1 <= t);
             self.prune_at = (2 * self.cands.len()).max(2 * self.k + 4096);
         }
     }
+}
 
+/// One scan's pruners, one per query, behind the reduced copy's [`reduced::Sink`]. Each query may
+/// also have a ceiling shared by the scans of other rows: the least k-th upper bound any of them
+/// holds, which bounds the final top-k as well (it is held by k rows).
+struct Pruners<'a, 'f> {
+    ps: &'a mut [Pruner],
+    filter: &'a Filter<'f>,
+    /// f64 bits of each query's shared ceiling (non-negative, so ordered as integers).
+    ceilings: Option<&'a [AtomicU64]>,
+}
+
+impl reduced::Sink for Pruners<'_, '_> {
+    #[inline]
+    fn threshold(&self, q: usize) -> f64 {
+        let own = self.ps[q].threshold();
+        match self.ceilings {
+            Some(c) => own.min(f64::from_bits(c[q].load(Ordering::Relaxed))),
+            None => own,
+        }
+    }
+
+    #[inline]
+    fn offer(&mut self, q: usize, row: usize, lower: f64, upper: f64) {
+        let p = &mut self.ps[q];
+        let before = p.threshold();
+        p.offer(row, lower, upper, self.filter);
+        let after = p.threshold();
+        if let Some(c) = self.ceilings {
+            if after < before && after >= 0.0 {
+                c[q].fetch_min(after.to_bits(), Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+impl Pruner {
     /// Joins the passes over disjoint rows, ranks the surviving candidates exactly.
     fn finish(parts: Vec<Pruner>, k: usize, q: &[f32], index: &Index) -> Vec<Hit> {
         let mut uppers: Vec<f64> = parts.iter().flat_map(|p| p.uppers.iter().map(|b| b.0)).collect();
@@ -322,12 +357,14 @@ impl Index {
         if parts.len() <= 1 || k == 0 {
             return self.search_range(q, k, filter, range);
         }
-        let query = Query::new(q);
+        let query = [Query::new(q)];
+        let ceiling = [AtomicU64::new(f64::INFINITY.to_bits())];
         let parts: Vec<Pruner> = parts
             .into_par_iter()
-            .map(|Range { start, end }| {
-                let mut p = Pruner::new(k);
-                self.reduced.scan(&query, start..end, |s, lo, hi| p.offer(s, lo, hi, filter));
+            .map(|rows| {
+                let mut p = [Pruner::new(k)];
+                self.reduced.scan(&query, rows, &mut Pruners { ps: &mut p, filter, ceilings: Some(&ceiling) });
+                let [p] = p;
                 p
             })
             .collect();
@@ -348,10 +385,9 @@ impl Index {
         if k == 0 {
             return Vec::new();
         }
-        let query = Query::new(q);
-        let mut p = Pruner::new(k);
-        self.reduced.scan(&query, range, |s, lo, hi| p.offer(s, lo, hi, filter));
-        Pruner::finish(vec![p], k, q, self)
+        let mut p = [Pruner::new(k)];
+        self.reduced.scan(&[Query::new(q)], range, &mut Pruners { ps: &mut p, filter, ceilings: None });
+        Pruner::finish(Vec::from(p), k, q, self)
     }
 
     /// The `k` nearest admitted rows to `q` by a plain scan of the `f32` rows (the path the
@@ -369,9 +405,10 @@ impl Index {
         parts.into_iter().fold(TopK::new(k), TopK::merge).hits
     }
 
-    /// The `k` nearest admitted rows for each of `nq` queries (row-major `nq x 256`): the
-    /// reduced rows in blocks of 8192, each block scanned for every query while it is in cache,
-    /// the blocks in parallel, then an exact re-rank of each query's candidates.
+    /// The `k` nearest admitted rows for each of `nq` queries (row-major `nq x 256`): the rows
+    /// split into a few parts per thread, each part scanned for every query at once (two rows'
+    /// groups against two queries at a time, so each group is read once per batch), then an exact
+    /// re-rank of each query's candidates.
     pub fn search_batch(&self, queries: &[f32], k: usize, filter: &Filter<'_>) -> Vec<Vec<Hit>> {
         assert_eq!(queries.len() % DESC_DIM, 0);
         let nq = queries.len() / DESC_DIM;
@@ -380,20 +417,24 @@ impl Index {
             return vec![Vec::new(); nq];
         }
         let prepared: Vec<Query> = queries.chunks_exact(DESC_DIM).map(Query::new).collect();
-        const BLOCK: usize = 8192;
-        let blocks: Vec<Range<usize>> =
-            (range.start..range.end).step_by(BLOCK).map(|s| s..(s + BLOCK).min(range.end)).collect();
-        let mut per_block: Vec<Vec<Pruner>> = blocks
-            .par_iter()
-            .map(|b| {
+        // a few parts per thread, so that a slow thread does not hold the batch; each part keeps
+        // its queries' thresholds from its first rows to its last
+        let threads = rayon::current_num_threads().max(1);
+        let chunk = range.len().div_ceil(4 * threads).max(4096).next_multiple_of(reduced::GROUP);
+        let parts: Vec<Range<usize>> =
+            (range.start..range.end).step_by(chunk).map(|s| s..(s + chunk).min(range.end)).collect();
+        let ceilings: Vec<AtomicU64> = (0..nq).map(|_| AtomicU64::new(f64::INFINITY.to_bits())).collect();
+        let mut per_part: Vec<Vec<Pruner>> = parts
+            .into_par_iter()
+            .map(|rows| {
                 let mut ps: Vec<Pruner> = (0..nq).map(|_| Pruner::new(k)).collect();
-                self.reduced.scan_batch(&prepared, b.clone(), |qi, s, lo, hi| ps[qi].offer(s, lo, hi, filter));
+                self.reduced.scan(&prepared, rows, &mut Pruners { ps: &mut ps, filter, ceilings: Some(&ceilings) });
                 ps
             })
             .collect();
-        // regroup by query: each query's passes over every block
-        let mut by_query: Vec<Vec<Pruner>> = (0..nq).map(|_| Vec::with_capacity(blocks.len())).collect();
-        for ps in per_block.iter_mut() {
+        // regroup by query: each query's passes over every part
+        let mut by_query: Vec<Vec<Pruner>> = (0..nq).map(|_| Vec::with_capacity(per_part.len())).collect();
+        for ps in per_part.iter_mut() {
             for (qi, p) in ps.drain(..).enumerate() {
                 by_query[qi].push(p);
             }
