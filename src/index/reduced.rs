@@ -47,6 +47,9 @@ const CODE_MAX: f32 = 63.0;
 const CODE_OFFSET: i32 = 64;
 /// Largest query code magnitude.
 const QUERY_MAX: f32 = 63.0;
+// two slices of `vpmaddubsw` pairs fit a 16-bit lane, and a whole product is exact in an f32
+const _: () = assert!(2 * 2 * 127 * 63 <= i16::MAX as i32);
+const _: () = assert!((DESC_DIM * 127 * 63) < 1 << 24);
 /// Relative slack for the rounding of the exact path's `f32` distance (its error is below
 /// `4e-6 * (|q|^2 + |x|^2)`), and an absolute one for its subnormal results.
 const REL_SLACK: f64 = 2e-5;
@@ -602,8 +605,6 @@ mod tests {
             }
         }
         assert_eq!(cases[0].1.len(), 2 * GROUP_BYTES);
-        // the largest product is exact in an i32 and in an f32
-        assert!(256 * 63 * 127 < 1 << 24);
     }
 
     #[test]
