@@ -2,12 +2,12 @@
 //!
 //! One contiguous row-major `f32` matrix of descriptors, and beside it a reduced copy (seven bits
 //! per value and a per-row scale, `reduced.rs`) that the searches scan instead: a quarter of the
-//! memory traffic and integer products, with a proven bound on each approximate distance. A search keeps the k
-//! smallest upper bounds and every row whose lower bound is within the k-th of them, then ranks
-//! those rows by their exact `f32` distance, so every path returns exactly what
+//! memory traffic and integer products, with a proven bound on each approximate distance. A
+//! search keeps the k smallest upper bounds and every row whose lower bound is within the k-th of
+//! them, then ranks those rows by their exact `f32` distance, so every path returns exactly what
 //! [`naive_search`] returns. A single query splits the rows across threads; a batch of queries
-//! splits them likewise and scans each part for every query of the batch at once. Ties are broken by
-//! row, lower first. Distances are squared L2 inside; the APIs report L2.
+//! splits them likewise and scans each part for every query of the batch at once. Ties are broken
+//! by row, lower first. Distances are squared L2 inside; the APIs report L2.
 
 mod reduced;
 
@@ -164,8 +164,9 @@ impl reduced::Sink for Pruners<'_, '_> {
         let before = p.threshold();
         p.offer(row, lower, upper, self.filter);
         let after = p.threshold();
+        // a locked update only when it lowers the shared ceiling (which other threads read)
         if let Some(c) = self.ceilings {
-            if after < before && after >= 0.0 {
+            if after < before && after >= 0.0 && after < f64::from_bits(c[q].load(Ordering::Relaxed)) {
                 c[q].fetch_min(after.to_bits(), Ordering::Relaxed);
             }
         }
