@@ -4,7 +4,7 @@
 //!
 //! A row `x` is stored as `x7 = round(x / s)` in `[-63, 63]` with `s = max|x_i| / 63`, and a
 //! query `q` as `q7 = round(q / t)` in `[-63, 63]` with `t = max|q_i| / 63`. The integer product
-//! `I = q7 . x7` is exact. With `x^ = s x7` and `q^ = t q6`:
+//! `I = q7 . x7` is exact. With `x^ = s x7` and `q^ = t q7`:
 //!
 //! ```text
 //! |q.x - q^.x^| = |q.(x - x^) + (q - q^).x^| <= |q| |x - x^| + |q - q^| |x^|
@@ -167,6 +167,12 @@ impl Quantized {
         Quantized { scale, norm2, resid2, hat2 }
     }
 
+    /// The prefilter's squared-norm term, `|x|^2 (1 - REL_SLACK - FILTER_MARGIN)` rounded down,
+    /// for a vector inside its range (outside, `resid` may be infinite and `f32` may underflow).
+    fn filter_norm2(&self) -> Option<f32> {
+        FILTER_RANGE.contains(&self.norm2).then(|| down(self.norm2 * (1.0 - REL_SLACK - FILTER_MARGIN)))
+    }
+
     /// `|x - x^|` rounded up; infinite for a huge vector, which is never pruned.
     fn resid(&self) -> f32 {
         if self.norm2 < HUGE {
@@ -183,8 +189,8 @@ impl Query {
         let z = Quantized::new(q, QUERY_MAX, |i, c| codes[i] = c as i8);
         let sum: i32 = codes.iter().map(|&c| c as i32).sum();
         let (norm2, norm, resid) = (z.norm2 as f32, up(z.norm2.sqrt()), z.resid());
-        let filt = (FILTER_RANGE.contains(&z.norm2) && resid.is_finite()).then(|| QueryFilter {
-            c0: down(z.norm2 * (1.0 - REL_SLACK - FILTER_MARGIN)),
+        let filt = z.filter_norm2().map(|c0| QueryFilter {
+            c0,
             two_t: 2.0 * z.scale,
             two_norm: 2.0 * norm,
             two_resid: 2.0 * resid,
@@ -198,7 +204,7 @@ impl Reduced {
     pub fn push(&mut self, x: &[f32]) {
         if self.len.is_multiple_of(GROUP) {
             self.codes.resize(self.codes.len() + GROUP_BYTES, 0);
-            for v in [&mut self.scale, &mut self.norm2, &mut self.resid, &mut self.hat_norm, &mut self.filt] {
+            for v in self.per_row() {
                 v.resize(v.len() + GROUP, 0.0);
             }
         }
@@ -209,11 +215,7 @@ impl Reduced {
         self.norm2[i] = z.norm2 as f32;
         self.resid[i] = z.resid();
         self.hat_norm[i] = up(z.hat2.sqrt() * (1.0 + 1e-9));
-        self.filt[i] = if FILTER_RANGE.contains(&z.norm2) && self.resid[i].is_finite() {
-            down(z.norm2 * (1.0 - REL_SLACK - FILTER_MARGIN))
-        } else {
-            f32::NEG_INFINITY
-        };
+        self.filt[i] = z.filter_norm2().unwrap_or(f32::NEG_INFINITY);
         self.len += 1;
     }
 
@@ -231,29 +233,28 @@ impl Reduced {
             })
             .collect();
         let mut out = Reduced::with_capacity(n);
-        for p in parts {
+        for mut p in parts {
             out.len += p.len;
             out.codes.extend_from_slice(&p.codes);
-            out.scale.extend_from_slice(&p.scale);
-            out.norm2.extend_from_slice(&p.norm2);
-            out.resid.extend_from_slice(&p.resid);
-            out.hat_norm.extend_from_slice(&p.hat_norm);
-            out.filt.extend_from_slice(&p.filt);
+            for (o, v) in out.per_row().into_iter().zip(p.per_row()) {
+                o.extend_from_slice(v);
+            }
         }
         out
     }
 
     fn with_capacity(n: usize) -> Reduced {
         let rows = n.next_multiple_of(GROUP);
-        Reduced {
-            len: 0,
-            codes: Vec::with_capacity(rows * DESC_DIM),
-            scale: Vec::with_capacity(rows),
-            norm2: Vec::with_capacity(rows),
-            resid: Vec::with_capacity(rows),
-            hat_norm: Vec::with_capacity(rows),
-            filt: Vec::with_capacity(rows),
+        let mut r = Reduced { codes: Vec::with_capacity(rows * DESC_DIM), ..Reduced::default() };
+        for v in r.per_row() {
+            v.reserve_exact(rows);
         }
+        r
+    }
+
+    /// The per-row vectors, each padded to whole groups.
+    fn per_row(&mut self) -> [&mut Vec<f32>; 5] {
+        [&mut self.scale, &mut self.norm2, &mut self.resid, &mut self.hat_norm, &mut self.filt]
     }
 
     /// Removes row `i` by moving the last row into its place, as the index does.
@@ -267,7 +268,7 @@ impl Reduced {
                 self.codes.copy_within(from + s * 32..from + s * 32 + 4, to + s * 32);
             }
         }
-        for v in [&mut self.scale, &mut self.norm2, &mut self.resid, &mut self.hat_norm, &mut self.filt] {
+        for v in self.per_row() {
             v[i] = v[last];
             v[last] = 0.0;
         }
@@ -275,7 +276,7 @@ impl Reduced {
         if last.is_multiple_of(GROUP) {
             let groups = last / GROUP;
             self.codes.truncate(groups * GROUP_BYTES);
-            for v in [&mut self.scale, &mut self.norm2, &mut self.resid, &mut self.hat_norm, &mut self.filt] {
+            for v in self.per_row() {
                 v.truncate(groups * GROUP);
             }
         } else {
