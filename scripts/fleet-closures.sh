@@ -2,11 +2,14 @@
 # Loop closures of a fleet map: ingests both sessions of held-out cities (each city's frame
 # 100 km east of the last, so a closure across cities is visibly wrong) into one map of a fresh
 # server, runs `overlapd closures`, and checks every closure against the two places' stored
-# poses (within 0.5 m and 1 degree; wrong beyond 2 m or 5 degrees). The sessions must exist:
-# `overlapd simulate --seed C --session S --frames 800 --step 2 --out SIM_DIR/cityC-sS`.
-# A rerun skips the sessions it has ingested and reuses the server's data directory.
+# poses (within 0.5 m and 1 degree; wrong beyond 2 m or 5 degrees). A session missing from SIM_DIR
+# is simulated there first (`overlapd simulate --seed C --session S --frames 800 --step 2`), and
+# with KEEP_SCANS=0 the scans it simulated are deleted once they are ingested (a kitti64 session of
+# 800 scans is 1.4 GB). A rerun skips the sessions it has ingested and reuses the server's data
+# directory; a session interrupted mid-ingest is ingested again, which skips the stored scans.
 # Usage: scripts/fleet-closures.sh SIM_DIR OUT_DIR
-#   CITIES [2001 ... 2010]  PORTS [50061 8091]  needs python3 with numpy for the check
+#   CITIES [2001 ... 2010]  PORTS [50061 8091]  KEEP_SCANS [1]
+#   needs python3 with numpy for the check
 set -euo pipefail
 sim=$1 out=$2
 cities=${CITIES:-"2001 2002 2003 2004 2005 2006 2007 2008 2009 2010"}
@@ -22,9 +25,15 @@ for c in $cities; do
   for s in 1 2; do
     done_mark="$out/logs/ingest-$c-s$s.done"
     if [ ! -f "$done_mark" ]; then
+      if [ ! -d "$sim/city$c-s$s/velodyne" ]; then
+        rm -rf "$sim/city$c-s$s.partial"
+        $O simulate --seed "$c" --session "$s" --frames 800 --step 2 --out "$sim/city$c-s$s.partial" > "$out/logs/simulate-$c-s$s.log" 2>&1
+        rm -rf "$sim/city$c-s$s" && mv "$sim/city$c-s$s.partial" "$sim/city$c-s$s"
+      fi
       $O ingest --server http://127.0.0.1:$grpc --map fleet --session city$c-s$s \
         --drive-to-map "1,0,0,$((i * 100000)), 0,1,0,0, 0,0,1,0, 0,0,0,1" "$sim/city$c-s$s" > "$out/logs/ingest-$c-s$s.log"
       touch "$done_mark"
+      if [ -f "$out/logs/simulate-$c-s$s.log" ] && [ "${KEEP_SCANS:-1}" = 0 ]; then rm -rf "$sim/city$c-s$s/velodyne"; fi
     fi
     echo "city$c-s$s: $(tail -1 "$out/logs/ingest-$c-s$s.log" | cut -d';' -f1)"
   done
@@ -65,6 +74,7 @@ for e in c["closures"]:
     if t > 0.5 or r > 1:
         print(f"  off: {sess[a]} #{a} -> {sess[b]} #{b}: {t:.2f} m, {r:.2f} deg, fitness {e['fitness']:.3f}, rmse {e['rmse']:.3f}")
 print(f"{len(poses)} places, {c['registered']} pairs registered, {n} closures ({between} between a city's sessions, "
+      f"{c.get('unsupported', 0)} verified registrations without support left out, "
       f"{across} across cities); within 0.5 m and 1 degree {within} ({within / max(n, 1):.5f}), wrong {wrong}, "
       f"median translation error {1000 * float(np.median(terr)) if terr else 0:.1f} mm")
 PY

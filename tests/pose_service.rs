@@ -186,10 +186,15 @@ fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
     );
     assert_eq!(st, 400, "{r}");
 
+    // one closure has no neighbouring closure to agree with it: by default it is left out
     let (st, c) = s.json("GET", "/v1/maps/fleet/closures?min_gap=0", &Value::Null);
+    assert_eq!(st, 200, "{c}");
+    assert_eq!((c["closures"].as_array().unwrap().len(), c["unsupported"].as_u64()), (0, Some(1)), "{c}");
+    let (st, c) = s.json("GET", "/v1/maps/fleet/closures?min_gap=0&min_support=0", &Value::Null);
     assert_eq!(st, 200, "{c}");
     let closures = c["closures"].as_array().unwrap();
     assert_eq!(closures.len(), 1, "{c}");
+    assert_eq!((closures[0]["support"].as_u64(), c["unsupported"].as_u64()), (Some(0), Some(0)), "{c}");
     assert_eq!((closures[0]["from"].as_u64(), closures[0]["to"].as_u64()), (Some(ids[0]), Some(ids[1])));
     // frame 1 is 0.69 m ahead of frame 0 (small_gicp's GICP of the same pair, tests/pose.rs)
     let t = closures[0]["relative_pose"].as_array().unwrap();
@@ -202,16 +207,43 @@ fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
     assert_eq!(f.len(), 1 + 2 + 7 + 21, "{g2o}");
     let (st, e) = s.json("GET", "/v1/maps/fleet/closures?k=0", &Value::Null);
     assert_eq!(st, 400, "{e}");
+    let (st, e) = s.json("GET", "/v1/maps/fleet/closures?min_support=101", &Value::Null);
+    assert_eq!(st, 400, "{e}");
+    assert!(e.to_string().contains("min_support"), "{e}");
     let (st, _) = s.json("GET", "/v1/maps/nope/closures", &Value::Null);
     assert_eq!(st, 404);
 
     // the CLI, over gRPC
-    let out =
-        run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "fleet", "--min-gap", "0", "--g2o"]));
+    let out = run(overlapd().args([
+        "closures",
+        "--server",
+        &s.grpc_url(),
+        "--map",
+        "fleet",
+        "--min-gap",
+        "0",
+        "--min-support",
+        "0",
+        "--g2o",
+    ]));
     assert!(out.starts_with(&format!("EDGE_SE3:QUAT {} {} ", ids[0], ids[1])), "{out}");
-    let out = run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "fleet", "--min-gap", "0"]));
+    let out = run(overlapd().args([
+        "closures",
+        "--server",
+        &s.grpc_url(),
+        "--map",
+        "fleet",
+        "--min-gap",
+        "0",
+        "--min-support",
+        "0",
+    ]));
     let j: Value = serde_json::from_str(&out).unwrap();
     assert_eq!(j["closures"].as_array().unwrap().len(), 1);
+    assert_eq!(j["closures"][0]["support"], 0);
+    let out = run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "fleet", "--min-gap", "0"]));
+    let j: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!((j["closures"].as_array().unwrap().len(), j["unsupported"].as_u64()), (0, Some(1)), "{j}");
     let err = fails(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "nope"]));
     assert!(err.contains("map nope"), "{err}");
     s.stop();

@@ -1,6 +1,7 @@
 //! The README's quick start as a user runs it: two simulated drives through one city, a server
 //! with no flag naming weights (the shipped model), the first drive ingested, scans of the second
-//! localized: the right place comes back, and with `--pose` a verified pose where the scan was.
+//! localized: the right place comes back, and with `--pose` a verified pose where the scan was;
+//! then the second drive too, and the loop closures between the two where their poses put them.
 
 use crate::common;
 use common::server::Server;
@@ -56,5 +57,32 @@ fn the_quick_start_localizes_scans_of_another_drive_with_the_shipped_model() {
     let truth = q.frames[i].position();
     let off = ((pose[3] - truth[0]).powi(2) + (pose[7] - truth[1]).powi(2) + (pose[11] - truth[2]).powi(2)).sqrt();
     assert!(off < 0.5, "the estimate is {off} m from where the scan was taken: {e}");
+
+    // the second drive into the same map, then the loop closures between the two: where the
+    // drives share streets, runs of closures that agree with each other, each where the two
+    // drives' poses put it
+    let said =
+        run(overlapd().args(["ingest", "--server", &s.grpc_url(), "--map", "city7", "--session", "drive2"]).arg(&d2));
+    assert!(said.contains("stored 150 places"), "{said}");
+    let out = run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "city7"]));
+    let j: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let closures = j["closures"].as_array().unwrap();
+    let pose_of = |id: u64| {
+        let (st, p) = s.json("GET", &format!("/v1/places/{id}"), &serde_json::json!(null));
+        assert_eq!(st, 200, "{p}");
+        let v: Vec<f64> = p["pose"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        (p["session"].as_str().unwrap().to_string(), overlapd::pose::se3::from_rows(&v.try_into().unwrap()))
+    };
+    let mut between = 0;
+    for c in closures {
+        let ((sa, a), (sb, b)) = (pose_of(c["from"].as_u64().unwrap()), pose_of(c["to"].as_u64().unwrap()));
+        between += (sa != sb) as usize;
+        let rel: Vec<f64> = c["relative_pose"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        let (t, r) =
+            overlapd::pose::se3::errors(&(a.inverse() * b), &overlapd::pose::se3::from_rows(&rel.try_into().unwrap()));
+        assert!(t < 0.5 && r < 1.0, "a closure {t} m and {r} degrees off: {c}");
+        assert!(c["support"].as_u64().unwrap() >= 1, "{c}");
+    }
+    assert!(between >= 8, "{between} closures between the drives of {}: {}", closures.len(), j["registered"]);
     s.stop();
 }

@@ -168,6 +168,7 @@ pub fn closures_pb(c: Vec<crate::engine::Closure>, st: &crate::engine::ClosureSt
         places: st.places as u64,
         registered: st.registered as u64,
         without_geometry: st.without_geometry as u64,
+        unsupported: st.unsupported as u64,
         closures: c
             .into_iter()
             .map(|c| pb::Closure {
@@ -178,6 +179,7 @@ pub fn closures_pb(c: Vec<crate::engine::Closure>, st: &crate::engine::ClosureSt
                 fitness: c.fitness,
                 rmse: c.rmse,
                 distance: c.distance,
+                support: c.support as u32,
             })
             .collect(),
     }
@@ -331,7 +333,12 @@ impl Places for Service {
 
     async fn closures(&self, r: Request<pb::ClosuresRequest>) -> Result<Response<pb::ClosuresResponse>, Status> {
         let r = r.into_inner();
-        let p = crate::engine::ClosureParams::given(r.k.map(|k| k as usize), r.min_gap, r.max_distance);
+        let p = crate::engine::ClosureParams::given(
+            r.k.map(|k| k as usize),
+            r.min_gap,
+            r.max_distance,
+            r.min_support.map(|s| s as usize),
+        );
         let (c, st) = self.engine.closures(&r.map, &p).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(closures_pb(c, &st)))
     }

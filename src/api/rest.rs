@@ -751,6 +751,9 @@ struct ClosureQuery {
     min_gap: Option<u64>,
     /// Only neighbours within this descriptor distance are registered (default 1.0).
     max_distance: Option<f32>,
+    /// A verified registration is listed when at least this many neighbouring closures between
+    /// the same two drives agree with it (default 1; 0 lists every verified registration).
+    min_support: Option<usize>,
 }
 
 /// A verified loop closure: a pose-graph edge between two places.
@@ -766,6 +769,9 @@ pub struct ClosureOut {
     pub rmse: f64,
     /// Descriptor distance between the two places.
     pub distance: f32,
+    /// Closures between the same two drives, both ends within 10 sequence numbers, whose loop
+    /// through the drives' stored poses closes with this one.
+    pub support: usize,
 }
 
 #[derive(Serialize, ToSchema)]
@@ -775,6 +781,8 @@ pub struct ClosuresOut {
     /// Neighbour pairs registered, and pairs skipped because a place has no geometry.
     pub registered: usize,
     pub without_geometry: usize,
+    /// Verified registrations left out for lack of support (`min_support`).
+    pub unsupported: usize,
     /// The closures as g2o `EDGE_SE3:QUAT` lines (vertex ids are place ids).
     pub g2o: String,
 }
@@ -786,13 +794,14 @@ async fn closures(
     ApiPath(map): ApiPath<String>,
     ApiQuery(q): ApiQuery<ClosureQuery>,
 ) -> ApiResult<Json<ClosuresOut>> {
-    let p = engine::ClosureParams::given(q.k, q.min_gap, q.max_distance);
+    let p = engine::ClosureParams::given(q.k, q.min_gap, q.max_distance, q.min_support);
     let (c, st) = s.engine.closures(&map, &p).await?;
     Ok(Json(ClosuresOut {
         g2o: engine::g2o_edges(&c),
         places: st.places,
         registered: st.registered,
         without_geometry: st.without_geometry,
+        unsupported: st.unsupported,
         closures: c
             .into_iter()
             .map(|c| ClosureOut {
@@ -803,6 +812,7 @@ async fn closures(
                 fitness: c.fitness,
                 rmse: c.rmse,
                 distance: c.distance,
+                support: c.support,
             })
             .collect(),
     }))

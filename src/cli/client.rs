@@ -119,6 +119,10 @@ pub struct ClosuresArgs {
     /// Only neighbours within this descriptor (L2) distance are registered.
     #[arg(long, default_value_t = 1.0)]
     pub max_distance: f32,
+    /// List a verified registration when at least this many neighbouring closures between the
+    /// same two drives (both ends within 10 sequence numbers) agree with it; 0 lists them all.
+    #[arg(long, default_value_t = 1)]
+    pub min_support: u32,
     /// Print g2o EDGE_SE3:QUAT lines (vertex ids are place ids) instead of JSON.
     #[arg(long)]
     pub g2o: bool,
@@ -339,16 +343,18 @@ pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
                 k: Some(a.k),
                 min_gap: Some(a.min_gap),
                 max_distance: Some(a.max_distance),
+                min_support: Some(a.min_support),
             })
             .await
             .map_err(status)?
             .into_inner();
         eprintln!(
-            "{} verified closures among {} places ({} neighbour pairs registered, {} without geometry)",
+            "{} verified closures among {} places ({} neighbour pairs registered, {} without geometry, {} verified but without support)",
             r.closures.len(),
             r.places,
             r.registered,
-            r.without_geometry
+            r.without_geometry,
+            r.unsupported
         );
         if a.g2o {
             print!("{}", r.g2o);
@@ -356,9 +362,9 @@ pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
             let c: Vec<serde_json::Value> = r
                 .closures
                 .iter()
-                .map(|c| serde_json::json!({"from": c.from_place, "to": c.to_place, "relative_pose": c.relative_pose, "information": c.information, "fitness": c.fitness, "rmse": c.rmse, "distance": c.distance}))
+                .map(|c| serde_json::json!({"from": c.from_place, "to": c.to_place, "relative_pose": c.relative_pose, "information": c.information, "fitness": c.fitness, "rmse": c.rmse, "distance": c.distance, "support": c.support}))
                 .collect();
-            println!("{}", serde_json::json!({"closures": c, "places": r.places, "registered": r.registered, "without_geometry": r.without_geometry}));
+            println!("{}", serde_json::json!({"closures": c, "places": r.places, "registered": r.registered, "without_geometry": r.without_geometry, "unsupported": r.unsupported}));
         }
         Ok(())
     })

@@ -126,22 +126,31 @@ pub struct ClosureParams {
     pub min_gap: u64,
     /// Only neighbours within this descriptor distance are registered.
     pub max_distance: f32,
+    /// Verified closures are listed when at least this many neighbouring closures agree with
+    /// them ([`pose::support`]; 0 lists every verified registration).
+    pub min_support: usize,
 }
 
 impl Default for ClosureParams {
     fn default() -> Self {
-        ClosureParams { k: 3, min_gap: 50, max_distance: 1.0 }
+        ClosureParams { k: 3, min_gap: 50, max_distance: 1.0, min_support: 1 }
     }
 }
 
 impl ClosureParams {
     /// What a request gives, the defaults for what it leaves out (both transports).
-    pub fn given(k: Option<usize>, min_gap: Option<u64>, max_distance: Option<f32>) -> ClosureParams {
+    pub fn given(
+        k: Option<usize>,
+        min_gap: Option<u64>,
+        max_distance: Option<f32>,
+        min_support: Option<usize>,
+    ) -> ClosureParams {
         let d = ClosureParams::default();
         ClosureParams {
             k: k.unwrap_or(d.k),
             min_gap: min_gap.unwrap_or(d.min_gap),
             max_distance: max_distance.unwrap_or(d.max_distance),
+            min_support: min_support.unwrap_or(d.min_support),
         }
     }
 }
@@ -160,6 +169,8 @@ pub struct Closure {
     pub rmse: f64,
     /// Descriptor distance between the two.
     pub distance: f32,
+    /// Neighbouring closures that agree with this one ([`pose::support`]).
+    pub support: usize,
 }
 
 /// How a closure search went.
@@ -169,6 +180,8 @@ pub struct ClosureStats {
     pub without_geometry: usize,
     pub registered: usize,
     pub verified: usize,
+    /// Verified registrations left out with fewer than `min_support` agreeing neighbours.
+    pub unsupported: usize,
 }
 
 /// A registration (or why there is none) as a candidate's answer.
@@ -262,13 +275,17 @@ impl Engine {
 
     /// Verified loop closures between a map's places: each place's `k` nearest descriptors
     /// among earlier places (another session, or its own beyond `min_gap`), registered
-    /// place-to-place on their stored geometry.
+    /// place-to-place on their stored geometry, and kept when `min_support` neighbouring
+    /// closures agree with them.
     pub async fn closures(self: &Arc<Self>, map: &str, p: &ClosureParams) -> Result<(Vec<Closure>, ClosureStats)> {
         if p.k == 0 || p.k > 100 {
             return Err(Error::invalid("k", format!("must be 1..=100, got {}", p.k)));
         }
         if !(p.max_distance.is_finite() && p.max_distance > 0.0) {
             return Err(Error::invalid("max_distance", format!("must be a positive distance, got {}", p.max_distance)));
+        }
+        if p.min_support > 100 {
+            return Err(Error::invalid("min_support", format!("must be 0..=100, got {}", p.min_support)));
         }
         // one snapshot of the map's rows: ids, metas and descriptors
         let (rows, data) = {
@@ -310,7 +327,8 @@ impl Engine {
             }
         }
         let mut stats = ClosureStats { places: rows.len(), ..Default::default() };
-        let mut out = Vec::new();
+        // (later row, earlier row, closure)
+        let mut out: Vec<(usize, usize, Closure)> = Vec::new();
         let search_s = started.elapsed().as_secs_f64();
         let (mut load_s, mut register_s) = (0f64, 0f64);
         // a chunk of pairs at a time: their geometry loaded at once, then registered in parallel
@@ -368,7 +386,7 @@ impl Engine {
                 stats.registered += 1;
                 if r.verified {
                     stats.verified += 1;
-                    out.push(Closure {
+                    let c = Closure {
                         from: rows[j].0,
                         to: rows[i].0,
                         relative: pose::se3::to_rows(&r.relative),
@@ -376,16 +394,34 @@ impl Engine {
                         fitness: r.fitness,
                         rmse: r.rmse,
                         distance: d,
-                    });
+                        support: 0,
+                    };
+                    out.push((i, j, c));
                 }
             }
         }
+        let end = |r: usize| {
+            let m = &rows[r].1;
+            pose::support::End { drive: (m.vehicle.as_str(), m.session.as_str()), sequence: m.sequence, pose: &m.pose }
+        };
+        let edges: Vec<pose::support::Edge> = out
+            .iter()
+            .map(|(i, j, c)| pose::support::Edge { from: end(*j), to: end(*i), relative: &c.relative })
+            .collect();
+        let support = pose::support::support(&edges);
+        let out: Vec<Closure> = out
+            .into_iter()
+            .zip(support)
+            .filter_map(|((_, _, c), s)| (s >= p.min_support).then_some(Closure { support: s, ..c }))
+            .collect();
+        stats.unsupported = stats.verified - out.len();
         tracing::info!(
             map,
             places = stats.places,
             pairs = pairs.len(),
             registered = stats.registered,
             verified = stats.verified,
+            unsupported = stats.unsupported,
             prepared = held.prepared,
             search_s,
             load_s,

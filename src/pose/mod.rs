@@ -21,6 +21,7 @@ pub mod geometry;
 pub mod grid;
 pub mod icp;
 pub mod se3;
+pub mod support;
 pub mod yaw;
 
 pub use geometry::{Geometry, GeometryParams};
