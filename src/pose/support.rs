@@ -28,10 +28,13 @@ pub const DRIFT: f64 = 0.02;
 /// The loop's rotation at most, degrees.
 pub const MAX_ROTATION_DEG: f64 = 2.0;
 
-/// One end of a closure: its drive (vehicle and session), sequence number and stored pose.
+/// A drive: vehicle and session.
+pub type Drive<'a> = (&'a str, &'a str);
+
+/// One end of a closure: its drive, sequence number and stored pose.
 #[derive(Clone, Copy, Debug)]
 pub struct End<'a> {
-    pub drive: (&'a str, &'a str),
+    pub drive: Drive<'a>,
     pub sequence: u64,
     pub pose: &'a [f64; 16],
 }
@@ -55,7 +58,7 @@ struct Oriented {
 
 /// The support of every edge (see the module doc), in the edges' order.
 pub fn support(edges: &[Edge]) -> Vec<usize> {
-    let mut groups: HashMap<((&str, &str), (&str, &str)), Vec<(usize, Oriented)>> = HashMap::new();
+    let mut groups: HashMap<(Drive, Drive), Vec<(usize, Oriented)>> = HashMap::new();
     for (i, e) in edges.iter().enumerate() {
         let t = se3::from_rows(e.relative);
         let flip = (e.from.drive, e.from.sequence) > (e.to.drive, e.to.sequence);
