@@ -40,7 +40,8 @@ for c in $cities; do
   i=$((i + 1))
 done
 start=$(date +%s.%N)
-$O closures --server http://127.0.0.1:$grpc --map fleet > "$out/closures.json"
+# CLOSURE_ARGS, e.g. "--min-support 0": every verified registration, each with its support
+$O closures --server http://127.0.0.1:$grpc --map fleet ${CLOSURE_ARGS:-} > "$out/closures.json"
 echo "closures wall $(echo "$(date +%s.%N) - $start" | bc) s; the server's split:"
 grep "closures map=" "$out/logs/serve.log" | tail -1 | sed 's/.*closures map/map/'
 python3 - "$out/closures.json" "http://127.0.0.1:$http/v1/maps/fleet/places" <<'PY'
@@ -58,13 +59,14 @@ while True:
 c = json.load(open(sys.argv[1]))
 n = len(c["closures"])
 within = wrong = between = across = 0
-terr = []
+terr, errs = [], []
 for e in c["closures"]:
     a, b = e["from"], e["to"]
     d = np.linalg.inv(np.linalg.inv(poses[a]) @ poses[b]) @ np.array(e["relative_pose"]).reshape(4, 4)
     t = float(np.linalg.norm(d[:3, 3]))
     r = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(d[:3, :3]) - 1) / 2))))
     terr.append(t)
+    errs.append((t, r))
     within += t <= 0.5 and r <= 1
     wrong += t > 2 or r > 5
     if sess[a].split("-")[0] != sess[b].split("-")[0]:
@@ -74,7 +76,13 @@ for e in c["closures"]:
     if t > 0.5 or r > 1:
         print(f"  off: {sess[a]} #{a} -> {sess[b]} #{b}: {t:.2f} m, {r:.2f} deg, fitness {e['fitness']:.3f}, rmse {e['rmse']:.3f}")
 print(f"{len(poses)} places, {c['registered']} pairs registered, {n} closures ({between} between a city's sessions, "
-      f"{c.get('unsupported', 0)} verified registrations without support left out, "
       f"{across} across cities); within 0.5 m and 1 degree {within} ({within / max(n, 1):.5f}), wrong {wrong}, "
-      f"median translation error {1000 * float(np.median(terr)) if terr else 0:.1f} mm")
+      f"median translation error {1000 * float(np.median(terr)) if terr else 0:.1f} mm; "
+      f"{c.get('unsupported', 0)} verified registrations without support left out")
+sup = [e.get("support", 1) for e in c["closures"]]
+if any(s == 0 for s in sup):
+    ok = [t <= 0.5 and r <= 1 for t, r in errs]
+    kept = [o for o, s in zip(ok, sup) if s >= 1]
+    print(f"with support 1 or more: {len(kept)} closures, within 0.5 m and 1 degree {sum(kept)}; "
+          f"without: {len(sup) - len(kept)}, of which within {sum(ok) - sum(kept)}")
 PY
