@@ -1,6 +1,6 @@
 //! `overlapd bench`: medians on this machine, as a table or one JSON object.
 
-use overlapd::index::{Filter, Index};
+use overlapd::index::{search_kernel, Filter, Index, KernelChoice};
 use overlapd::model::{Model, Precision, WeightsSpec, Workspace, DESC_DIM};
 use overlapd::scan::{self, Preprocess};
 use std::time::Instant;
@@ -89,6 +89,8 @@ pub fn random_unit_descriptors(n: usize, seed: u64) -> Vec<f32> {
 struct SearchFigures {
     single_ms: f64,
     batch64_ms_per_query: f64,
+    /// The same, with each scan kernel the CPU has.
+    batch64_by_kernel: Vec<(&'static str, f64)>,
     /// One query by a plain scan of the f32 rows (what the reduced copy replaced).
     f32_single_ms: f64,
     resident_mb: f64,
@@ -106,12 +108,31 @@ fn bench_search(n: usize, reps: usize) -> SearchFigures {
         std::hint::black_box(index.search_f32(&queries[..DESC_DIM], 10, &Filter::all()));
     });
     let nq = queries.len() / DESC_DIM;
-    let batch = median_ms(reps.clamp(3, 5), || {
-        std::hint::black_box(index.search_batch(&queries, 10, &Filter::all()));
-    }) / nq as f64;
+    // every kernel this CPU has, interleaved round by round so that they share the machine's
+    // moods; the batch figure is the default kernel's
+    // (the portable kernel, some 40 times slower, only where it is the one there is)
+    let mut kernels: Vec<KernelChoice> =
+        [KernelChoice::Vnni, KernelChoice::Avx2].into_iter().filter(|k| k.available()).collect();
+    if kernels.is_empty() {
+        kernels.push(KernelChoice::Portable);
+    }
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); kernels.len()];
+    for round in 0..=reps.clamp(3, 5) {
+        for (t, &k) in times.iter_mut().zip(&kernels) {
+            let start = Instant::now();
+            std::hint::black_box(index.search_batch_using(k, &queries, 10, &Filter::all()));
+            // the first round warms up
+            if round > 0 {
+                t.push(start.elapsed().as_secs_f64() * 1e3 / nq as f64);
+            }
+        }
+    }
+    let by_kernel: Vec<(&'static str, f64)> = kernels.iter().zip(times).map(|(k, t)| (k.name(), median(t))).collect();
+    let batch = by_kernel.iter().find(|(n, _)| *n == search_kernel().name()).map_or(f64::NAN, |b| b.1);
     SearchFigures {
         single_ms: single,
         batch64_ms_per_query: batch,
+        batch64_by_kernel: by_kernel,
         f32_single_ms: f32_single,
         resident_mb: index.resident_bytes() as f64 / 1e6,
     }
@@ -120,13 +141,19 @@ fn bench_search(n: usize, reps: usize) -> SearchFigures {
 /// Median wall time of `f` in milliseconds over `reps` runs after one warm-up.
 pub fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
-    let mut t: Vec<f64> = (0..reps.max(1))
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
+    median(
+        (0..reps.max(1))
+            .map(|_| {
+                let s = Instant::now();
+                f();
+                s.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
+/// The median of `t` (the upper one of an even count).
+fn median(mut t: Vec<f64>) -> f64 {
     t.sort_by(|a, b| a.total_cmp(b));
     t[t.len() / 2]
 }
@@ -209,6 +236,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let search = a.places.filter(|&n| n > 0).map(|n| (n, bench_search(n, a.reps)));
     if let Some((n, f)) = &search {
         obj["search_places"] = (*n).into();
+        obj["search_kernel"] = search_kernel().name().into();
+        obj["search_batch64_ms_per_query_by_kernel"] =
+            f.batch64_by_kernel.iter().map(|(k, t)| (k.to_string(), serde_json::Value::from(*t))).collect();
         obj["search_single_ms"] = f.single_ms.into();
         obj["search_batch64_ms_per_query"] = f.batch64_ms_per_query.into();
         obj["search_f32_single_ms"] = f.f32_single_ms.into();
@@ -233,9 +263,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             println!("  {name:<19} {t1:10.2} {t8:10.2}");
         }
         if let Some((n, f)) = &search {
-            println!("search, {n} places, top-10 (exact)");
+            println!("search, {n} places, top-10 (exact; {} kernel)", search_kernel().name());
             println!("  one query           {:8.2} ms", f.single_ms);
             println!("  batches of 64       {:8.3} ms per query", f.batch64_ms_per_query);
+            for (k, t) in &f.batch64_by_kernel {
+                println!("    {k:<17} {t:8.3} ms per query");
+            }
             println!("  one query, f32 scan {:8.2} ms", f.f32_single_ms);
             println!("  index resident      {:8.1} MB", f.resident_mb);
         }

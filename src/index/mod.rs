@@ -10,6 +10,7 @@
 //! by row, lower first. Distances are squared L2 inside; the APIs report L2.
 
 mod reduced;
+pub use reduced::{kernel as search_kernel, KernelChoice};
 
 use reduced::{Query, Reduced};
 
@@ -411,6 +412,17 @@ impl Index {
     /// groups against two queries at a time, so each group is read once per batch), then an exact
     /// re-rank of each query's candidates.
     pub fn search_batch(&self, queries: &[f32], k: usize, filter: &Filter<'_>) -> Vec<Vec<Hit>> {
+        self.search_batch_using(reduced::kernel(), queries, k, filter)
+    }
+
+    /// [`Index::search_batch`] with a given scan kernel, for comparing them.
+    pub fn search_batch_using(
+        &self,
+        kernel: KernelChoice,
+        queries: &[f32],
+        k: usize,
+        filter: &Filter<'_>,
+    ) -> Vec<Vec<Hit>> {
         assert_eq!(queries.len() % DESC_DIM, 0);
         let nq = queries.len() / DESC_DIM;
         let range = self.range_of(filter);
@@ -429,7 +441,12 @@ impl Index {
             .into_par_iter()
             .map(|rows| {
                 let mut ps: Vec<Pruner> = (0..nq).map(|_| Pruner::new(k)).collect();
-                self.reduced.scan(&prepared, rows, &mut Pruners { ps: &mut ps, filter, ceilings: Some(&ceilings) });
+                self.reduced.scan_using(
+                    kernel,
+                    &prepared,
+                    rows,
+                    &mut Pruners { ps: &mut ps, filter, ceilings: Some(&ceilings) },
+                );
                 ps
             })
             .collect();
@@ -514,7 +531,16 @@ mod tests {
         let filters = [Filter::all(), Filter::prefix(n / 2), Filter { rows: Some(start..n), keep: Some(&keep) }];
         for f in &filters {
             let batch = idx.search_batch(queries, k, f);
+            // and every other kernel this CPU has
+            let others: Vec<Vec<Vec<Hit>>> = [KernelChoice::Vnni, KernelChoice::Avx2, KernelChoice::Portable]
+                .into_iter()
+                .filter(|c| c.available())
+                .map(|c| idx.search_batch_using(c, queries, k, f))
+                .collect();
             for (qi, q) in queries.chunks_exact(DESC_DIM).enumerate() {
+                for other in &others {
+                    prop_assert_eq!(&other[qi], &batch[qi]);
+                }
                 let want = naive_search(data, q, k, f);
                 prop_assert_eq!(&idx.search(q, k, f), &want);
                 prop_assert_eq!(&idx.search_seq(q, k, f), &want);

@@ -199,6 +199,79 @@ impl Query {
     }
 }
 
+/// The scan's instruction set: the best the CPU has, or the one `OVERLAPD_SEARCH_KERNEL` names
+/// (`vnni`, `avx2` or `portable`, for comparing them; a kernel the CPU lacks is refused with a
+/// warning and the best one used).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelChoice {
+    Vnni,
+    Avx2,
+    Portable,
+}
+
+impl KernelChoice {
+    pub fn name(self) -> &'static str {
+        match self {
+            KernelChoice::Vnni => "avx512-vnni",
+            KernelChoice::Avx2 => "avx2",
+            KernelChoice::Portable => "portable",
+        }
+    }
+
+    /// Whether this CPU can run it.
+    pub fn available(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            let avx2 = has!("avx2") && has!("fma");
+            match self {
+                KernelChoice::Vnni => {
+                    avx2 && has!("avx512f") && has!("avx512bw") && has!("avx512vl") && has!("avx512vnni")
+                }
+                KernelChoice::Avx2 => avx2,
+                KernelChoice::Portable => true,
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self == KernelChoice::Portable
+        }
+    }
+}
+
+/// The kernel scans use, chosen once.
+pub fn kernel() -> KernelChoice {
+    static CHOICE: std::sync::OnceLock<KernelChoice> = std::sync::OnceLock::new();
+    *CHOICE.get_or_init(|| {
+        let best = [KernelChoice::Vnni, KernelChoice::Avx2, KernelChoice::Portable]
+            .into_iter()
+            .find(|k| k.available())
+            .unwrap_or(KernelChoice::Portable);
+        let Ok(want) = std::env::var("OVERLAPD_SEARCH_KERNEL") else { return best };
+        let named = [KernelChoice::Vnni, KernelChoice::Avx2, KernelChoice::Portable]
+            .into_iter()
+            .find(|k| k.name() == want || (want == "vnni" && *k == KernelChoice::Vnni));
+        match named {
+            Some(k) if k.available() => k,
+            Some(k) => {
+                tracing::warn!(
+                    "OVERLAPD_SEARCH_KERNEL={want}: this CPU cannot run {}; using {}",
+                    k.name(),
+                    best.name()
+                );
+                best
+            }
+            None => {
+                tracing::warn!(
+                    "OVERLAPD_SEARCH_KERNEL={want} is not a kernel (vnni, avx2 or portable); using {}",
+                    best.name()
+                );
+                best
+            }
+        }
+    })
+}
+
 impl Reduced {
     /// Appends one row.
     pub fn push(&mut self, x: &[f32]) {
@@ -308,18 +381,33 @@ impl Reduced {
     /// Scans `rows` for every query of `qs`: each row whose lower bound does not exceed its
     /// query's threshold is offered to `sink` (`q` being the query's place in `qs`).
     pub fn scan(&self, qs: &[Query], rows: Range<usize>, sink: &mut impl Sink) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA.
-            return unsafe { self.scan_avx2(qs, rows, sink) };
+        self.scan_using(kernel(), qs, rows, sink)
+    }
+
+    /// [`Reduced::scan`] with a given kernel (the portable one where the CPU cannot run it).
+    pub fn scan_using(&self, k: KernelChoice, qs: &[Query], rows: Range<usize>, sink: &mut impl Sink) {
+        let k = if k.available() { k } else { KernelChoice::Portable };
+        match k {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `kernel` chose it because the CPU has AVX-512 VNNI, VL, BW, AVX2 and FMA.
+            KernelChoice::Vnni => unsafe { self.scan_vnni(qs, rows, sink) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `kernel` chose it because the CPU has AVX2 and FMA.
+            KernelChoice::Avx2 => unsafe { self.scan_avx2(qs, rows, sink) },
+            _ => self.scan_with::<Portable>(qs, rows, sink),
         }
-        self.scan_with::<Portable>(qs, rows, sink)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn scan_avx2(&self, qs: &[Query], rows: Range<usize>, sink: &mut impl Sink) {
         self.scan_with::<avx2::Avx2>(qs, rows, sink)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
+    unsafe fn scan_vnni(&self, qs: &[Query], rows: Range<usize>, sink: &mut impl Sink) {
+        self.scan_with::<vnni::Vnni>(qs, rows, sink)
     }
 
     #[inline(always)]
@@ -332,64 +420,67 @@ impl Reduced {
         let (first, end) = (rows.start / GROUP, rows.end.div_ceil(GROUP));
         let mut g = first;
         while g < end {
-            // two groups at a time share each query's broadcasts; a lone query reads one group at
-            // a time (one stream)
-            let two = g + 1 < end && qs.len() > 1;
-            let x = &self.codes[g * GROUP_BYTES..(g + 1 + two as usize) * GROUP_BYTES];
+            // as many groups as the kernel's tile takes share each query's broadcasts; a lone
+            // query reads one group at a time (one stream)
+            let groups = [4, 2, 1]
+                .into_iter()
+                .find(|&t| t <= K::GROUPS && g + t <= end && (t == 1 || qs.len() > 1))
+                .unwrap_or(1);
+            // the tile's lanes (bit 8 h + r for row r of its h-th group) inside the scanned
+            // rows, which also leaves out the padding of the last group
+            let (lo, hi) = (rows.start.saturating_sub(g * GROUP), (rows.end - g * GROUP).min(groups * GROUP));
+            let inside = (u32::MAX >> (32 - hi)) & (u32::MAX << lo);
             let mut a = 0;
             while a < qs.len() {
-                let pair = a + 1 < qs.len();
-                let mut dots = [[[0i32; GROUP]; 2]; 2];
-                match (pair, two) {
-                    (true, true) => K::products::<2, 2>(&qs[a..a + 2], x, &mut dots),
-                    (true, false) => K::products::<2, 1>(&qs[a..a + 2], x, &mut dots),
-                    (false, true) => K::products::<1, 2>(&qs[a..a + 1], x, &mut dots),
-                    (false, false) => K::products::<1, 1>(&qs[a..a + 1], x, &mut dots),
-                }
-                for (j, dq) in dots.iter().enumerate().take(1 + pair as usize) {
-                    for (h, d) in dq.iter().enumerate().take(1 + two as usize) {
+                // as many queries as the kernel's tile takes (a power of two)
+                let take = [4, 2, 1].into_iter().find(|&t| t <= K::QUERIES && a + t <= qs.len()).unwrap_or(1);
+                let mut dots: Dots = [[[0i32; GROUP]; 4]; 4];
+                let (q, t) = (&qs[a..a + take], &tau[a..a + take]);
+                let lanes = match (take, groups) {
+                    (4, 4) => K::screen::<4, 4>(self, q, g, t, &mut dots),
+                    (4, 2) => K::screen::<4, 2>(self, q, g, t, &mut dots),
+                    (4, _) => K::screen::<4, 1>(self, q, g, t, &mut dots),
+                    (2, 4) => K::screen::<2, 4>(self, q, g, t, &mut dots),
+                    (2, 2) => K::screen::<2, 2>(self, q, g, t, &mut dots),
+                    (2, _) => K::screen::<2, 1>(self, q, g, t, &mut dots),
+                    (_, 4) => K::screen::<1, 4>(self, q, g, t, &mut dots),
+                    (_, 2) => K::screen::<1, 2>(self, q, g, t, &mut dots),
+                    (_, _) => K::screen::<1, 1>(self, q, g, t, &mut dots),
+                };
+                for (j, &l) in lanes.iter().enumerate().take(take) {
+                    if l & inside != 0 {
                         let qi = a + j;
-                        self.admit::<K>(&qs[qi], qi, g + h, d, &rows, &mut tau[qi], sink);
+                        self.admit(&qs[qi], qi, g, &dots[j], l & inside, &mut tau[qi], sink);
                     }
                 }
-                a += 1 + pair as usize;
+                a += take;
             }
-            g += 1 + two as usize;
+            g += groups;
         }
     }
 
-    /// Offers the rows of group `g` that pass the prefilter and the `f64` bound.
+    /// Offers the rows of the tile at group `g` whose `lanes` (bit 8 h + r) passed the
+    /// prefilter and pass the `f64` bound.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn admit<K: Kernel>(
+    fn admit(
         &self,
         q: &Query,
         qi: usize,
         g: usize,
-        dots: &[i32; GROUP],
-        rows: &Range<usize>,
+        dots: &[[i32; GROUP]; 4],
+        mut lanes: u32,
         tau: &mut f32,
         sink: &mut impl Sink,
     ) {
-        let base = g * GROUP;
-        let mut lanes: u32 = match &q.filt {
-            Some(f) => K::prefilter(self, f, q.offset, base, dots, *tau),
-            None => 0xff,
-        };
-        // lanes outside the scanned rows (and the padding of the last group)
-        if base < rows.start {
-            lanes &= 0xff << (rows.start - base);
-        }
-        if base + GROUP > rows.end {
-            lanes &= 0xff >> (base + GROUP - rows.end);
-        }
         while lanes != 0 {
-            let j = lanes.trailing_zeros() as usize;
+            let l = lanes.trailing_zeros() as usize;
             lanes &= lanes - 1;
-            let (lower, upper) = self.bounds(q, base + j, dots[j] - q.offset);
+            let row = g * GROUP + l;
+            let (lower, upper) = self.bounds(q, row, dots[l / GROUP][l % GROUP] - q.offset);
             // a NaN bound (huge vectors) is offered, as the pruner keeps it
             if not_above(lower, sink.threshold(qi)) {
-                sink.offer(qi, base + j, lower, upper);
+                sink.offer(qi, row, lower, upper);
                 *tau = up(sink.threshold(qi));
             }
         }
@@ -399,17 +490,51 @@ impl Reduced {
 /// The products and the prefilter, for one instruction set. Every kernel computes the same
 /// integers; prefilters may differ in rounding, all within the margin.
 trait Kernel {
+    /// The most queries and groups its tile takes at a time (1, 2 or 4 each).
+    const QUERIES: usize;
+    const GROUPS: usize;
     /// `dots[j][h][r]`: the raw product (offset included) of query `qs[j]` with row `r` of the
-    /// `h`-th of the `R` groups in `x`.
-    fn products<const Q: usize, const R: usize>(qs: &[Query], x: &[u8], dots: &mut [[[i32; GROUP]; 2]; 2]);
+    /// `h`-th of the `R` groups in `x`, for the first `Q` queries of `qs`.
+    fn products<const Q: usize, const R: usize>(qs: &[Query], x: &[u8], dots: &mut Dots);
     /// The lanes of the group at row `base` whose `f32` lower bound may be within `tau`.
     fn prefilter(red: &Reduced, f: &QueryFilter, offset: i32, base: usize, dots: &[i32; GROUP], tau: f32) -> u32;
+
+    /// The products of the first `Q` queries of `qs` with the `R` groups from group `g` into
+    /// `dots`, and for each query the lanes (bit `8 h + r` for row `r` of the `h`-th group) whose
+    /// `f32` lower bound may be within its `tau` (all for a query without a prefilter).
+    #[inline(always)]
+    fn screen<const Q: usize, const R: usize>(
+        red: &Reduced,
+        qs: &[Query],
+        g: usize,
+        tau: &[f32],
+        dots: &mut Dots,
+    ) -> [u32; 4] {
+        Self::products::<Q, R>(qs, &red.codes[g * GROUP_BYTES..(g + R) * GROUP_BYTES], dots);
+        let mut lanes = [0u32; 4];
+        for (j, (q, l)) in qs.iter().zip(&mut lanes).enumerate().take(Q) {
+            for (h, d) in dots[j].iter().enumerate().take(R) {
+                let m = match &q.filt {
+                    Some(f) => Self::prefilter(red, f, q.offset, (g + h) * GROUP, d, tau[j]),
+                    None => 0xff,
+                };
+                *l |= m << (GROUP * h);
+            }
+        }
+        lanes
+    }
 }
+
+/// A tile's products: up to 4 queries against up to 4 groups.
+type Dots = [[[i32; GROUP]; 4]; 4];
 
 struct Portable;
 
 impl Kernel for Portable {
-    fn products<const Q: usize, const R: usize>(qs: &[Query], x: &[u8], dots: &mut [[[i32; GROUP]; 2]; 2]) {
+    const QUERIES: usize = 2;
+    const GROUPS: usize = 2;
+
+    fn products<const Q: usize, const R: usize>(qs: &[Query], x: &[u8], dots: &mut Dots) {
         for (j, q) in qs.iter().enumerate().take(Q) {
             for (h, xg) in x.chunks_exact(GROUP_BYTES).enumerate().take(R) {
                 for (r, d) in dots[j][h].iter_mut().enumerate() {
@@ -435,14 +560,17 @@ impl Kernel for Portable {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Kernel, Query, QueryFilter, Reduced, GROUP, GROUP_BYTES, SLICES};
+    use super::{Dots, Kernel, Query, QueryFilter, Reduced, GROUP, GROUP_BYTES, SLICES};
     use std::arch::x86_64::*;
 
     pub struct Avx2;
 
     impl Kernel for Avx2 {
+        const QUERIES: usize = 2;
+        const GROUPS: usize = 2;
+
         #[inline(always)]
-        fn products<const Q: usize, const R: usize>(qs: &[Query], x: &[u8], dots: &mut [[[i32; GROUP]; 2]; 2]) {
+        fn products<const Q: usize, const R: usize>(qs: &[Query], x: &[u8], dots: &mut Dots) {
             assert!(qs.len() >= Q && x.len() >= R * GROUP_BYTES);
             // SAFETY: only reached from `Reduced::scan_avx2`, on a CPU with AVX2; the query and
             // row pointers hold DESC_DIM and R * GROUP_BYTES bytes (asserted).
@@ -458,21 +586,28 @@ mod avx2 {
 
         #[inline(always)]
         fn prefilter(red: &Reduced, f: &QueryFilter, offset: i32, base: usize, dots: &[i32; GROUP], tau: f32) -> u32 {
-            assert!(base + GROUP <= red.scale.len());
-            // SAFETY: as above; the per-row vectors hold whole groups, so base .. base + 8 is
-            // in bounds of each (asserted for the scale, and all have the same length).
-            unsafe {
-                let ld = |v: &Vec<f32>| _mm256_loadu_ps(v.as_ptr().add(base));
-                let d =
-                    _mm256_sub_epi32(_mm256_loadu_si256(dots.as_ptr() as *const __m256i), _mm256_set1_epi32(offset));
-                let si = _mm256_mul_ps(ld(&red.scale), _mm256_cvtepi32_ps(d));
-                let l = _mm256_add_ps(_mm256_set1_ps(f.c0), ld(&red.filt));
-                let l = _mm256_fnmadd_ps(_mm256_set1_ps(f.two_t), si, l);
-                let l = _mm256_fnmadd_ps(_mm256_set1_ps(f.two_norm), ld(&red.resid), l);
-                let l = _mm256_fnmadd_ps(_mm256_set1_ps(f.two_resid), ld(&red.hat_norm), l);
-                // not greater, unordered: a NaN passes
-                _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_NGT_UQ>(l, _mm256_set1_ps(tau))) as u32
-            }
+            prefilter(red, f, offset, base, dots, tau)
+        }
+    }
+
+    /// The prefilter in AVX2 and FMA, which the VNNI kernel shares. Only called from code
+    /// compiled for (at least) AVX2 and FMA, on a CPU that has them.
+    #[inline(always)]
+    pub fn prefilter(red: &Reduced, f: &QueryFilter, offset: i32, base: usize, dots: &[i32; GROUP], tau: f32) -> u32 {
+        assert!(base + GROUP <= red.scale.len());
+        // SAFETY: the CPU has AVX2 and FMA (above); the per-row vectors hold whole groups, so
+        // base .. base + 8 is in bounds of each (asserted for the scale, and all have the same
+        // length).
+        unsafe {
+            let ld = |v: &Vec<f32>| _mm256_loadu_ps(v.as_ptr().add(base));
+            let d = _mm256_sub_epi32(_mm256_loadu_si256(dots.as_ptr() as *const __m256i), _mm256_set1_epi32(offset));
+            let si = _mm256_mul_ps(ld(&red.scale), _mm256_cvtepi32_ps(d));
+            let l = _mm256_add_ps(_mm256_set1_ps(f.c0), ld(&red.filt));
+            let l = _mm256_fnmadd_ps(_mm256_set1_ps(f.two_t), si, l);
+            let l = _mm256_fnmadd_ps(_mm256_set1_ps(f.two_norm), ld(&red.resid), l);
+            let l = _mm256_fnmadd_ps(_mm256_set1_ps(f.two_resid), ld(&red.hat_norm), l);
+            // not greater, unordered: a NaN passes
+            _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_NGT_UQ>(l, _mm256_set1_ps(tau))) as u32
         }
     }
 
@@ -514,6 +649,159 @@ mod avx2 {
         x: &[u8],
     ) -> [[[i32; 8]; R]; Q] {
         assert!(std::arch::is_x86_feature_detected!("avx2") && x.len() >= R * GROUP_BYTES);
+        // SAFETY: checked above.
+        unsafe {
+            let acc = tile::<Q, R>(q.map(|c| c.as_ptr()), x.as_ptr());
+            acc.map(|r| r.map(|v| std::mem::transmute::<__m256i, [i32; 8]>(v)))
+        }
+    }
+}
+
+/// AVX-512 VNNI: `vpdpbusd` multiplies 4 unsigned row codes by 4 signed query codes and adds
+/// the sum to a 32-bit lane, so that one 512-bit instruction does two slices of a group, where
+/// AVX2 takes three for one. With the 32 vector registers of AVX-512, a tile is 4 queries against
+/// 4 groups.
+#[cfg(target_arch = "x86_64")]
+mod vnni {
+    use super::{Dots, Kernel, Query, QueryFilter, Reduced, GROUP, GROUP_BYTES, SLICES};
+    use std::arch::x86_64::*;
+
+    pub struct Vnni;
+
+    impl Kernel for Vnni {
+        const QUERIES: usize = 4;
+        const GROUPS: usize = 4;
+
+        #[inline(always)]
+        fn products<const Q: usize, const R: usize>(qs: &[Query], x: &[u8], dots: &mut Dots) {
+            assert!(qs.len() >= Q && x.len() >= R * GROUP_BYTES);
+            // SAFETY: only reached from `Reduced::scan_vnni`, on a CPU with AVX-512 VNNI and VL;
+            // the query and row pointers hold DESC_DIM and R * GROUP_BYTES bytes (asserted).
+            unsafe {
+                let acc = tile::<Q, R>(std::array::from_fn(|j| qs[j].codes.as_ptr()), x.as_ptr());
+                for j in 0..Q {
+                    for h in 0..R {
+                        _mm256_storeu_si256(dots[j][h].as_mut_ptr() as *mut __m256i, acc[j][h]);
+                    }
+                }
+            }
+        }
+
+        #[inline(always)]
+        fn prefilter(red: &Reduced, f: &QueryFilter, offset: i32, base: usize, dots: &[i32; GROUP], tau: f32) -> u32 {
+            super::avx2::prefilter(red, f, offset, base, dots, tau)
+        }
+
+        /// The prefilter of two groups at a time in 16 lanes, from the products in registers.
+        #[inline(always)]
+        fn screen<const Q: usize, const R: usize>(
+            red: &Reduced,
+            qs: &[Query],
+            g: usize,
+            tau: &[f32],
+            dots: &mut Dots,
+        ) -> [u32; 4] {
+            let x = &red.codes[g * GROUP_BYTES..(g + R) * GROUP_BYTES];
+            assert!(qs.len() >= Q && tau.len() >= Q && (g + R) * GROUP <= red.scale.len());
+            let mut lanes = [0u32; 4];
+            // SAFETY: only reached from `Reduced::scan_vnni`, on a CPU with AVX-512 F, BW, VL and
+            // VNNI; the query and row pointers hold DESC_DIM and R * GROUP_BYTES bytes, and the
+            // per-row vectors (all of one length) R * GROUP values from row g * GROUP (asserted).
+            unsafe {
+                let acc = tile::<Q, R>(std::array::from_fn(|j| qs[j].codes.as_ptr()), x.as_ptr());
+                for j in 0..Q {
+                    for h in 0..R {
+                        _mm256_storeu_si256(dots[j][h].as_mut_ptr() as *mut __m256i, acc[j][h]);
+                    }
+                }
+                if R == 1 {
+                    for j in 0..Q {
+                        lanes[j] = match &qs[j].filt {
+                            Some(f) => super::avx2::prefilter(red, f, qs[j].offset, g * GROUP, &dots[j][0], tau[j]),
+                            None => 0xff,
+                        };
+                    }
+                    return lanes;
+                }
+                let ld = |v: &Vec<f32>, h: usize| _mm512_loadu_ps(v.as_ptr().add((g + h) * GROUP));
+                for p in (0..R).step_by(2) {
+                    let (scale, filt, resid, hat) =
+                        (ld(&red.scale, p), ld(&red.filt, p), ld(&red.resid, p), ld(&red.hat_norm, p));
+                    for j in 0..Q {
+                        let Some(f) = &qs[j].filt else {
+                            lanes[j] |= 0xffff << (GROUP * p);
+                            continue;
+                        };
+                        let d = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(acc[j][p]), acc[j][p + 1]);
+                        let d = _mm512_sub_epi32(d, _mm512_set1_epi32(qs[j].offset));
+                        let si = _mm512_mul_ps(scale, _mm512_cvtepi32_ps(d));
+                        let l = _mm512_add_ps(_mm512_set1_ps(f.c0), filt);
+                        let l = _mm512_fnmadd_ps(_mm512_set1_ps(f.two_t), si, l);
+                        let l = _mm512_fnmadd_ps(_mm512_set1_ps(f.two_norm), resid, l);
+                        let l = _mm512_fnmadd_ps(_mm512_set1_ps(f.two_resid), hat, l);
+                        // not greater, unordered: a NaN passes (as the AVX2 prefilter)
+                        let m = _mm512_cmp_ps_mask::<_CMP_NGT_UQ>(l, _mm512_set1_ps(tau[j]));
+                        lanes[j] |= (m as u32) << (GROUP * p);
+                    }
+                }
+            }
+            lanes
+        }
+    }
+
+    /// Queries `q` (4-code slices) against `R` consecutive groups at `x`.
+    ///
+    /// One 512-bit `vpdpbusd` takes two slices of a group (64 contiguous bytes): its low half
+    /// against the query's codes of the first slice broadcast, its high half against those of
+    /// the second, which `vpermd` places from a register holding 16 slices of the query. Each
+    /// row's sum is then its lane in the low half plus its lane in the high half.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 F, BW, VL and VNNI; each `q[j]` holds `DESC_DIM` codes and `x`
+    /// `R * GROUP_BYTES` bytes.
+    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vnni")]
+    #[inline]
+    unsafe fn tile<const Q: usize, const R: usize>(q: [*const i8; Q], x: *const u8) -> [[__m256i; R]; Q] {
+        // a small tile alternates two accumulators, so that no chain waits on the latency
+        let chains = if Q * R < 8 { 2 } else { 1 };
+        let mut acc = [[[_mm512_setzero_si512(); 2]; R]; Q];
+        // lanes 0-7 from dword 2t of the register, lanes 8-15 from dword 2t + 1
+        let pick: [__m512i; 8] = std::array::from_fn(|t| {
+            let (e, o) = (2 * t as i32, 2 * t as i32 + 1);
+            _mm512_setr_epi32(e, e, e, e, e, e, e, e, o, o, o, o, o, o, o, o)
+        });
+        for block in (0..SLICES).step_by(16) {
+            // SAFETY (all loads): block + 15 < SLICES, so the 64 query codes read are inside
+            // the query and every slice pair read inside its row group.
+            let qr: [__m512i; Q] = std::array::from_fn(|j| _mm512_loadu_si512(q[j].add(block * 4) as *const __m512i));
+            for (t, pick) in pick.iter().enumerate() {
+                let s = block + 2 * t;
+                let xs: [__m512i; R] =
+                    std::array::from_fn(|h| _mm512_loadu_si512(x.add(h * GROUP_BYTES + s * 32) as *const __m512i));
+                let c = t % chains;
+                for j in 0..Q {
+                    let qv = _mm512_permutexvar_epi32(*pick, qr[j]);
+                    for h in 0..R {
+                        // the sums stay far inside i32: 256 * 127 * 63 < 2^22
+                        acc[j][h][c] = _mm512_dpbusd_epi32(acc[j][h][c], xs[h], qv);
+                    }
+                }
+            }
+        }
+        acc.map(|r| {
+            r.map(|[a, b]| {
+                let v = _mm512_add_epi32(a, b);
+                _mm256_add_epi32(_mm512_castsi512_si256(v), _mm512_extracti64x4_epi64::<1>(v))
+            })
+        })
+    }
+
+    #[cfg(test)]
+    pub fn tile_for_test<const Q: usize, const R: usize>(
+        q: [&[i8; super::DESC_DIM]; Q],
+        x: &[u8],
+    ) -> [[[i32; 8]; R]; Q] {
+        assert!(super::KernelChoice::Vnni.available() && x.len() >= R * GROUP_BYTES);
         // SAFETY: checked above.
         unsafe {
             let acc = tile::<Q, R>(q.map(|c| c.as_ptr()), x.as_ptr());
@@ -565,13 +853,13 @@ mod tests {
             (s >> 33) as i64
         };
         let mut cases: Vec<([i8; DESC_DIM], Vec<u8>)> = vec![
-            ([63; DESC_DIM], vec![127; 2 * GROUP_BYTES]),
-            ([-63; DESC_DIM], vec![127; 2 * GROUP_BYTES]),
-            ([-63; DESC_DIM], vec![1; 2 * GROUP_BYTES]),
+            ([63; DESC_DIM], vec![127; 4 * GROUP_BYTES]),
+            ([-63; DESC_DIM], vec![127; 4 * GROUP_BYTES]),
+            ([-63; DESC_DIM], vec![1; 4 * GROUP_BYTES]),
         ];
         for _ in 0..30 {
             let q = std::array::from_fn(|_| (next() % 127 - 63) as i8);
-            cases.push((q, (0..2 * GROUP_BYTES).map(|_| (next() % 127 + 1) as u8).collect()));
+            cases.push((q, (0..4 * GROUP_BYTES).map(|_| (next() % 127 + 1) as u8).collect()));
         }
         for (q, x) in &cases {
             let q2: [i8; DESC_DIM] = std::array::from_fn(|i| q[DESC_DIM - 1 - i]);
@@ -585,7 +873,7 @@ mod tests {
                 qq
             };
             let queries = [mk(q), mk(&q2)];
-            let mut dots = [[[0i32; GROUP]; 2]; 2];
+            let mut dots: Dots = [[[0i32; GROUP]; 4]; 4];
             Portable::products::<2, 2>(&queries, x, &mut dots);
             for j in 0..2 {
                 for h in 0..2 {
@@ -604,8 +892,98 @@ mod tests {
                 assert_eq!(avx2::tile_for_test::<2, 1>([q, &q2], x), [[dots[0][0]], [dots[1][0]]]);
                 assert_eq!(avx2::tile_for_test::<1, 1>([&q2], x), [[dots[1][0]]]);
             }
+            #[cfg(target_arch = "x86_64")]
+            if KernelChoice::Vnni.available() {
+                // four queries: both, then both reversed in the other order
+                let q3: [i8; DESC_DIM] = std::array::from_fn(|i| q[(i * 37) % DESC_DIM]);
+                let q4: [i8; DESC_DIM] = std::array::from_fn(|i| q2[(i * 91) % DESC_DIM].saturating_neg());
+                let all = [q, &q2, &q3, &q4];
+                // every tile shape, each against the exact products of its queries and groups
+                macro_rules! check {
+                    ($q:literal, $r:literal, $first:literal) => {{
+                        let qs: [&[i8; DESC_DIM]; $q] = std::array::from_fn(|j| all[$first + j]);
+                        let got = vnni::tile_for_test::<$q, $r>(qs, x);
+                        for (j, c) in qs.iter().enumerate() {
+                            for h in 0..$r {
+                                let w: [i32; GROUP] = std::array::from_fn(|r| want(c, h, r));
+                                assert_eq!(got[j][h], w, "tile {}x{}, query {j}, group {h}", $q, $r);
+                            }
+                        }
+                    }};
+                }
+                check!(4, 4, 0);
+                check!(4, 2, 0);
+                check!(4, 1, 0);
+                check!(2, 4, 2);
+                check!(2, 2, 1);
+                check!(2, 1, 0);
+                check!(1, 4, 3);
+                check!(1, 2, 2);
+                check!(1, 1, 0);
+            } else {
+                eprintln!("this CPU has no AVX-512 VNNI: its kernel is not tested here");
+            }
         }
-        assert_eq!(cases[0].1.len(), 2 * GROUP_BYTES);
+        assert_eq!(cases[0].1.len(), 4 * GROUP_BYTES);
+    }
+
+    /// A fixed threshold per query, recording what is offered.
+    struct Fixed(Vec<f64>, Vec<(usize, usize, f64, f64)>);
+    impl Sink for Fixed {
+        fn threshold(&self, q: usize) -> f64 {
+            self.0[q]
+        }
+        fn offer(&mut self, q: usize, row: usize, lower: f64, upper: f64) {
+            self.1.push((q, row, lower, upper));
+        }
+    }
+
+    #[test]
+    fn every_kernel_offers_the_same_rows() {
+        // query counts that take every tile shape, ranges that start and end inside groups
+        let n = 357;
+        let data = rows(n, 21);
+        let red = Reduced::from_rows(&data);
+        for nq in [1usize, 2, 3, 5, 7, 9] {
+            let raw = rows(nq, 40 + nq as u64);
+            let qs: Vec<Query> = raw.chunks_exact(DESC_DIM).map(Query::new).collect();
+            // thresholds near each query's 10th-smallest distance, so that most rows are pruned
+            let tau: Vec<f64> = raw
+                .chunks_exact(DESC_DIM)
+                .map(|q| {
+                    let mut d: Vec<f64> =
+                        data.chunks_exact(DESC_DIM).map(|x| crate::index::dist2(q, x) as f64).collect();
+                    d.sort_by(f64::total_cmp);
+                    d[10]
+                })
+                .collect();
+            for range in [0..n, 5..350, 13..14, 8..24] {
+                let run = |choice: KernelChoice| {
+                    let mut sink = Fixed(tau.clone(), Vec::new());
+                    match choice {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: the CPU has what the kernel needs (checked by the caller).
+                        KernelChoice::Vnni => unsafe { red.scan_vnni(&qs, range.clone(), &mut sink) },
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: as above.
+                        KernelChoice::Avx2 => unsafe { red.scan_avx2(&qs, range.clone(), &mut sink) },
+                        _ => red.scan_with::<Portable>(&qs, range.clone(), &mut sink),
+                    }
+                    sink.1.sort_by_key(|a| (a.0, a.1));
+                    sink.1
+                };
+                let want = run(KernelChoice::Portable);
+                if range == (0..n) {
+                    // every row within the threshold, and far from every row
+                    assert!(want.len() >= 11 * nq && want.len() < nq * n / 2, "{} offered", want.len());
+                }
+                for k in [KernelChoice::Avx2, KernelChoice::Vnni] {
+                    if k.available() {
+                        assert_eq!(run(k), want, "{} kernel, {nq} queries, rows {range:?}", k.name());
+                    }
+                }
+            }
+        }
     }
 
     #[test]
@@ -665,6 +1043,19 @@ mod tests {
                         #[cfg(target_arch = "x86_64")]
                         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
                             kernels.push(<avx2::Avx2 as Kernel>::prefilter(&red, f, qq.offset, g * GROUP, &dots, tau));
+                        }
+                        #[cfg(target_arch = "x86_64")]
+                        if KernelChoice::Vnni.available() {
+                            kernels.push(<vnni::Vnni as Kernel>::prefilter(&red, f, qq.offset, g * GROUP, &dots, tau));
+                            // its 16-lane screen of the pair and the quad of groups holding g
+                            let one = std::slice::from_ref(&qq);
+                            let mut d: Dots = [[[0; GROUP]; 4]; 4];
+                            let (g2, g4) = (g & !1, g & !3);
+                            let two = <vnni::Vnni as Kernel>::screen::<1, 2>(&red, one, g2, &[tau], &mut d)[0];
+                            let four = <vnni::Vnni as Kernel>::screen::<1, 4>(&red, one, g4, &[tau], &mut d)[0];
+                            assert_eq!(d[0][g - g4], dots, "the screen's products");
+                            kernels.push(two >> (GROUP * (g - g2)) & 0xff);
+                            kernels.push(four >> (GROUP * (g - g4)) & 0xff);
                         }
                         for lanes in kernels {
                             assert!(lanes & (1 << j) != 0, "scale {scale}, row {}: lower {lo} refused", g * GROUP + j);
