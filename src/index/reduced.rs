@@ -26,6 +26,9 @@
 //! which is subtracted. A scan takes two queries against two groups at a time. (Six-bit queries
 //! would let four slices share a widening, 80 instructions, but their coarser bound let 3-4 times
 //! as many rows through to the exact bound and the re-rank, which cost more than it saved.)
+//! With AVX-512 VNNI, `vpdpbusd` does a slice's unsigned-by-signed products and their sum in one
+//! instruction, and a 512-bit one does two slices: 32 instructions per query and group, 4 queries
+//! against 4 groups at a time (the `vnni` module). The kernel is chosen at run time ([`kernel`]).
 //!
 //! **Prefilter.** Most rows are far from the k-th bound, so each group's 8 lower bounds are first
 //! computed in `f32` with a margin of `1e-5 (|q|^2 + |x|^2)` below the `f64` bound (its rounding is
@@ -243,33 +246,34 @@ impl KernelChoice {
 pub fn kernel() -> KernelChoice {
     static CHOICE: std::sync::OnceLock<KernelChoice> = std::sync::OnceLock::new();
     *CHOICE.get_or_init(|| {
-        let best = [KernelChoice::Vnni, KernelChoice::Avx2, KernelChoice::Portable]
-            .into_iter()
-            .find(|k| k.available())
-            .unwrap_or(KernelChoice::Portable);
-        let Ok(want) = std::env::var("OVERLAPD_SEARCH_KERNEL") else { return best };
-        let named = [KernelChoice::Vnni, KernelChoice::Avx2, KernelChoice::Portable]
-            .into_iter()
-            .find(|k| k.name() == want || (want == "vnni" && *k == KernelChoice::Vnni));
-        match named {
-            Some(k) if k.available() => k,
-            Some(k) => {
-                tracing::warn!(
-                    "OVERLAPD_SEARCH_KERNEL={want}: this CPU cannot run {}; using {}",
-                    k.name(),
-                    best.name()
-                );
-                best
-            }
-            None => {
-                tracing::warn!(
-                    "OVERLAPD_SEARCH_KERNEL={want} is not a kernel (vnni, avx2 or portable); using {}",
-                    best.name()
-                );
-                best
-            }
+        let (k, warning) = choose(std::env::var("OVERLAPD_SEARCH_KERNEL").ok().as_deref());
+        if let Some(w) = warning {
+            tracing::warn!("{w}");
         }
+        k
     })
+}
+
+/// The kernel `want` names (`vnni` or `avx512-vnni`, `avx2`, `portable`), or the best this CPU
+/// has, with a warning where `want` names none or one the CPU cannot run.
+fn choose(want: Option<&str>) -> (KernelChoice, Option<String>) {
+    let all = [KernelChoice::Vnni, KernelChoice::Avx2, KernelChoice::Portable];
+    let best = all.into_iter().find(|k| k.available()).unwrap_or(KernelChoice::Portable);
+    let Some(want) = want else { return (best, None) };
+    match all.into_iter().find(|k| k.name() == want || (want == "vnni" && *k == KernelChoice::Vnni)) {
+        Some(k) if k.available() => (k, None),
+        Some(k) => (
+            best,
+            Some(format!("OVERLAPD_SEARCH_KERNEL={want}: this CPU cannot run {}; using {}", k.name(), best.name())),
+        ),
+        None => (
+            best,
+            Some(format!(
+                "OVERLAPD_SEARCH_KERNEL={want} is not a kernel (vnni, avx2 or portable); using {}",
+                best.name()
+            )),
+        ),
+    }
 }
 
 impl Reduced {
@@ -984,6 +988,27 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_kernel_named_is_used_where_the_cpu_has_it() {
+        let best = choose(None).0;
+        assert!(best.available());
+        assert_eq!(choose(Some("portable")), (KernelChoice::Portable, None));
+        for (name, k) in
+            [("vnni", KernelChoice::Vnni), ("avx512-vnni", KernelChoice::Vnni), ("avx2", KernelChoice::Avx2)]
+        {
+            let (got, warning) = choose(Some(name));
+            if k.available() {
+                assert_eq!((got, warning), (k, None));
+            } else {
+                assert_eq!(got, best);
+                assert!(warning.unwrap().contains("this CPU cannot run"));
+            }
+        }
+        let (got, warning) = choose(Some("sse9"));
+        assert_eq!(got, best);
+        assert!(warning.unwrap().contains("OVERLAPD_SEARCH_KERNEL=sse9 is not a kernel"));
     }
 
     #[test]
