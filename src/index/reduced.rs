@@ -393,10 +393,10 @@ impl Reduced {
         let k = if k.available() { k } else { KernelChoice::Portable };
         match k {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `kernel` chose it because the CPU has AVX-512 VNNI, VL, BW, AVX2 and FMA.
+            // SAFETY: `available` found AVX-512 F, BW, VL and VNNI, AVX2 and FMA on this CPU.
             KernelChoice::Vnni => unsafe { self.scan_vnni(qs, rows, sink) },
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `kernel` chose it because the CPU has AVX2 and FMA.
+            // SAFETY: `available` found AVX2 and FMA on this CPU.
             KernelChoice::Avx2 => unsafe { self.scan_avx2(qs, rows, sink) },
             _ => self.scan_with::<Portable>(qs, rows, sink),
         }
@@ -599,9 +599,10 @@ mod avx2 {
     #[inline(always)]
     pub fn prefilter(red: &Reduced, f: &QueryFilter, offset: i32, base: usize, dots: &[i32; GROUP], tau: f32) -> u32 {
         assert!(base + GROUP <= red.scale.len());
-        // SAFETY: the CPU has AVX2 and FMA (above); the per-row vectors hold whole groups, so
-        // base .. base + 8 is in bounds of each (asserted for the scale, and all have the same
-        // length).
+        // SAFETY: the callers are the AVX2 and VNNI kernels, reached only from `scan_avx2` and
+        // `scan_vnni` on a CPU with AVX2 and FMA (or from tests that check for them); the
+        // per-row vectors hold whole groups, so base .. base + 8 is in bounds of each (asserted
+        // for the scale, and all have the same length).
         unsafe {
             let ld = |v: &Vec<f32>| _mm256_loadu_ps(v.as_ptr().add(base));
             let d = _mm256_sub_epi32(_mm256_loadu_si256(dots.as_ptr() as *const __m256i), _mm256_set1_epi32(offset));
