@@ -17,7 +17,8 @@ pub struct Args {
     #[arg(long, default_value_t = 15)]
     pub reps: usize,
     /// Also time exact top-10 search over this many random unit descriptors (one query, and
-    /// batches of 64), as `../shared/bench/anchors.py` times FAISS IndexFlatL2.
+    /// batches of 64), as `../shared/bench/anchors.py` times FAISS IndexFlatL2. Batches are timed
+    /// with every scan kernel the CPU has (AVX-512 VNNI, AVX2), interleaved.
     #[arg(long)]
     pub places: Option<usize>,
     /// Also time one training step (13 images: forward, backward, Adam), as anchors.py times PyTorch's.
