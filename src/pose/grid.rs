@@ -241,6 +241,100 @@ impl VoxelGrid {
         false
     }
 
+    /// The `k` nearest points within `r` of `p` (every one within `r` when `k` is `usize::MAX`)
+    /// into `out` as (squared distance, point), nearest first; of equal distances the smaller
+    /// point (x, then y, then z) first, so that the answer is the same whatever the grid's layout
+    /// or the order of the points. Exact: the cells are searched in shells around the cell of `p`
+    /// (Chebyshev distance 0, 1, ... in cells), a cell skipped when it lies farther than the k-th
+    /// nearest found so far, and the search ends when every later shell does.
+    pub fn k_nearest(&self, p: &[f32; 3], k: usize, r: f32, out: &mut Vec<(f32, [f32; 3])>) {
+        out.clear();
+        if k == 0 {
+            return;
+        }
+        let Some((a, b, home)) = self.span(p, r) else { return };
+        let r2 = r * r;
+        let Some(slab) = self.slabs(p, &a, &b, &home) else {
+            // a cube wider than SPAN cells: every cell it touches
+            self.visit(p, r, |_, q| {
+                let d = Self::dist2(p, q);
+                if d <= r2 {
+                    out.push((d, *q));
+                }
+            });
+            out.sort_unstable_by(nearer);
+            out.truncate(k);
+            return;
+        };
+        // the k-th nearest's squared distance once there are k, else r^2
+        let bound = |out: &Vec<(f32, [f32; 3])>| if out.len() >= k { out[k - 1].0 } else { r2 };
+        let add = |out: &mut Vec<(f32, [f32; 3])>, e: (f32, [f32; 3])| {
+            if out.len() < k {
+                out.push(e);
+                if out.len() == k {
+                    out.sort_unstable_by(nearer);
+                }
+            } else if nearer(&e, &out[k - 1]).is_lt() {
+                let at = out.partition_point(|x| nearer(x, &e).is_lt());
+                out.pop();
+                out.insert(at, e);
+            }
+        };
+        let shells = (0..3).map(|i| (home[i] - a[i]).max(b[i] - home[i])).max().unwrap_or(0);
+        for s in 0..=shells {
+            let lo: [i64; 3] = std::array::from_fn(|i| a[i].max(home[i] - s));
+            let hi: [i64; 3] = std::array::from_fn(|i| b[i].min(home[i] + s));
+            for x in lo[0]..=hi[0] {
+                for y in lo[1]..=hi[1] {
+                    let sxy = slab[0][(x - a[0]) as usize] + slab[1][(y - a[1]) as usize];
+                    if sxy > bound(out) {
+                        continue;
+                    }
+                    // inside the shell in x and y: only its two z faces are on it
+                    let inner = (x - home[0]).abs() < s && (y - home[1]).abs() < s;
+                    let step = if inner { (2 * s).max(1) } else { 1 };
+                    let mut z = if inner { home[2] - s } else { lo[2] };
+                    while z <= hi[2] {
+                        if z >= lo[2] && sxy + slab[2][(z - a[2]) as usize] <= bound(out) {
+                            if let Some(range) = self.lookup([x, y, z]) {
+                                for q in &self.points[range] {
+                                    let d = Self::dist2(p, q);
+                                    if d <= bound(out) && d <= r2 {
+                                        add(out, (d, *q));
+                                    }
+                                }
+                            }
+                        }
+                        z += step;
+                    }
+                }
+            }
+            if out.len() >= k {
+                // every cell of a later shell lies beyond a face of this shell's block (a little
+                // nearer, as the slabs are, against f32 rounding)
+                let face = (0..3)
+                    .map(|i| {
+                        let below = p[i] - (home[i] - s) as f32 * self.cell;
+                        let above = (home[i] + s + 1) as f32 * self.cell - p[i];
+                        below.min(above) - 1e-5 * (p[i].abs() + self.cell)
+                    })
+                    .fold(f32::INFINITY, f32::min)
+                    .max(0.0);
+                if face * face > out[k - 1].0 {
+                    break;
+                }
+            }
+        }
+        if out.len() < k {
+            out.sort_unstable_by(nearer);
+        }
+    }
+
+    #[inline]
+    fn dist2(p: &[f32; 3], q: &[f32; 3]) -> f32 {
+        (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2)
+    }
+
     /// Calls `f(index, point)` for every point in the cells the cube of half-edge `d` around `p`
     /// touches (a superset of the points within `d`).
     #[inline]
@@ -269,6 +363,12 @@ impl VoxelGrid {
     pub fn heap_bytes(&self) -> usize {
         self.keys.len() * 12 + self.starts.len() * 4 + self.points.len() * 16
     }
+}
+
+/// Nearer first; of equal distances the smaller point (x, then y, then z).
+fn nearer(a: &(f32, [f32; 3]), b: &(f32, [f32; 3])) -> std::cmp::Ordering {
+    a.0.total_cmp(&b.0)
+        .then_with(|| a.1[0].total_cmp(&b.1[0]).then(a.1[1].total_cmp(&b.1[1])).then(a.1[2].total_cmp(&b.1[2])))
 }
 
 #[cfg(test)]
@@ -310,6 +410,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    fn brute_k(points: &[[f32; 3]], p: &[f32; 3], k: usize, r: f32) -> Vec<(f32, [f32; 3])> {
+        let mut all: Vec<(f32, [f32; 3])> =
+            points.iter().map(|q| (VoxelGrid::dist2(p, q), *q)).filter(|e| e.0 <= r * r).collect();
+        all.sort_by(nearer);
+        all.truncate(k);
+        all
+    }
+
+    #[test]
+    fn k_nearest_equals_brute_force_with_ties_in_order() {
+        for (seed, cell) in [(11u64, 0.8f32), (12, 0.3), (13, 1.7)] {
+            let mut pts = cloud(2000, seed, 8.0);
+            // a lattice of equal distances: ties broken by the points, not the layout
+            for i in 0..6 {
+                for j in 0..6 {
+                    pts.push([i as f32 * 0.5, j as f32 * 0.5, 0.0]);
+                }
+            }
+            let grid = VoxelGrid::new(&pts, cell);
+            let mut got = Vec::new();
+            let queries = cloud(300, seed ^ 5, 9.0).into_iter().chain([[1.25f32, 1.25, 0.0], [1.0, 1.0, 0.0]]);
+            for (i, q) in queries.enumerate() {
+                let (k, r) = [(10, 2.0f32), (1, 0.7), (25, 1.1), (usize::MAX, 1.2), (4, 0.2), (10, 9.0)][i % 6];
+                grid.k_nearest(&q, k, r, &mut got);
+                assert_eq!(got, brute_k(&pts, &q, k, r), "{k} nearest of {q:?} within {r} (cell {cell})");
+            }
+        }
+        let mut got = vec![(0.0, [0.0; 3])];
+        VoxelGrid::new(&cloud(50, 3, 2.0), 0.8).k_nearest(&[0.0; 3], 0, 1.0, &mut got);
+        assert!(got.is_empty());
+        VoxelGrid::new(&cloud(50, 3, 2.0), 0.8).k_nearest(&[f32::NAN, 0.0, 0.0], 3, 1.0, &mut got);
+        assert!(got.is_empty());
     }
 
     #[test]

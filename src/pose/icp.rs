@@ -111,25 +111,6 @@ fn smallest_eigenvalues(c: &[[f64; 3]; 3]) -> (f64, f64) {
     (smallest, 3.0 * q - largest - smallest)
 }
 
-fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
-    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
-}
-
-/// The `k` nearest points to `p` within `r` (p itself included when it is one of them).
-fn k_nearest(grid: &VoxelGrid, p: &[f32; 3], k: usize, r: f32, out: &mut Vec<(f32, [f32; 3])>) {
-    out.clear();
-    grid.visit(p, r, |_, q| {
-        let d = d2(p, q);
-        if d <= r * r {
-            out.push((d, *q));
-        }
-    });
-    if out.len() > k {
-        out.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
-        out.truncate(k);
-    }
-}
-
 impl Level {
     fn new(points: Vec<[f32; 3]>, normals: Vec<Option<[f32; 3]>>, cell: f32) -> Level {
         Level { grid: VoxelGrid::new(&points, cell), points, normals }
@@ -145,18 +126,14 @@ impl Level {
 impl Target {
     pub fn new(points: Vec<[f32; 3]>) -> Target {
         let grid = VoxelGrid::new(&points, FINE_CELL);
-        // the 10 nearest within 2 m: those within a cell edge when there are 10 of them, else
-        // the wider search
+        // the 10 nearest within 2 m
         let normals: Vec<Option<[f32; 3]>> = points
             .par_iter()
             .map_init(Vec::new, |near, p| {
                 if points.len() < NORMAL_NEIGHBOURS {
                     return None;
                 }
-                k_nearest(&grid, p, NORMAL_NEIGHBOURS, FINE_CELL, near);
-                if near.len() < NORMAL_NEIGHBOURS {
-                    k_nearest(&grid, p, NORMAL_NEIGHBOURS, NORMAL_RADIUS, near);
-                }
+                grid.k_nearest(p, NORMAL_NEIGHBOURS, NORMAL_RADIUS, near);
                 normal_of(near)
             })
             .collect();
@@ -166,7 +143,7 @@ impl Target {
         let coarse_normals: Vec<Option<[f32; 3]>> = centroids
             .par_iter()
             .map_init(Vec::new, |near, c| {
-                k_nearest(&fine.grid, c, usize::MAX, COARSE_VOXEL, near);
+                fine.grid.k_nearest(c, usize::MAX, COARSE_VOXEL, near);
                 normal_of(near)
             })
             .collect();
