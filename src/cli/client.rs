@@ -336,7 +336,8 @@ pub fn localize(a: LocalizeArgs) -> anyhow::Result<()> {
 pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
     rt()?.block_on(async move {
         let ch = connect(&a.server).await?;
-        let mut places = pb::places_client::PlacesClient::new(ch).max_decoding_message_size(256 << 20);
+        // a fleet map's closures take about 800 bytes each (78 MB for 78 400 places)
+        let mut places = pb::places_client::PlacesClient::new(ch).max_decoding_message_size(1 << 30);
         let r = places
             .closures(pb::ClosuresRequest {
                 map: a.map.clone(),

@@ -15,6 +15,9 @@ use tonic::codec::CompressionEncoding;
 /// `--weights none`: no model, descriptor endpoints only.
 const NO_WEIGHTS: &str = "none";
 
+/// The largest gRPC answer the server sends, bytes.
+const MAX_ANSWER: usize = 1 << 30;
+
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// A shared PostgreSQL place store, postgres://USER[:PASSWORD]@HOST:PORT/DB; without it,
@@ -52,7 +55,7 @@ pub struct Args {
     /// png8 preprocessing off.
     #[arg(long = "no-png8", overrides_with = "png8")]
     pub no_png8: bool,
-    /// Largest gRPC message, MiB [default: 64].
+    /// Largest gRPC message a client may send, MiB [default: 64] (answers may be up to 1 GiB).
     #[arg(long, env = "OVERLAPD_MAX_MESSAGE_MIB")]
     pub max_message_mib: Option<usize>,
     /// Largest REST body, MiB [default: 64].
@@ -232,16 +235,18 @@ async fn serve(
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
+    // --max-message-mib bounds what a client sends; an answer is bounded by the map (a fleet
+    // map's closures take about 800 bytes each: 78 MB for 78 400 places)
     let maps = pb::maps_server::MapsServer::new(svc.clone())
         .accept_compressed(CompressionEncoding::Gzip)
         .send_compressed(CompressionEncoding::Gzip)
         .max_decoding_message_size(max_message)
-        .max_encoding_message_size(max_message);
+        .max_encoding_message_size(MAX_ANSWER);
     let places = pb::places_server::PlacesServer::new(svc)
         .accept_compressed(CompressionEncoding::Gzip)
         .send_compressed(CompressionEncoding::Gzip)
         .max_decoding_message_size(max_message)
-        .max_encoding_message_size(max_message);
+        .max_encoding_message_size(MAX_ANSWER);
     // one log line per call with its status and latency
     let trace = tower_http::trace::TraceLayer::new_for_grpc()
         .make_span_with(tower_http::trace::DefaultMakeSpan::new().level(tracing::Level::INFO))
