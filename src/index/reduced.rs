@@ -580,17 +580,25 @@ mod avx2 {
             // row pointers hold DESC_DIM and R * GROUP_BYTES bytes (asserted).
             unsafe {
                 let acc = tile::<Q, R>(std::array::from_fn(|j| qs[j].codes.as_ptr()), x.as_ptr());
-                for j in 0..Q {
-                    for h in 0..R {
-                        _mm256_storeu_si256(dots[j][h].as_mut_ptr() as *mut __m256i, acc[j][h]);
-                    }
-                }
+                store(acc, dots);
             }
         }
 
         #[inline(always)]
         fn prefilter(red: &Reduced, f: &QueryFilter, offset: i32, base: usize, dots: &[i32; GROUP], tau: f32) -> u32 {
             prefilter(red, f, offset, base, dots, tau)
+        }
+    }
+
+    /// A tile's products (query j, group h) into `dots`; the VNNI kernel shares it. Only called
+    /// from code compiled for (at least) AVX2, on a CPU that has it.
+    #[inline(always)]
+    pub unsafe fn store<const Q: usize, const R: usize>(acc: [[__m256i; R]; Q], dots: &mut Dots) {
+        for j in 0..Q {
+            for h in 0..R {
+                // SAFETY: `dots[j][h]` holds 8 lanes; the caller runs on a CPU with AVX2
+                unsafe { _mm256_storeu_si256(dots[j][h].as_mut_ptr() as *mut __m256i, acc[j][h]) };
+            }
         }
     }
 
@@ -684,11 +692,7 @@ mod vnni {
             // the query and row pointers hold DESC_DIM and R * GROUP_BYTES bytes (asserted).
             unsafe {
                 let acc = tile::<Q, R>(std::array::from_fn(|j| qs[j].codes.as_ptr()), x.as_ptr());
-                for j in 0..Q {
-                    for h in 0..R {
-                        _mm256_storeu_si256(dots[j][h].as_mut_ptr() as *mut __m256i, acc[j][h]);
-                    }
-                }
+                super::avx2::store(acc, dots);
             }
         }
 
@@ -714,11 +718,7 @@ mod vnni {
             // per-row vectors (all of one length) R * GROUP values from row g * GROUP (asserted).
             unsafe {
                 let acc = tile::<Q, R>(std::array::from_fn(|j| qs[j].codes.as_ptr()), x.as_ptr());
-                for j in 0..Q {
-                    for h in 0..R {
-                        _mm256_storeu_si256(dots[j][h].as_mut_ptr() as *mut __m256i, acc[j][h]);
-                    }
-                }
+                super::avx2::store(acc, dots);
                 if R == 1 {
                     for j in 0..Q {
                         lanes[j] = match &qs[j].filt {
