@@ -2,7 +2,8 @@
 //! survive a kill -9 right after the acknowledgement), `POST /v1/maps/{map}/localize?pose=true`
 //! answers the REST contract with a verified estimate near the query's true pose, a map that
 //! keeps no geometry says so per candidate, descriptors uploaded with a cloud give loop
-//! closures (JSON and g2o) over REST and the CLI, and `overlapd localize --pose` prints the estimate.
+//! closures (JSON and g2o) over REST and the CLI, also when the answer is larger than the
+//! server's request limit, and `overlapd localize --pose` prints the estimate.
 
 use crate::common;
 
@@ -246,6 +247,63 @@ fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
     assert_eq!((j["closures"].as_array().unwrap().len(), j["unsupported"].as_u64()), (0, Some(1)), "{j}");
     let err = fails(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "nope"]));
     assert!(err.contains("map nope"), "{err}");
+    s.stop();
+}
+
+/// A closures answer is bounded apart from `--max-message-mib` (which bounds what clients send): a
+/// map whose closures encode to more than the 1 MiB the server accepts still gets them, over gRPC
+/// and through the CLI.
+#[test]
+fn a_closures_answer_larger_than_the_request_limit_is_sent() {
+    let _ = golden_dir();
+    let tmp = common::tempdir();
+    let s = Server::start(&tmp.path().join("data"), &["--max-message-mib", "1"]);
+    let (st, _) = s.json("POST", "/v1/maps", &json!({"name": "loop", "fingerprint": "onboard"}));
+    assert_eq!(st, 201);
+    // one drive past the same spot 120 times (frame 0, at 1 m voxels, every pose the identity);
+    // its descriptors lie on an arc, so each place's nearest are its neighbours in the drive
+    let p = overlapd::pose::GeometryParams { voxel: 1.0, ..Default::default() };
+    let cloud = overlapd::pose::Geometry::from_points(&xyz_bytes("000000"), &p).points;
+    for batch in 0..12 {
+        let e: Vec<Value> = (0..10)
+            .map(|j| {
+                let i = batch * 10 + j;
+                let mut d = vec![0.0f32; 256];
+                (d[0], d[1]) = ((0.004 * i as f32).cos(), (0.004 * i as f32).sin());
+                json!({"session": "a", "sequence": i, "pose": common::identity(), "descriptor": d, "cloud": cloud})
+            })
+            .collect();
+        let (st, r) = s.json("POST", "/v1/maps/loop/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
+        assert_eq!(st, 201, "{r}");
+    }
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let r = rt.block_on(async {
+        let mut places = overlapd::api::pb::places_client::PlacesClient::connect(s.grpc_url())
+            .await
+            .unwrap()
+            .max_decoding_message_size(64 << 20);
+        let q = overlapd::api::pb::ClosuresRequest {
+            map: "loop".into(),
+            k: Some(40),
+            min_gap: Some(0),
+            ..Default::default()
+        };
+        places.closures(q).await.unwrap().into_inner()
+    });
+    let len = prost::Message::encoded_len(&r);
+    assert!(
+        len > 1 << 20,
+        "the answer ({len} bytes, {} closures) should pass the 1 MiB request limit",
+        r.closures.len()
+    );
+    assert!(
+        r.closures.iter().all(|c| c.relative_pose[3].abs() < 0.01 && c.fitness > 0.99),
+        "the same cloud everywhere"
+    );
+    let out =
+        run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "loop", "--k", "40", "--min-gap", "0"]));
+    let j: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(j["closures"].as_array().unwrap().len(), r.closures.len());
     s.stop();
 }
 
