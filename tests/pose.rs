@@ -210,3 +210,26 @@ fn a_query_ten_metres_behind_its_place_is_found_by_the_second_pass() {
     assert!(dt < 0.10 && dr < 0.3, "off by {dt:.3} m {dr:.3} deg");
     assert!(two[1].is_err());
 }
+
+#[test]
+fn a_place_decoded_from_its_record_registers_as_the_points_it_was_made_from() {
+    // the store keeps a place at 1 cm with its normals in two bytes each: registering onto the
+    // decoded record gives the registration onto the same points with normals fitted in f32
+    let p = PoseParams::default();
+    let stored = Geometry::from_points(&golden_points("000000"), &p.geometry).with_normals();
+    let record = stored.encode();
+    assert_eq!((record[0], record.len()), (pose::geometry::GEOMETRY_VERSION, 7 + 8 * stored.points.len()));
+    let decoded = Geometry::decode("place", &record).unwrap();
+    assert_eq!(decoded, stored);
+    let from_record = Place::new(&decoded);
+    assert_eq!(from_record.target.fine.normals, decoded.normals, "the record's normals are the ones used");
+    let fitted = Place::new(&Geometry { normals: Vec::new(), ..decoded.clone() });
+    for frame in ["000001", "000005"] {
+        let query = Query::new(&Geometry::from_points(&golden_points(frame), &p.geometry), &p);
+        let (a, b) = (pose::register(&query, &from_record, &p), pose::register(&query, &fitted, &p));
+        let (dt, dr) = se3::errors(&a.relative, &b.relative);
+        assert!(dt < 0.003 && dr < 0.03, "{frame}: the two are {dt:.4} m, {dr:.4} degrees apart");
+        assert!(a.verified && b.verified, "{frame}: {:?} / {:?}", a.reason, b.reason);
+        assert!((a.fitness - b.fitness).abs() < 0.01, "{frame}: fitness {} / {}", a.fitness, b.fitness);
+    }
+}

@@ -149,6 +149,19 @@ fn a_localize_with_pose_is_verified_near_the_truth_and_survives_a_kill() {
         .arg(&b.frames[near[0]].path));
     assert!(table.starts_with("estimate: place "), "{table}");
     s.stop();
+
+    // each place's record holds its points' normals: a candidate is prepared without fitting them
+    tokio::runtime::Runtime::new().unwrap().block_on(async {
+        let store = overlapd::store::StoreSpec::Sled(data.clone()).open().await.unwrap();
+        let snap = store.load().await.unwrap();
+        let city = snap.maps.iter().find(|m| m.name == "city").unwrap().id;
+        let first = snap.places.iter().find(|p| p.map_id == city).unwrap().id;
+        let record = store.geometry(first).await.unwrap().expect("a scan keeps its geometry");
+        let g = overlapd::pose::Geometry::decode("place", &record).unwrap();
+        assert_eq!(record[0], overlapd::pose::geometry::GEOMETRY_VERSION);
+        assert_eq!(g.normals.len(), g.points.len());
+        assert!(g.normals.iter().filter(|n| n.is_some()).count() * 2 > g.points.len(), "most points are on a surface");
+    });
 }
 
 fn xyz_bytes(frame: &str) -> Vec<[f32; 3]> {

@@ -48,8 +48,12 @@ impl ScanIngest {
         };
         let keep = self.engine.map_record(&self.map)?.keep_geometry;
         let (img, geometry) = self.engine.prepare(name, bytes, keep).await?;
+        let geometry = match geometry {
+            Some(g) => Some(self.engine.stored_geometry(g).await?),
+            None => None,
+        };
         admitted.bytes = None;
-        self.pending.push((meta, img, geometry.map(|g| g.encode()), admitted));
+        self.pending.push((meta, img, geometry, admitted));
         if self.pending.len() >= MAX_BATCH {
             self.flush().await?;
         }

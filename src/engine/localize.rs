@@ -367,7 +367,10 @@ impl Engine {
                 e.search_pool.install(|| {
                     jobs.par_iter()
                         .map(|(k, a, b)| {
-                            let q = Query::new(&Geometry { voxel: 0.0, points: b.target.points().to_vec() }, &e.pose);
+                            let q = Query::new(
+                                &Geometry { points: b.target.points().to_vec(), ..Default::default() },
+                                &e.pose,
+                            );
                             let r = pose::unregistrable(&q, Some(a), &e.pose.rules)
                                 .is_none()
                                 .then(|| pose::register(&q, a, &e.pose));
@@ -464,7 +467,7 @@ mod tests {
                 [10.0 * a.cos(), 10.0 * a.sin(), (k % 7) as f32 * 0.3]
             })
             .collect();
-        Arc::new(Place::new(&Geometry { voxel: 0.4, points }))
+        Arc::new(Place::new(&Geometry { voxel: 0.4, points, normals: Vec::new() }))
     }
 
     #[test]

@@ -431,19 +431,28 @@ impl Engine {
     ) -> Result<Vec<Option<u64>>> {
         let rec = self.map_record(map)?;
         self.check_fingerprint(&rec, fingerprint)?;
-        let mut places = Vec::with_capacity(entries.len());
-        for (i, (meta, d, cloud)) in entries.into_iter().enumerate() {
-            let what = format!("entry {i}");
-            validate_descriptor(&what, &d)?;
-            validate_pose(&what, &meta.pose)?;
-            let geometry = match cloud {
-                Some(c) if rec.keep_geometry => Some(
-                    crate::pose::Geometry::from_xyz_bytes(&format!("{what} cloud"), &c, &self.pose.geometry)?.encode(),
-                ),
-                _ => None,
-            };
-            places.push(NewPlace { meta, descriptor: d, geometry });
-        }
+        let (keep, params) = (rec.keep_geometry, self.pose.geometry);
+        // the clouds are downsampled and their normals fitted off the async runtime
+        let places = tokio::task::spawn_blocking(move || {
+            let mut places = Vec::with_capacity(entries.len());
+            for (i, (meta, d, cloud)) in entries.into_iter().enumerate() {
+                let what = format!("entry {i}");
+                validate_descriptor(&what, &d)?;
+                validate_pose(&what, &meta.pose)?;
+                let geometry = match cloud {
+                    Some(c) if keep => Some(
+                        crate::pose::Geometry::from_xyz_bytes(&format!("{what} cloud"), &c, &params)?
+                            .with_normals()
+                            .encode(),
+                    ),
+                    _ => None,
+                };
+                places.push(NewPlace { meta, descriptor: d, geometry });
+            }
+            Ok::<_, Error>(places)
+        })
+        .await
+        .map_err(|e| Error::Internal(format!("descriptor upload task: {e}")))??;
         self.insert(&rec, places).await
     }
 
@@ -695,6 +704,13 @@ impl Engine {
         tokio::task::spawn_blocking(move || prepare_scan(&model, &limits, &name, &bytes, params.as_ref()))
             .await
             .map_err(|e| Error::Internal(format!("scan decoding task: {e}")))?
+    }
+
+    /// A scan's geometry as the store keeps it (its normals fitted, encoded), off the async runtime.
+    async fn stored_geometry(&self, g: crate::pose::Geometry) -> Result<Vec<u8>> {
+        tokio::task::spawn_blocking(move || g.with_normals().encode())
+            .await
+            .map_err(|e| Error::Internal(format!("geometry task: {e}")))
     }
 
     /// Opens an upload stream, or refuses it when --max-streams are open: a stream holds up to

@@ -171,7 +171,8 @@ impl<'a> PoseDatabase<'a> {
             return Ok(p.clone());
         }
         let g = file_geometry(&self.seq.frames[j].path, self.params, self.limits, self.max_range, sensor)?;
-        let p = (g.points.len() >= self.params.rules.min_points).then(|| Arc::new(Place::new(&g)));
+        // as the server stores it (at 1 cm, with its normals)
+        let p = (g.points.len() >= self.params.rules.min_points).then(|| Arc::new(Place::new(&g.with_normals())));
         Ok(self.places[j].get_or_init(|| p).clone())
     }
 }

@@ -1,16 +1,22 @@
 //! A place's compact geometry: the scan voxel-downsampled (one centroid per occupied voxel),
-//! cropped to a range band, stored at 1 cm resolution as `i16` triples (6 bytes a point).
+//! cropped to a range band, stored at 1 cm resolution as `i16` triples (6 bytes a point), with
+//! each point's surface normal in 2 bytes, so that preparing a stored place for registration
+//! does not fit its normals again.
 //!
-//! Encoded form (little-endian): `version: u8 = 1`, `voxel_mm: u16`, `count: u32`, then `count`
-//! points as `x, y, z: i16` centimetres in the sensor frame. The decoder checks every length, so
-//! a truncated or hostile record is an error, never a panic or a huge allocation.
+//! Encoded form (little-endian): `version: u8`, `voxel_mm: u16`, `count: u32`, then `count`
+//! points as `x, y, z: i16` centimetres in the sensor frame; version 2 then holds `count`
+//! normals as two `u8` octahedral coordinates (Cigolle et al. 2014, 1..=255 each, `0, 0` where
+//! the point has none), version 1 (still read) none. The decoder checks every length, so a
+//! truncated or hostile record is an error, never a panic or a huge allocation.
 
 use crate::error::{Error, Result};
 use crate::scan::{PointCloud, RangeImage, SensorProfile};
 use rayon::prelude::*;
 
-/// Version byte of the encoded geometry.
-pub const GEOMETRY_VERSION: u8 = 1;
+/// Version byte of an encoded geometry with normals (what the store writes).
+pub const GEOMETRY_VERSION: u8 = 2;
+/// Version byte of an encoded geometry without normals.
+const POINTS_ONLY: u8 = 1;
 const HEADER: usize = 1 + 2 + 4;
 /// Coordinates are stored in centimetres as i16: at most this far from the sensor on any axis.
 const LIMIT_M: f32 = 327.0;
@@ -40,6 +46,42 @@ pub struct Geometry {
     /// The voxel edge it was made with, metres (0 when unknown).
     pub voxel: f32,
     pub points: Vec<[f32; 3]>,
+    /// The points' surface normals, one per point, as a registration target fits them
+    /// ([`Geometry::with_normals`]; a stored record holds them), or empty (then they are fitted
+    /// when the place is prepared).
+    pub normals: Vec<Option<[f32; 3]>>,
+}
+
+/// A coordinate at the stored resolution (what decoding gives back).
+fn stored_coordinate(v: f32) -> f32 {
+    (v * 100.0).round() as i16 as f32 / 100.0
+}
+
+/// A unit normal in two bytes: its octahedral coordinates, 1..=255 each; `[0, 0]` for none.
+fn encode_normal(n: Option<[f32; 3]>) -> [u8; 2] {
+    let Some(n) = n else { return [0, 0] };
+    let s = n[0].abs() + n[1].abs() + n[2].abs();
+    if !(s > 0.0 && s.is_finite()) {
+        return [0, 0];
+    }
+    let (mut x, mut y) = (n[0] / s, n[1] / s);
+    if n[2] < 0.0 {
+        (x, y) = ((1.0 - y.abs()) * x.signum(), (1.0 - x.abs()) * y.signum());
+    }
+    let b = |v: f32| ((v.clamp(-1.0, 1.0) + 1.0) * 127.0).round() as u8 + 1;
+    [b(x), b(y)]
+}
+
+/// The unit normal of two bytes (any two bytes give one, or none when either is 0).
+fn decode_normal(b: [u8; 2]) -> Option<[f32; 3]> {
+    if b[0] == 0 || b[1] == 0 {
+        return None;
+    }
+    let (x, y) = ((b[0] - 1) as f32 / 127.0 - 1.0, (b[1] - 1) as f32 / 127.0 - 1.0);
+    let z = 1.0 - x.abs() - y.abs();
+    let (x, y) = if z < 0.0 { ((1.0 - y.abs()) * x.signum(), (1.0 - x.abs()) * y.signum()) } else { (x, y) };
+    let l = (x * x + y * y + z * z).sqrt();
+    Some([x / l, y / l, z / l])
 }
 
 /// Centroids of the occupied voxels of edge `voxel` (points within [`LIMIT_M`] of the sensor on
@@ -163,7 +205,19 @@ impl Geometry {
             let stride = out.len() as f64 / p.max_points as f64;
             out = (0..p.max_points).map(|j| out[(j as f64 * stride) as usize]).collect();
         }
-        Geometry { voxel: p.voxel, points: out }
+        Geometry { voxel: p.voxel, points: out, normals: Vec::new() }
+    }
+
+    /// As the store keeps it: the points at the stored resolution with the surface normals
+    /// fitted to them (at the stored resolution too), so that its record decodes to this
+    /// geometry exactly and a place prepared from the record is the place prepared from it.
+    pub fn with_normals(mut self) -> Geometry {
+        for q in &mut self.points {
+            *q = q.map(stored_coordinate);
+        }
+        self.normals =
+            super::icp::surface_normals(&self.points).into_iter().map(|n| decode_normal(encode_normal(n))).collect();
+        self
     }
 
     /// A decoded point cloud's geometry.
@@ -197,19 +251,30 @@ impl Geometry {
         Geometry::from_points(&pts, p)
     }
 
-    /// Bytes of the encoded form.
-    pub fn encoded_len(&self) -> usize {
-        HEADER + 6 * self.points.len()
+    /// Whether the encoded form holds normals (one per point).
+    fn has_normals(&self) -> bool {
+        self.normals.len() == self.points.len()
     }
 
+    /// Bytes of the encoded form.
+    pub fn encoded_len(&self) -> usize {
+        HEADER + if self.has_normals() { 8 } else { 6 } * self.points.len()
+    }
+
+    /// The record: version 2 when the geometry holds its normals, else version 1.
     pub fn encode(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(self.encoded_len());
-        out.push(GEOMETRY_VERSION);
+        out.push(if self.has_normals() { GEOMETRY_VERSION } else { POINTS_ONLY });
         out.extend_from_slice(&((self.voxel * 1000.0).round().clamp(0.0, u16::MAX as f32) as u16).to_le_bytes());
         out.extend_from_slice(&(self.points.len() as u32).to_le_bytes());
         for q in &self.points {
             for v in q {
                 out.extend_from_slice(&((v * 100.0).round() as i16).to_le_bytes());
+            }
+        }
+        if self.has_normals() {
+            for &n in &self.normals {
+                out.extend_from_slice(&encode_normal(n));
             }
         }
         out
@@ -221,26 +286,35 @@ impl Geometry {
         if b.len() < HEADER {
             return Err(bad(format!("geometry record of {} bytes is shorter than its header", b.len())));
         }
-        if b[0] != GEOMETRY_VERSION {
-            return Err(bad(format!("geometry version {} is not one this build reads ({GEOMETRY_VERSION})", b[0])));
-        }
+        let per_point = match b[0] {
+            GEOMETRY_VERSION => 8,
+            POINTS_ONLY => 6,
+            v => {
+                return Err(bad(format!(
+                    "geometry version {v} is not one this build reads ({POINTS_ONLY} or {GEOMETRY_VERSION})"
+                )))
+            }
+        };
         let voxel = u16::from_le_bytes([b[1], b[2]]) as f32 / 1000.0;
         let n = u32::from_le_bytes([b[3], b[4], b[5], b[6]]) as usize;
-        if b.len() != HEADER + 6 * n {
+        if (b.len() - HEADER) as u64 != per_point as u64 * n as u64 {
             return Err(bad(format!(
-                "geometry says {n} points ({} bytes) but holds {} bytes",
-                HEADER + 6 * n,
+                "geometry version {} says {n} points ({} bytes) but holds {} bytes",
+                b[0],
+                HEADER as u64 + per_point as u64 * n as u64,
                 b.len()
             )));
         }
-        let points = b[HEADER..]
+        let (xyz, normals) = b[HEADER..].split_at(6 * n);
+        let normals = normals.chunks_exact(2).map(|c| decode_normal([c[0], c[1]])).collect();
+        let points = xyz
             .chunks_exact(6)
             .map(|c| {
                 let v = |k: usize| i16::from_le_bytes([c[k], c[k + 1]]) as f32 / 100.0;
                 [v(0), v(2), v(4)]
             })
             .collect();
-        Ok(Geometry { voxel, points })
+        Ok(Geometry { voxel, points, normals })
     }
 
     /// A cloud sent beside a descriptor: little-endian f32 x, y, z triples (12 bytes a point) in
@@ -310,6 +384,75 @@ mod tests {
         let grid: Vec<[f32; 3]> =
             (0..1000).map(|i| [(i % 10) as f32 * 0.4, (i / 10 % 10) as f32 * 0.4, (i / 100) as f32 * -0.4]).collect();
         assert_eq!(voxel_centroids(&grid, 0.4), centroids_by_sort(&grid, 0.4));
+    }
+
+    #[test]
+    fn normals_keep_within_a_degree_and_any_two_bytes_are_a_normal_or_none() {
+        let mut uniform = crate::pose::test_uniform(11);
+        let mut worst = 0f64;
+        let axes = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [-0.6, 0.0, -0.8]];
+        let random = (0..20_000).map(|_| {
+            let v = [uniform(), uniform(), uniform()];
+            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            [(v[0] / l) as f32, (v[1] / l) as f32, (v[2] / l) as f32]
+        });
+        for n in axes.into_iter().chain(random) {
+            let b = encode_normal(Some(n));
+            let m = decode_normal(b).expect("a normal stays one");
+            let cos: f32 = (0..3).map(|k| n[k] * m[k]).sum();
+            worst = worst.max((cos.min(1.0) as f64).acos().to_degrees());
+        }
+        // 1/127 of the octahedron's half-width: 0.95 degrees at worst (0.33 the median), the
+        // spread that points at 1 cm already put in a normal fitted over 0.4 m voxels
+        assert!(worst < 1.0, "the worst normal is {worst:.3} degrees off");
+        assert!(worst > 0.3, "two bytes cannot keep {worst:.3} degrees: the codec is not what it says");
+        assert_eq!(encode_normal(None), [0, 0]);
+        assert_eq!(encode_normal(Some([0.0, 0.0, 0.0])), [0, 0]);
+        for b0 in 0..=255u8 {
+            for b1 in 0..=255u8 {
+                match decode_normal([b0, b1]) {
+                    None => assert!(b0 == 0 || b1 == 0),
+                    Some(m) => {
+                        let l: f32 = m.iter().map(|v| v * v).sum();
+                        assert!((l - 1.0).abs() < 1e-5 && b0 != 0 && b1 != 0, "{b0} {b1}: {m:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_record_with_normals_decodes_to_its_geometry_and_one_without_still_reads() {
+        let pts: Vec<[f32; 3]> = (0..3000)
+            .map(|i| {
+                let a = i as f32 * 0.01;
+                // a wall, a floor and a cylinder
+                match i % 3 {
+                    0 => [5.0, a.sin() * 8.0, (i % 7) as f32 * 0.3],
+                    1 => [a.cos() * 9.0, a.sin() * 9.0, -1.7],
+                    _ => [3.0 + 0.5 * a.cos() * 10.0, 0.5 * (a * 10.0).sin(), (i % 11) as f32 * 0.2],
+                }
+            })
+            .collect();
+        let plain = Geometry::from_points(&pts, &GeometryParams::default());
+        let stored = plain.clone().with_normals();
+        assert_eq!(stored.normals.len(), stored.points.len());
+        assert!(stored.normals.iter().filter(|n| n.is_some()).count() > stored.points.len() / 2);
+        let b = stored.encode();
+        assert_eq!((b[0], b.len()), (GEOMETRY_VERSION, HEADER + 8 * stored.points.len()));
+        assert_eq!(Geometry::decode("t", &b).unwrap(), stored, "the record is the geometry, bit for bit");
+        // version 1: points only; decoded without normals (fitted when prepared)
+        let v1 = plain.encode();
+        assert_eq!((v1[0], v1.len()), (POINTS_ONLY, HEADER + 6 * plain.points.len()));
+        let back = Geometry::decode("t", &v1).unwrap();
+        assert_eq!((back.points, back.normals.len()), (stored.points.clone(), 0));
+        // a record of one version with the other's length, or of a version no build writes
+        let mut wrong = b.clone();
+        wrong[0] = POINTS_ONLY;
+        assert!(Geometry::decode("t", &wrong).unwrap_err().to_string().contains("holds"));
+        assert!(Geometry::decode("t", &b[..b.len() - 2]).is_err());
+        wrong[0] = 3;
+        assert!(Geometry::decode("t", &wrong).unwrap_err().to_string().contains("version 3"));
     }
 
     #[test]

@@ -36,6 +36,26 @@ pub struct Level {
     grid: VoxelGrid,
 }
 
+/// Each point's surface normal: the normal of its [`NORMAL_NEIGHBOURS`] nearest points within
+/// 2 m (none where there are fewer points, or they are not a surface). What a target's fine level
+/// holds.
+pub fn surface_normals(points: &[[f32; 3]]) -> Vec<Option<[f32; 3]>> {
+    normals_in(points, &VoxelGrid::new(points, FINE_CELL))
+}
+
+fn normals_in(points: &[[f32; 3]], grid: &VoxelGrid) -> Vec<Option<[f32; 3]>> {
+    points
+        .par_iter()
+        .map_init(Vec::new, |near, p| {
+            if points.len() < NORMAL_NEIGHBOURS {
+                return None;
+            }
+            grid.k_nearest(p, NORMAL_NEIGHBOURS, NORMAL_RADIUS, near);
+            normal_of(near)
+        })
+        .collect()
+}
+
 /// A place's geometry prepared for registration: its points with normals (the fine level) and a
 /// coarser copy for the first stages.
 pub struct Target {
@@ -124,20 +144,21 @@ impl Level {
 }
 
 impl Target {
+    /// The target of these points, their normals fitted ([`surface_normals`]).
     pub fn new(points: Vec<[f32; 3]>) -> Target {
         let grid = VoxelGrid::new(&points, FINE_CELL);
-        // the 10 nearest within 2 m
-        let normals: Vec<Option<[f32; 3]>> = points
-            .par_iter()
-            .map_init(Vec::new, |near, p| {
-                if points.len() < NORMAL_NEIGHBOURS {
-                    return None;
-                }
-                grid.k_nearest(p, NORMAL_NEIGHBOURS, NORMAL_RADIUS, near);
-                normal_of(near)
-            })
-            .collect();
-        let fine = Level { points, normals, grid };
+        let normals = normals_in(&points, &grid);
+        Target::of(Level { points, normals, grid })
+    }
+
+    /// The target of these points with their normals given (a stored geometry's, fitted by
+    /// [`surface_normals`]); one normal per point.
+    pub fn with_normals(points: Vec<[f32; 3]>, normals: Vec<Option<[f32; 3]>>) -> Target {
+        assert_eq!(points.len(), normals.len(), "one normal per point");
+        Target::of(Level { grid: VoxelGrid::new(&points, FINE_CELL), points, normals })
+    }
+
+    fn of(fine: Level) -> Target {
         // the coarse level: voxel centroids, each with the normal of the fine points around it
         let centroids = super::geometry::voxel_centroids(&fine.points, COARSE_VOXEL);
         let coarse_normals: Vec<Option<[f32; 3]>> = centroids

@@ -163,7 +163,13 @@ pub struct Place {
 
 impl Place {
     pub fn new(g: &Geometry) -> Place {
-        Place { grid: yaw::PolarGrid::new(&g.points), target: Target::new(g.points.clone()) }
+        // a stored geometry holds its normals; one made from a scan here has them fitted
+        let target = if g.normals.len() == g.points.len() {
+            Target::with_normals(g.points.clone(), g.normals.clone())
+        } else {
+            Target::new(g.points.clone())
+        };
+        Place { grid: yaw::PolarGrid::new(&g.points), target }
     }
 
     /// Approximate bytes in memory.
