@@ -263,6 +263,57 @@ fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
     s.stop();
 }
 
+/// `radius_m` keeps a closure search to places whose stored positions are near each other: a scan
+/// seen again by a drive whose pose puts it 120 m away registers without it and is not a pair with it.
+#[test]
+fn a_closure_search_radius_leaves_out_places_stored_far_apart() {
+    let _ = golden_dir();
+    let tmp = common::tempdir();
+    let s = Server::start(&tmp.path().join("data"), &[]);
+    let (st, _) = s.json("POST", "/v1/maps", &json!({"name": "fleet", "fingerprint": "onboard"}));
+    assert_eq!(st, 201);
+    let mut far = common::identity();
+    far[3] = 120.0;
+    let mut d = common::unit(1);
+    let e: Vec<Value> = [("a", "000000", common::identity()), ("b", "000001", far)]
+        .into_iter()
+        .map(|(session, f, pose)| {
+            d[0] += 0.01;
+            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            let desc: Vec<f32> = d.iter().map(|v| v / n).collect();
+            json!({"session": session, "sequence": 0, "pose": pose, "descriptor": desc, "cloud": xyz_bytes(f)})
+        })
+        .collect();
+    let (st, r) = s.json("POST", "/v1/maps/fleet/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
+    assert_eq!(st, 201, "{r}");
+    let (st, c) = s.json("GET", "/v1/maps/fleet/closures?min_support=0", &Value::Null);
+    assert_eq!((st, c["registered"].as_u64(), c["closures"].as_array().unwrap().len()), (200, Some(1), 1), "{c}");
+    for radius in ["119.9", "50"] {
+        let (st, c) = s.json("GET", &format!("/v1/maps/fleet/closures?min_support=0&radius_m={radius}"), &Value::Null);
+        assert_eq!((st, c["registered"].as_u64(), c["closures"].as_array().unwrap().len()), (200, Some(0), 0), "{c}");
+    }
+    let (_, c) = s.json("GET", "/v1/maps/fleet/closures?min_support=0&radius_m=120.1", &Value::Null);
+    assert_eq!(c["registered"].as_u64(), Some(1), "{c}");
+    for bad in ["0", "-3", "nan"] {
+        let (st, e) = s.json("GET", &format!("/v1/maps/fleet/closures?radius_m={bad}"), &Value::Null);
+        assert_eq!(st, 400, "{bad}: {e}");
+        assert!(e.to_string().contains("radius_m"), "{e}");
+    }
+    // the CLI, over gRPC
+    let cli = |extra: &[&str]| -> Value {
+        let mut args = vec!["closures", "--server", "", "--map", "fleet", "--min-support", "0"];
+        let url = s.grpc_url();
+        args[2] = &url;
+        args.extend_from_slice(extra);
+        serde_json::from_str(&run(overlapd().args(&args))).unwrap()
+    };
+    assert_eq!(cli(&[])["registered"], 1);
+    assert_eq!(cli(&["--radius-m", "50"])["registered"], 0);
+    let err = fails(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "fleet", "--radius-m", "0"]));
+    assert!(err.contains("radius_m"), "{err}");
+    s.stop();
+}
+
 /// A closures answer is bounded apart from `--max-message-mib` (which bounds what clients send): a
 /// map whose closures encode to more than the 1 MiB the server accepts still gets them, over gRPC
 /// and through the CLI.

@@ -338,6 +338,7 @@ impl Places for Service {
             r.min_gap,
             r.max_distance,
             r.min_support.map(|s| s as usize),
+            r.radius_m,
         );
         let (c, st) = self.engine.closures(&r.map, &p).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(closures_pb(c, &st)))

@@ -754,6 +754,9 @@ struct ClosureQuery {
     /// A verified registration is listed when at least this many neighbouring closures between
     /// the same two drives agree with it (default 1; 0 lists every verified registration).
     min_support: Option<usize>,
+    /// Only places whose stored positions (map frame, horizontal) are within this many metres of
+    /// each other are registered (default: any distance).
+    radius_m: Option<f64>,
 }
 
 /// A verified loop closure: a pose-graph edge between two places.
@@ -794,7 +797,7 @@ async fn closures(
     ApiPath(map): ApiPath<String>,
     ApiQuery(q): ApiQuery<ClosureQuery>,
 ) -> ApiResult<Json<ClosuresOut>> {
-    let p = engine::ClosureParams::given(q.k, q.min_gap, q.max_distance, q.min_support);
+    let p = engine::ClosureParams::given(q.k, q.min_gap, q.max_distance, q.min_support, q.radius_m);
     let (c, st) = s.engine.closures(&map, &p).await?;
     Ok(Json(ClosuresOut {
         g2o: engine::g2o_edges(&c),

@@ -123,6 +123,11 @@ pub struct ClosuresArgs {
     /// same two drives (both ends within 10 sequence numbers) agree with it; 0 lists them all.
     #[arg(long, default_value_t = 1)]
     pub min_support: u32,
+    /// Only places whose stored positions (map frame, horizontal) are within this many metres of
+    /// each other are registered, as a localize prior bounds its candidates (default: any
+    /// distance, for drives whose frames are not tied to one another).
+    #[arg(long, value_name = "METRES")]
+    pub radius_m: Option<f64>,
     /// Print g2o EDGE_SE3:QUAT lines (vertex ids are place ids) instead of JSON.
     #[arg(long)]
     pub g2o: bool,
@@ -345,6 +350,7 @@ pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
                 min_gap: Some(a.min_gap),
                 max_distance: Some(a.max_distance),
                 min_support: Some(a.min_support),
+                radius_m: a.radius_m,
             })
             .await
             .map_err(status)?

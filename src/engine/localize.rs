@@ -129,11 +129,15 @@ pub struct ClosureParams {
     /// Verified closures are listed when at least this many neighbouring closures agree with
     /// them ([`pose::support`]; 0 lists every verified registration).
     pub min_support: usize,
+    /// Only places whose stored positions (map frame, horizontal) are within this many metres of
+    /// each other are a pair, as a localize prior bounds its candidates; `None`: any distance
+    /// (drives whose frames are not tied to one another).
+    pub radius_m: Option<f64>,
 }
 
 impl Default for ClosureParams {
     fn default() -> Self {
-        ClosureParams { k: 3, min_gap: 50, max_distance: 1.0, min_support: 1 }
+        ClosureParams { k: 3, min_gap: 50, max_distance: 1.0, min_support: 1, radius_m: None }
     }
 }
 
@@ -144,6 +148,7 @@ impl ClosureParams {
         min_gap: Option<u64>,
         max_distance: Option<f32>,
         min_support: Option<usize>,
+        radius_m: Option<f64>,
     ) -> ClosureParams {
         let d = ClosureParams::default();
         ClosureParams {
@@ -151,6 +156,7 @@ impl ClosureParams {
             min_gap: min_gap.unwrap_or(d.min_gap),
             max_distance: max_distance.unwrap_or(d.max_distance),
             min_support: min_support.unwrap_or(d.min_support),
+            radius_m,
         }
     }
 }
@@ -287,6 +293,9 @@ impl Engine {
         if p.min_support > 100 {
             return Err(Error::invalid("min_support", format!("must be 0..=100, got {}", p.min_support)));
         }
+        if let Some(r) = p.radius_m.filter(|r| !(r.is_finite() && *r > 0.0)) {
+            return Err(Error::invalid("radius_m", format!("must be a positive distance in metres, got {r}")));
+        }
         // one snapshot of the map's rows: ids, metas and descriptors
         let (rows, data) = {
             let maps = self.maps.read().unwrap();
@@ -316,6 +325,11 @@ impl Engine {
             for h in hs {
                 let (id_j, mj) = (&rows[h.row].0, &rows[h.row].1);
                 if id_j >= id_i || (mj.session == mi.session && mj.sequence.abs_diff(mi.sequence) <= p.min_gap) {
+                    continue;
+                }
+                if p.radius_m
+                    .is_some_and(|r| (mi.pose[3] - mj.pose[3]).powi(2) + (mi.pose[7] - mj.pose[7]).powi(2) > r * r)
+                {
                     continue;
                 }
                 let d = h.dist2.max(0.0).sqrt();
