@@ -169,6 +169,13 @@ fn xyz_bytes(frame: &str) -> Vec<[f32; 3]> {
     overlapd::scan::decode_bin(frame, &bytes, &Default::default()).unwrap().xyz
 }
 
+/// The next of a run of nearby unit descriptors: `d` moved a little along its first axis, normalized.
+fn nudged(d: &mut [f32]) -> Vec<f32> {
+    d[0] += 0.01;
+    let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+    d.iter().map(|v| v / n).collect()
+}
+
 #[test]
 fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
     let _ = golden_dir();
@@ -182,9 +189,7 @@ fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
         .enumerate()
         .map(|(i, f)| {
             // two sessions see frames 0 and 1 (a loop); frame 15 has no cloud
-            d[0] += 0.01;
-            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-            let desc: Vec<f32> = d.iter().map(|v| v / n).collect();
+            let desc = nudged(&mut d);
             let cloud = (i < 2).then(|| xyz_bytes(f));
             json!({"session": if i == 1 { "b" } else { "a" }, "sequence": i, "pose": common::identity(), "descriptor": desc, "cloud": cloud})
         })
@@ -278,10 +283,7 @@ fn a_closure_search_radius_leaves_out_places_stored_far_apart() {
     let e: Vec<Value> = [("a", "000000", common::identity()), ("b", "000001", far)]
         .into_iter()
         .map(|(session, f, pose)| {
-            d[0] += 0.01;
-            let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-            let desc: Vec<f32> = d.iter().map(|v| v / n).collect();
-            json!({"session": session, "sequence": 0, "pose": pose, "descriptor": desc, "cloud": xyz_bytes(f)})
+            json!({"session": session, "sequence": 0, "pose": pose, "descriptor": nudged(&mut d), "cloud": xyz_bytes(f)})
         })
         .collect();
     let (st, r) = s.json("POST", "/v1/maps/fleet/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
@@ -300,12 +302,10 @@ fn a_closure_search_radius_leaves_out_places_stored_far_apart() {
         assert!(e.to_string().contains("radius_m"), "{e}");
     }
     // the CLI, over gRPC
+    let url = s.grpc_url();
     let cli = |extra: &[&str]| -> Value {
-        let mut args = vec!["closures", "--server", "", "--map", "fleet", "--min-support", "0"];
-        let url = s.grpc_url();
-        args[2] = &url;
-        args.extend_from_slice(extra);
-        serde_json::from_str(&run(overlapd().args(&args))).unwrap()
+        let args = ["closures", "--server", &url, "--map", "fleet", "--min-support", "0"];
+        serde_json::from_str(&run(overlapd().args(args).args(extra))).unwrap()
     };
     assert_eq!(cli(&[])["registered"], 1);
     assert_eq!(cli(&["--radius-m", "50"])["registered"], 0);
