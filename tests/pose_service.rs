@@ -314,6 +314,79 @@ fn a_closure_search_radius_leaves_out_places_stored_far_apart() {
     s.stop();
 }
 
+/// `after` lists only the closures of places stored after a place id: those of a map's newest
+/// drive, the same closures with the same support as the whole map's answer gives them, and
+/// nothing once no place is newer.
+#[test]
+fn closures_after_a_place_are_those_the_newer_drives_add() {
+    let _ = golden_dir();
+    let tmp = common::tempdir();
+    let s = Server::start(&tmp.path().join("data"), &[]);
+    let (st, _) = s.json("POST", "/v1/maps", &json!({"name": "loop", "fingerprint": "onboard"}));
+    assert_eq!(st, 201);
+    // three drives past the same spot, 12 places each, interleaved on one arc of descriptors so
+    // that each place's nearest are of every drive (frame 0 at 1 m voxels, every pose the identity)
+    let p = overlapd::pose::GeometryParams { voxel: 1.0, ..Default::default() };
+    let cloud = overlapd::pose::Geometry::from_points(&xyz_bytes("000000"), &p).points;
+    let mut ids = Vec::new();
+    for (s_i, session) in ["a", "b", "c"].into_iter().enumerate() {
+        let e: Vec<Value> = (0..12)
+            .map(|i| {
+                let t = 0.004 * (3 * i + s_i) as f32;
+                let mut d = vec![0.0f32; 256];
+                (d[0], d[1]) = (t.cos(), t.sin());
+                json!({"session": session, "sequence": i, "pose": common::identity(), "descriptor": d, "cloud": cloud})
+            })
+            .collect();
+        let (st, r) = s.json("POST", "/v1/maps/loop/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
+        assert_eq!(st, 201, "{r}");
+        ids.push(r["place_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect::<Vec<_>>());
+    }
+    let (last_b, last) = (*ids[1].iter().max().unwrap(), *ids[2].iter().max().unwrap());
+    let q = "/v1/maps/loop/closures?k=4&min_gap=2";
+    let (st, all) = s.json("GET", q, &Value::Null);
+    assert_eq!(st, 200, "{all}");
+    assert_eq!(
+        (all["places"].as_u64(), all["searched"].as_u64(), all["last_place"].as_u64()),
+        (Some(36), Some(36), Some(last))
+    );
+    let key = |c: &Value| (c["from"].as_u64().unwrap(), c["to"].as_u64().unwrap(), c["support"].as_u64().unwrap());
+    let whole: Vec<_> = all["closures"].as_array().unwrap().iter().map(key).collect();
+    // drive c's closures, onto drives a and b; drive b's onto a are left out
+    let newer: Vec<_> = whole.iter().copied().filter(|c| c.1 > last_b).collect();
+    assert!(newer.len() >= 24 && newer.len() < whole.len(), "{whole:?}");
+    assert!(newer.iter().any(|c| c.0 < ids[1][0]) && newer.iter().any(|c| c.0 > ids[0][11]), "{newer:?}");
+    assert!(newer.iter().all(|c| c.2 > 0), "{newer:?}");
+    let (st, b) = s.json("GET", &format!("{q}&after={last_b}"), &Value::Null);
+    assert_eq!(st, 200, "{b}");
+    assert_eq!(
+        (b["places"].as_u64(), b["searched"].as_u64(), b["last_place"].as_u64()),
+        (Some(36), Some(12), Some(last))
+    );
+    let got: Vec<_> = b["closures"].as_array().unwrap().iter().map(key).collect();
+    assert_eq!(got, newer, "drive c's closures, with the support they have in the whole answer");
+    assert!(b["registered"].as_u64() < all["registered"].as_u64(), "{b}");
+    let (st, none) = s.json("GET", &format!("{q}&after={last}"), &Value::Null);
+    assert_eq!(st, 200, "{none}");
+    assert_eq!(
+        (none["searched"].as_u64(), none["registered"].as_u64(), none["closures"].as_array().map(Vec::len)),
+        (Some(0), Some(0), Some(0))
+    );
+    let (st, e) = s.json("GET", &format!("{q}&after=-1"), &Value::Null);
+    assert_eq!(st, 400, "{e}");
+    // the CLI, over gRPC
+    let url = s.grpc_url();
+    let cli = |extra: &[&str]| -> Value {
+        let args = ["closures", "--server", &url, "--map", "loop", "--k", "4", "--min-gap", "2"];
+        serde_json::from_str(&run(overlapd().args(args).args(extra))).unwrap()
+    };
+    let j = cli(&["--after", &last_b.to_string()]);
+    assert_eq!(j["closures"].as_array().unwrap().iter().map(key).collect::<Vec<_>>(), newer);
+    assert_eq!((j["searched"].as_u64(), j["last_place"].as_u64()), (Some(12), Some(last)));
+    assert_eq!(cli(&[])["closures"].as_array().unwrap().len(), whole.len());
+    s.stop();
+}
+
 /// A closures answer is bounded apart from `--max-message-mib` (which bounds what clients send): a
 /// map whose closures encode to more than the 1 MiB the server accepts still gets them, over gRPC
 /// and through the CLI.

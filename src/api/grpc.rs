@@ -166,6 +166,8 @@ pub fn closures_pb(c: Vec<crate::engine::Closure>, st: &crate::engine::ClosureSt
     pb::ClosuresResponse {
         g2o: crate::engine::g2o_edges(&c),
         places: st.places as u64,
+        searched: st.searched as u64,
+        last_place: st.last_place,
         registered: st.registered as u64,
         without_geometry: st.without_geometry as u64,
         unsupported: st.unsupported as u64,
@@ -339,6 +341,7 @@ impl Places for Service {
             r.max_distance,
             r.min_support.map(|s| s as usize),
             r.radius_m,
+            r.after,
         );
         let (c, st) = self.engine.closures(&r.map, &p).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(closures_pb(c, &st)))

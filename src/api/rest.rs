@@ -757,6 +757,9 @@ struct ClosureQuery {
     /// Only places whose stored positions (map frame, horizontal) are within this many metres of
     /// each other are registered (default: any distance).
     radius_m: Option<f64>,
+    /// Only closures whose later place has a larger id than this: the places stored after it,
+    /// such as the `last_place` of an earlier answer (default: every place).
+    after: Option<u64>,
 }
 
 /// A verified loop closure: a pose-graph edge between two places.
@@ -781,6 +784,11 @@ pub struct ClosureOut {
 pub struct ClosuresOut {
     pub closures: Vec<ClosureOut>,
     pub places: usize,
+    /// Places whose earlier neighbours were searched: all, or those after `after`.
+    pub searched: usize,
+    /// The map's largest place id when the search began (0 for an empty map): pass it as `after`
+    /// to list only what later drives add.
+    pub last_place: u64,
     /// Neighbour pairs registered, and pairs skipped because a place has no geometry.
     pub registered: usize,
     pub without_geometry: usize,
@@ -797,11 +805,13 @@ async fn closures(
     ApiPath(map): ApiPath<String>,
     ApiQuery(q): ApiQuery<ClosureQuery>,
 ) -> ApiResult<Json<ClosuresOut>> {
-    let p = engine::ClosureParams::given(q.k, q.min_gap, q.max_distance, q.min_support, q.radius_m);
+    let p = engine::ClosureParams::given(q.k, q.min_gap, q.max_distance, q.min_support, q.radius_m, q.after);
     let (c, st) = s.engine.closures(&map, &p).await?;
     Ok(Json(ClosuresOut {
         g2o: engine::g2o_edges(&c),
         places: st.places,
+        searched: st.searched,
+        last_place: st.last_place,
         registered: st.registered,
         without_geometry: st.without_geometry,
         unsupported: st.unsupported,

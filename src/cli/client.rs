@@ -128,6 +128,11 @@ pub struct ClosuresArgs {
     /// distance, for drives whose frames are not tied to one another).
     #[arg(long, value_name = "METRES")]
     pub radius_m: Option<f64>,
+    /// Only closures whose later place has a larger id than this: the places stored after it.
+    /// Every answer's `last_place` is the `--after` of the next, so that a fleet asks only for
+    /// what its newest drives add.
+    #[arg(long, value_name = "PLACE_ID")]
+    pub after: Option<u64>,
     /// Print g2o EDGE_SE3:QUAT lines (vertex ids are place ids) instead of JSON.
     #[arg(long)]
     pub g2o: bool,
@@ -351,17 +356,23 @@ pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
                 max_distance: Some(a.max_distance),
                 min_support: Some(a.min_support),
                 radius_m: a.radius_m,
+                after: a.after,
             })
             .await
             .map_err(status)?
             .into_inner();
+        let among = match a.after {
+            Some(after) => format!("the {} of {} places after place {after}", r.searched, r.places),
+            None => format!("{} places", r.places),
+        };
         eprintln!(
-            "{} verified closures among {} places ({} neighbour pairs registered, {} without geometry, {} verified but without support)",
+            "{} verified closures among {among} ({} neighbour pairs registered, {} without geometry, {} verified but without support); the map's last place is {} (--after {} lists what later drives add)",
             r.closures.len(),
-            r.places,
             r.registered,
             r.without_geometry,
-            r.unsupported
+            r.unsupported,
+            r.last_place,
+            r.last_place
         );
         if a.g2o {
             print!("{}", r.g2o);
@@ -371,7 +382,7 @@ pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
                 .iter()
                 .map(|c| serde_json::json!({"from": c.from_place, "to": c.to_place, "relative_pose": c.relative_pose, "information": c.information, "fitness": c.fitness, "rmse": c.rmse, "distance": c.distance, "support": c.support}))
                 .collect();
-            println!("{}", serde_json::json!({"closures": c, "places": r.places, "registered": r.registered, "without_geometry": r.without_geometry, "unsupported": r.unsupported}));
+            println!("{}", serde_json::json!({"closures": c, "places": r.places, "searched": r.searched, "last_place": r.last_place, "registered": r.registered, "without_geometry": r.without_geometry, "unsupported": r.unsupported}));
         }
         Ok(())
     })

@@ -4,6 +4,7 @@
 use super::{Candidate, Engine};
 use crate::error::{Error, Result};
 use crate::index::Filter;
+use crate::model::DESC_DIM;
 use crate::pose::{self, Geometry, Place, Query, Registration};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -133,11 +134,15 @@ pub struct ClosureParams {
     /// each other are a pair, as a localize prior bounds its candidates; `None`: any distance
     /// (drives whose frames are not tied to one another).
     pub radius_m: Option<f64>,
+    /// Only closures whose later place has a larger id than this (the places stored after it),
+    /// so that a fleet asks for what its newest drives add, passing the `last_place` of its last
+    /// answer; `None`: every place.
+    pub after: Option<u64>,
 }
 
 impl Default for ClosureParams {
     fn default() -> Self {
-        ClosureParams { k: 3, min_gap: 50, max_distance: 1.0, min_support: 1, radius_m: None }
+        ClosureParams { k: 3, min_gap: 50, max_distance: 1.0, min_support: 1, radius_m: None, after: None }
     }
 }
 
@@ -149,6 +154,7 @@ impl ClosureParams {
         max_distance: Option<f32>,
         min_support: Option<usize>,
         radius_m: Option<f64>,
+        after: Option<u64>,
     ) -> ClosureParams {
         let d = ClosureParams::default();
         ClosureParams {
@@ -157,6 +163,7 @@ impl ClosureParams {
             max_distance: max_distance.unwrap_or(d.max_distance),
             min_support: min_support.unwrap_or(d.min_support),
             radius_m,
+            after,
         }
     }
 }
@@ -183,6 +190,11 @@ pub struct Closure {
 #[derive(Clone, Debug, Default)]
 pub struct ClosureStats {
     pub places: usize,
+    /// Places whose earlier neighbours were searched: all, or those after `after`.
+    pub searched: usize,
+    /// The largest place id of the map when the search began (0 for an empty map): the `after`
+    /// of the next request, which then lists only what later drives add.
+    pub last_place: u64,
     pub without_geometry: usize,
     pub registered: usize,
     pub verified: usize,
@@ -305,13 +317,22 @@ impl Engine {
             (st.rows.clone(), data)
         };
         let started = std::time::Instant::now();
-        let index = crate::index::Index::from_rows(data.clone());
-        // the nearest rows of every place at once (the batched search), filtered per place after
+        // the places whose earlier neighbours are searched (rows of the snapshot)
+        let searched: Vec<usize> = (0..rows.len()).filter(|&i| p.after.is_none_or(|a| rows[i].0 > a)).collect();
+        let queries: Vec<f32> = if searched.len() == rows.len() {
+            data.clone()
+        } else {
+            searched.iter().flat_map(|&i| data[i * DESC_DIM..(i + 1) * DESC_DIM].iter().copied()).collect()
+        };
+        let index = crate::index::Index::from_rows(data);
+        // the nearest rows of every searched place at once (the batched search), filtered per
+        // place after
         let wide = (p.k + 2 * p.min_gap as usize + 1).min(rows.len().max(1)).min(256);
         let e = self.clone();
         let hits = tokio::task::spawn_blocking(move || {
             e.search_pool.install(|| {
-                data.par_chunks(64 * crate::model::DESC_DIM)
+                queries
+                    .par_chunks(64 * DESC_DIM)
                     .flat_map_iter(|q| index.search_batch(q, wide, &Filter::all()))
                     .collect::<Vec<_>>()
             })
@@ -319,7 +340,7 @@ impl Engine {
         .await
         .map_err(|e| Error::Internal(format!("closure search task: {e}")))?;
         let mut pairs: Vec<(usize, usize, f32)> = Vec::new();
-        for (i, hs) in hits.iter().enumerate() {
+        for (&i, hs) in searched.iter().zip(&hits) {
             let (id_i, mi) = (&rows[i].0, &rows[i].1);
             let mut taken = 0;
             for h in hs {
@@ -340,7 +361,12 @@ impl Engine {
                 taken += 1;
             }
         }
-        let mut stats = ClosureStats { places: rows.len(), ..Default::default() };
+        let mut stats = ClosureStats {
+            places: rows.len(),
+            searched: searched.len(),
+            last_place: rows.iter().map(|r| r.0).max().unwrap_or(0),
+            ..Default::default()
+        };
         // (later row, earlier row, closure)
         let mut out: Vec<(usize, usize, Closure)> = Vec::new();
         let search_s = started.elapsed().as_secs_f64();
@@ -435,6 +461,7 @@ impl Engine {
         tracing::info!(
             map,
             places = stats.places,
+            searched = stats.searched,
             pairs = pairs.len(),
             registered = stats.registered,
             verified = stats.verified,
