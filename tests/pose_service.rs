@@ -314,6 +314,56 @@ fn a_closure_search_radius_leaves_out_places_stored_far_apart() {
     s.stop();
 }
 
+/// A closure within one drive must agree with the drive's own motion: a spot seen again by the
+/// same drive whose stored poses put the two places 100 m apart (a repeated street) registers,
+/// and is left out unless `max_drift` allows 100 m of drift over the 100 m driven.
+#[test]
+fn a_closure_within_a_drive_that_its_own_motion_contradicts_is_left_out() {
+    let _ = golden_dir();
+    let tmp = common::tempdir();
+    let s = Server::start(&tmp.path().join("data"), &[]);
+    let (st, _) = s.json("POST", "/v1/maps", &json!({"name": "fleet", "fingerprint": "onboard"}));
+    assert_eq!(st, 201);
+    let mut far = common::identity();
+    far[3] = 100.0;
+    let mut d = common::unit(1);
+    let e: Vec<Value> = [(0, "000000", common::identity()), (60, "000001", far)]
+        .into_iter()
+        .map(|(seq, f, pose)| {
+            json!({"session": "a", "sequence": seq, "pose": pose, "descriptor": nudged(&mut d), "cloud": xyz_bytes(f)})
+        })
+        .collect();
+    let (st, r) = s.json("POST", "/v1/maps/fleet/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
+    assert_eq!(st, 201, "{r}");
+    let q = "/v1/maps/fleet/closures?min_support=0";
+    let (st, c) = s.json("GET", q, &Value::Null);
+    assert_eq!(st, 200, "{c}");
+    let listed = |c: &Value| c["closures"].as_array().unwrap().len();
+    assert_eq!((c["registered"].as_u64(), c["inconsistent"].as_u64(), listed(&c)), (Some(1), Some(1), 0), "{c}");
+    // 1 m + 0.95 x 100 m is short of the 99.3 m the loop is off, 1 m + 1.0 x 100 m is not; inf does
+    // not check
+    let (_, c) = s.json("GET", &format!("{q}&max_drift=0.95"), &Value::Null);
+    assert_eq!((c["inconsistent"].as_u64(), listed(&c)), (Some(1), 0), "{c}");
+    for drift in ["1.0", "inf"] {
+        let (st, c) = s.json("GET", &format!("{q}&max_drift={drift}"), &Value::Null);
+        assert_eq!((st, c["inconsistent"].as_u64(), listed(&c)), (200, Some(0), 1), "{drift}: {c}");
+    }
+    for bad in ["-0.1", "nan"] {
+        let (st, e) = s.json("GET", &format!("{q}&max_drift={bad}"), &Value::Null);
+        assert_eq!(st, 400, "{bad}: {e}");
+        assert!(e.to_string().contains("max_drift"), "{e}");
+    }
+    // the CLI, over gRPC
+    let url = s.grpc_url();
+    let cli = |extra: &[&str]| -> Value {
+        let args = ["closures", "--server", &url, "--map", "fleet", "--min-support", "0"];
+        serde_json::from_str(&run(overlapd().args(args).args(extra))).unwrap()
+    };
+    assert_eq!((cli(&[])["inconsistent"].as_u64(), listed(&cli(&[]))), (Some(1), 0));
+    assert_eq!(listed(&cli(&["--max-drift", "inf"])), 1);
+    s.stop();
+}
+
 /// `after` lists only the closures of places stored after a place id: those of a map's newest
 /// drive, the same closures with the same support as the whole map's answer gives them, and
 /// nothing once no place is newer.

@@ -171,6 +171,7 @@ pub fn closures_pb(c: Vec<crate::engine::Closure>, st: &crate::engine::ClosureSt
         registered: st.registered as u64,
         without_geometry: st.without_geometry as u64,
         unsupported: st.unsupported as u64,
+        inconsistent: st.inconsistent as u64,
         closures: c
             .into_iter()
             .map(|c| pb::Closure {
@@ -342,6 +343,7 @@ impl Places for Service {
             r.min_support.map(|s| s as usize),
             r.radius_m,
             r.after,
+            r.max_drift,
         );
         let (c, st) = self.engine.closures(&r.map, &p).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(closures_pb(c, &st)))

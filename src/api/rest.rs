@@ -760,6 +760,10 @@ struct ClosureQuery {
     /// Only closures whose later place has a larger id than this: the places stored after it,
     /// such as the `last_place` of an earlier answer (default: every place).
     after: Option<u64>,
+    /// A closure within one drive is listed only when it agrees with the drive's own stored
+    /// motion within 1 m plus this fraction of the path driven between its places (default
+    /// 0.05; `inf`: not checked).
+    max_drift: Option<f64>,
 }
 
 /// A verified loop closure: a pose-graph edge between two places.
@@ -794,6 +798,9 @@ pub struct ClosuresOut {
     pub without_geometry: usize,
     /// Verified registrations left out for lack of support (`min_support`).
     pub unsupported: usize,
+    /// Verified registrations within one drive left out because the drive's own motion
+    /// contradicts them (`max_drift`).
+    pub inconsistent: usize,
     /// The closures as g2o `EDGE_SE3:QUAT` lines (vertex ids are place ids).
     pub g2o: String,
 }
@@ -805,7 +812,8 @@ async fn closures(
     ApiPath(map): ApiPath<String>,
     ApiQuery(q): ApiQuery<ClosureQuery>,
 ) -> ApiResult<Json<ClosuresOut>> {
-    let p = engine::ClosureParams::given(q.k, q.min_gap, q.max_distance, q.min_support, q.radius_m, q.after);
+    let p =
+        engine::ClosureParams::given(q.k, q.min_gap, q.max_distance, q.min_support, q.radius_m, q.after, q.max_drift);
     let (c, st) = s.engine.closures(&map, &p).await?;
     Ok(Json(ClosuresOut {
         g2o: engine::g2o_edges(&c),
@@ -815,6 +823,7 @@ async fn closures(
         registered: st.registered,
         without_geometry: st.without_geometry,
         unsupported: st.unsupported,
+        inconsistent: st.inconsistent,
         closures: c
             .into_iter()
             .map(|c| ClosureOut {

@@ -133,6 +133,11 @@ pub struct ClosuresArgs {
     /// what its newest drives add.
     #[arg(long, value_name = "PLACE_ID")]
     pub after: Option<u64>,
+    /// List a closure within one drive only when it agrees with the drive's own stored motion
+    /// within 1 m plus this fraction of the path driven between its two places (inf: do not
+    /// check).
+    #[arg(long, default_value_t = 0.05)]
+    pub max_drift: f64,
     /// Print g2o EDGE_SE3:QUAT lines (vertex ids are place ids) instead of JSON.
     #[arg(long)]
     pub g2o: bool,
@@ -357,6 +362,7 @@ pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
                 min_support: Some(a.min_support),
                 radius_m: a.radius_m,
                 after: a.after,
+                max_drift: Some(a.max_drift),
             })
             .await
             .map_err(status)?
@@ -366,11 +372,12 @@ pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
             None => format!("{} places", r.places),
         };
         eprintln!(
-            "{} verified closures among {among} ({} neighbour pairs registered, {} without geometry, {} verified but without support); the map's last place is {} (--after {} lists what later drives add)",
+            "{} verified closures among {among} ({} neighbour pairs registered, {} without geometry, {} verified but without support, {} within one drive but off its own motion); the map's last place is {} (--after {} lists what later drives add)",
             r.closures.len(),
             r.registered,
             r.without_geometry,
             r.unsupported,
+            r.inconsistent,
             r.last_place,
             r.last_place
         );
@@ -382,7 +389,7 @@ pub fn closures(a: ClosuresArgs) -> anyhow::Result<()> {
                 .iter()
                 .map(|c| serde_json::json!({"from": c.from_place, "to": c.to_place, "relative_pose": c.relative_pose, "information": c.information, "fitness": c.fitness, "rmse": c.rmse, "distance": c.distance, "support": c.support}))
                 .collect();
-            println!("{}", serde_json::json!({"closures": c, "places": r.places, "searched": r.searched, "last_place": r.last_place, "registered": r.registered, "without_geometry": r.without_geometry, "unsupported": r.unsupported}));
+            println!("{}", serde_json::json!({"closures": c, "places": r.places, "searched": r.searched, "last_place": r.last_place, "registered": r.registered, "without_geometry": r.without_geometry, "unsupported": r.unsupported, "inconsistent": r.inconsistent}));
         }
         Ok(())
     })

@@ -138,11 +138,23 @@ pub struct ClosureParams {
     /// so that a fleet asks for what its newest drives add, passing the `last_place` of its last
     /// answer; `None`: every place.
     pub after: Option<u64>,
+    /// A closure within one drive is listed only when it agrees with the drive's own stored
+    /// motion within 1 m plus this fraction of the path driven between its two places
+    /// ([`pose::support::DrivePaths::consistent`]); infinite: not checked.
+    pub max_drift: f64,
 }
 
 impl Default for ClosureParams {
     fn default() -> Self {
-        ClosureParams { k: 3, min_gap: 50, max_distance: 1.0, min_support: 1, radius_m: None, after: None }
+        ClosureParams {
+            k: 3,
+            min_gap: 50,
+            max_distance: 1.0,
+            min_support: 1,
+            radius_m: None,
+            after: None,
+            max_drift: pose::support::SAME_DRIVE_DRIFT,
+        }
     }
 }
 
@@ -155,6 +167,7 @@ impl ClosureParams {
         min_support: Option<usize>,
         radius_m: Option<f64>,
         after: Option<u64>,
+        max_drift: Option<f64>,
     ) -> ClosureParams {
         let d = ClosureParams::default();
         ClosureParams {
@@ -164,6 +177,7 @@ impl ClosureParams {
             min_support: min_support.unwrap_or(d.min_support),
             radius_m,
             after,
+            max_drift: max_drift.unwrap_or(d.max_drift),
         }
     }
 }
@@ -200,6 +214,9 @@ pub struct ClosureStats {
     pub verified: usize,
     /// Verified registrations left out with fewer than `min_support` agreeing neighbours.
     pub unsupported: usize,
+    /// Verified registrations within one drive left out because the drive's own motion
+    /// contradicts them (`max_drift`).
+    pub inconsistent: usize,
 }
 
 /// A registration (or why there is none) as a candidate's answer.
@@ -308,6 +325,12 @@ impl Engine {
         if let Some(r) = p.radius_m.filter(|r| !(r.is_finite() && *r > 0.0)) {
             return Err(Error::invalid("radius_m", format!("must be a positive distance in metres, got {r}")));
         }
+        if p.max_drift.is_nan() || p.max_drift < 0.0 {
+            return Err(Error::invalid(
+                "max_drift",
+                format!("must be a fraction of the path driven, 0 or more (inf: not checked), got {}", p.max_drift),
+            ));
+        }
         // one snapshot of the map's rows: ids, metas and descriptors
         let (rows, data) = {
             let maps = self.maps.read().unwrap();
@@ -370,6 +393,11 @@ impl Engine {
         // (later row, earlier row, closure)
         let mut out: Vec<(usize, usize, Closure)> = Vec::new();
         let search_s = started.elapsed().as_secs_f64();
+        let end = |r: usize| {
+            let m = &rows[r].1;
+            pose::support::End { drive: (m.vehicle.as_str(), m.session.as_str()), sequence: m.sequence, pose: &m.pose }
+        };
+        let paths = pose::support::DrivePaths::new((0..rows.len()).map(end));
         let (mut load_s, mut register_s) = (0f64, 0f64);
         // a chunk of pairs at a time: their geometry loaded at once, then registered in parallel
         let chunks: Vec<&[(usize, usize, f32)]> = pairs.chunks(CLOSURE_CHUNK).collect();
@@ -429,10 +457,16 @@ impl Engine {
                 stats.registered += 1;
                 if r.verified {
                     stats.verified += 1;
+                    let relative = pose::se3::to_rows(&r.relative);
+                    let e = pose::support::Edge { from: end(j), to: end(i), relative: &relative };
+                    if !paths.consistent(&e, p.max_drift) {
+                        stats.inconsistent += 1;
+                        continue;
+                    }
                     let c = Closure {
                         from: rows[j].0,
                         to: rows[i].0,
-                        relative: pose::se3::to_rows(&r.relative),
+                        relative,
                         information: r.information,
                         fitness: r.fitness,
                         rmse: r.rmse,
@@ -443,10 +477,6 @@ impl Engine {
                 }
             }
         }
-        let end = |r: usize| {
-            let m = &rows[r].1;
-            pose::support::End { drive: (m.vehicle.as_str(), m.session.as_str()), sequence: m.sequence, pose: &m.pose }
-        };
         let edges: Vec<pose::support::Edge> = out
             .iter()
             .map(|(i, j, c)| pose::support::Edge { from: end(*j), to: end(*i), relative: &c.relative })
@@ -457,7 +487,7 @@ impl Engine {
             .zip(support)
             .filter_map(|((_, _, c), s)| (s >= p.min_support).then_some(Closure { support: s, ..c }))
             .collect();
-        stats.unsupported = stats.verified - out.len();
+        stats.unsupported = stats.verified - stats.inconsistent - out.len();
         tracing::info!(
             map,
             places = stats.places,
@@ -466,6 +496,7 @@ impl Engine {
             registered = stats.registered,
             verified = stats.verified,
             unsupported = stats.unsupported,
+            inconsistent = stats.inconsistent,
             prepared = held.prepared,
             search_s,
             load_s,

@@ -97,9 +97,109 @@ fn consistent(e: &Oriented, f: &Oriented) -> bool {
     lp.translation.vector.norm() <= allowed && lp.rotation.angle().to_degrees() <= MAX_ROTATION_DEG
 }
 
+/// The loop through a closure within one drive and the drive's own stored motion, translation
+/// at most, metres, before the drift allowance ([`DrivePaths::consistent`]).
+pub const SAME_DRIVE_TRANSLATION: f64 = 1.0;
+/// The default drift allowed per metre a drive drove between the two places of a closure within
+/// it: five times what good LiDAR odometry drifts (KITTI odometry's best are near 0.5-1%).
+pub const SAME_DRIVE_DRIFT: f64 = 0.05;
+
+/// Each drive's stored places in sequence order and the path length to each: the distance
+/// driven between two places of one drive is the sum of the steps between its places from one
+/// to the other (a chord where places are sparse, so never more than the drive drove).
+#[derive(Default)]
+pub struct DrivePaths<'a> {
+    drives: HashMap<Drive<'a>, Vec<(u64, f64)>>,
+}
+
+impl<'a> DrivePaths<'a> {
+    /// From every place's end (drive, sequence number, stored pose), in any order.
+    pub fn new(ends: impl IntoIterator<Item = End<'a>>) -> DrivePaths<'a> {
+        let mut by: HashMap<Drive<'a>, Vec<(u64, [f64; 3])>> = HashMap::new();
+        for e in ends {
+            by.entry(e.drive).or_default().push((e.sequence, [e.pose[3], e.pose[7], e.pose[11]]));
+        }
+        let drives = by
+            .into_iter()
+            .map(|(d, mut v)| {
+                v.sort_by_key(|x| x.0);
+                let mut at = 0.0;
+                let path: Vec<(u64, f64)> = v
+                    .iter()
+                    .enumerate()
+                    .map(|(i, (s, t))| {
+                        if i > 0 {
+                            let p = v[i - 1].1;
+                            at += ((t[0] - p[0]).powi(2) + (t[1] - p[1]).powi(2) + (t[2] - p[2]).powi(2)).sqrt();
+                        }
+                        (*s, at)
+                    })
+                    .collect();
+                (d, path)
+            })
+            .collect();
+        DrivePaths { drives }
+    }
+
+    /// The path length between two sequence numbers of a drive, if both are its places.
+    pub fn between(&self, drive: Drive, a: u64, b: u64) -> Option<f64> {
+        let v = self.drives.get(&drive)?;
+        let at = |s: u64| v.binary_search_by_key(&s, |x| x.0).ok().map(|i| v[i].1);
+        Some((at(a)? - at(b)?).abs())
+    }
+
+    /// Whether a closure agrees with its drive's own motion: for two places of one drive, the
+    /// loop `T⁻¹ · (P_from⁻¹ P_to)` translates at most [`SAME_DRIVE_TRANSLATION`] plus
+    /// `max_drift` times the path driven between them (a look-alike on a repeated street 100 m
+    /// away after 150 m of driving does not fit, where a drive's odometry drifts a few metres);
+    /// closures between two drives, whose frames need not be tied, always agree.
+    pub fn consistent(&self, e: &Edge, max_drift: f64) -> bool {
+        if e.from.drive != e.to.drive || max_drift == f64::INFINITY {
+            return true;
+        }
+        let Some(path) = self.between(e.from.drive, e.from.sequence, e.to.sequence) else { return true };
+        let odo = se3::from_rows(e.from.pose).inverse() * se3::from_rows(e.to.pose);
+        let lp = se3::from_rows(e.relative).inverse() * odo;
+        lp.translation.vector.norm() <= SAME_DRIVE_TRANSLATION + max_drift * path
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_closure_within_a_drive_must_fit_the_path_it_drove() {
+        // a drive 150 m east along x, then 100 m back north-west past a street like the first
+        let poses: Vec<[f64; 16]> = (0..76)
+            .map(|i| pose_at(2.0 * i as f64, 0.0, 0.0))
+            .chain((1..51).map(|i| pose_at(150.0 - 1.2 * i as f64, 1.6 * i as f64, 2.2)))
+            .collect();
+        let ends: Vec<End> =
+            poses.iter().enumerate().map(|(i, p)| End { drive: ("v", "s1"), sequence: i as u64, pose: p }).collect();
+        let paths = DrivePaths::new(ends.iter().rev().copied());
+        let path = paths.between(("v", "s1"), 10, 125).unwrap();
+        assert!((path - (130.0 + 100.0)).abs() < 1e-9, "{path}");
+        assert_eq!(paths.between(("v", "s1"), 10, 200), None);
+        assert_eq!(paths.between(("v", "s2"), 1, 2), None);
+        fn edge<'a>(ends: &[End<'a>], a: usize, b: usize, relative: &'a [f64; 16]) -> Edge<'a> {
+            Edge { from: ends[a], to: ends[b], relative }
+        }
+        // the stored motion itself, and one 6 m off (within 1 m + 5% of 230 m = 12.5 m)
+        let exact = se3::from_rows(&poses[10]).inverse() * se3::from_rows(&poses[125]);
+        let off6 = se3::to_rows(&(exact * se3::translation(6.0, 0.0, 0.0)));
+        let exact = se3::to_rows(&exact);
+        assert!(paths.consistent(&edge(&ends, 10, 125, &exact), SAME_DRIVE_DRIFT));
+        assert!(paths.consistent(&edge(&ends, 10, 125, &off6), SAME_DRIVE_DRIFT));
+        assert!(!paths.consistent(&edge(&ends, 10, 125, &off6), 0.02), "1 m + 2% of 230 m is 5.6 m");
+        // a look-alike: the registration says the two places are 2 m apart, the drive 106 m
+        let near = pose_at(2.0, 0.0, 0.0);
+        assert!(!paths.consistent(&edge(&ends, 10, 125, &near), SAME_DRIVE_DRIFT));
+        assert!(paths.consistent(&edge(&ends, 10, 125, &near), f64::INFINITY), "an infinite drift turns it off");
+        // between two drives the frames need not be tied
+        let other = End { drive: ("v", "s2"), sequence: 3, pose: &poses[125] };
+        assert!(paths.consistent(&Edge { from: ends[10], to: other, relative: &near }, SAME_DRIVE_DRIFT));
+    }
 
     /// A drive along x, a place every 2 m, heading along the road.
     fn pose_at(x: f64, y: f64, yaw: f64) -> [f64; 16] {
