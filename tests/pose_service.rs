@@ -424,6 +424,17 @@ fn closures_after_a_place_are_those_the_newer_drives_add() {
     );
     let (st, e) = s.json("GET", &format!("{q}&after=-1"), &Value::Null);
     assert_eq!(st, 400, "{e}");
+    // both parameters and the answer's new counts are in the OpenAPI document
+    let (_, api) = s.json("GET", "/openapi.json", &Value::Null);
+    let params: Vec<&str> = api["paths"]["/v1/maps/{map}/closures"]["get"]["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|p| p["name"].as_str())
+        .collect();
+    assert!(params.contains(&"after") && params.contains(&"max_drift"), "{params:?}");
+    let out = &api["components"]["schemas"]["ClosuresOut"]["properties"];
+    assert!(["searched", "last_place", "inconsistent"].iter().all(|f| out[f].is_object()), "{out}");
     // the CLI, over gRPC
     let url = s.grpc_url();
     let cli = |extra: &[&str]| -> Value {

@@ -336,15 +336,15 @@ impl Places for Service {
 
     async fn closures(&self, r: Request<pb::ClosuresRequest>) -> Result<Response<pb::ClosuresResponse>, Status> {
         let r = r.into_inner();
-        let p = crate::engine::ClosureParams::given(
-            r.k.map(|k| k as usize),
-            r.min_gap,
-            r.max_distance,
-            r.min_support.map(|s| s as usize),
-            r.radius_m,
-            r.after,
-            r.max_drift,
-        );
+        let p = crate::engine::ClosureParams::given(crate::engine::ClosureOptions {
+            k: r.k.map(|k| k as usize),
+            min_gap: r.min_gap,
+            max_distance: r.max_distance,
+            min_support: r.min_support.map(|s| s as usize),
+            radius_m: r.radius_m,
+            after: r.after,
+            max_drift: r.max_drift,
+        });
         let (c, st) = self.engine.closures(&r.map, &p).await.map_err(|e| grpc_status(&e))?;
         Ok(Response::new(closures_pb(c, &st)))
     }

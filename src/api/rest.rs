@@ -812,8 +812,15 @@ async fn closures(
     ApiPath(map): ApiPath<String>,
     ApiQuery(q): ApiQuery<ClosureQuery>,
 ) -> ApiResult<Json<ClosuresOut>> {
-    let p =
-        engine::ClosureParams::given(q.k, q.min_gap, q.max_distance, q.min_support, q.radius_m, q.after, q.max_drift);
+    let p = engine::ClosureParams::given(engine::ClosureOptions {
+        k: q.k,
+        min_gap: q.min_gap,
+        max_distance: q.max_distance,
+        min_support: q.min_support,
+        radius_m: q.radius_m,
+        after: q.after,
+        max_drift: q.max_drift,
+    });
     let (c, st) = s.engine.closures(&map, &p).await?;
     Ok(Json(ClosuresOut {
         g2o: engine::g2o_edges(&c),

@@ -158,26 +158,30 @@ impl Default for ClosureParams {
     }
 }
 
+/// What a closures request gives (either transport): [`ClosureParams`]'s fields, each optional.
+#[derive(Clone, Debug, Default)]
+pub struct ClosureOptions {
+    pub k: Option<usize>,
+    pub min_gap: Option<u64>,
+    pub max_distance: Option<f32>,
+    pub min_support: Option<usize>,
+    pub radius_m: Option<f64>,
+    pub after: Option<u64>,
+    pub max_drift: Option<f64>,
+}
+
 impl ClosureParams {
-    /// What a request gives, the defaults for what it leaves out (both transports).
-    pub fn given(
-        k: Option<usize>,
-        min_gap: Option<u64>,
-        max_distance: Option<f32>,
-        min_support: Option<usize>,
-        radius_m: Option<f64>,
-        after: Option<u64>,
-        max_drift: Option<f64>,
-    ) -> ClosureParams {
+    /// What a request gives, the defaults for what it leaves out.
+    pub fn given(o: ClosureOptions) -> ClosureParams {
         let d = ClosureParams::default();
         ClosureParams {
-            k: k.unwrap_or(d.k),
-            min_gap: min_gap.unwrap_or(d.min_gap),
-            max_distance: max_distance.unwrap_or(d.max_distance),
-            min_support: min_support.unwrap_or(d.min_support),
-            radius_m,
-            after,
-            max_drift: max_drift.unwrap_or(d.max_drift),
+            k: o.k.unwrap_or(d.k),
+            min_gap: o.min_gap.unwrap_or(d.min_gap),
+            max_distance: o.max_distance.unwrap_or(d.max_distance),
+            min_support: o.min_support.unwrap_or(d.min_support),
+            radius_m: o.radius_m,
+            after: o.after,
+            max_drift: o.max_drift.unwrap_or(d.max_drift),
         }
     }
 }

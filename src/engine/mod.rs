@@ -22,7 +22,7 @@ pub use infer::{lower_thread_priority, MIN_RANGE_PIXELS};
 pub use ingest::{ScanIngest, StreamSlot};
 pub use validate::{validate_descriptor, validate_map_name, validate_pose, DESCRIPTOR_NORM_TOLERANCE};
 
-pub use localize::{g2o_edges, Closure, ClosureParams, ClosureStats, Localized, PoseCheck};
+pub use localize::{g2o_edges, Closure, ClosureOptions, ClosureParams, ClosureStats, Localized, PoseCheck};
 
 use crate::error::{Error, Result};
 use crate::index::{Filter, Index};
