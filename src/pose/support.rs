@@ -14,6 +14,9 @@
 //! poses of one drive are compared with each other, a few metres apart, where a drive's own
 //! poses are good even when its frame in the map is not: the consistency test of pairwise
 //! consistency maximization (Mangelson et al., ICRA 2018), counted rather than maximized.
+//!
+//! A closure within one drive is also held to that drive's own motion between its two places
+//! ([`DrivePaths::consistent`]), which odometry drifts from by a few percent of the path driven.
 
 use super::se3::{self, Iso};
 use std::collections::HashMap;
@@ -106,7 +109,8 @@ pub const SAME_DRIVE_DRIFT: f64 = 0.05;
 
 /// Each drive's stored places in sequence order and the path length to each: the distance
 /// driven between two places of one drive is the sum of the steps between its places from one
-/// to the other (a chord where places are sparse, so never more than the drive drove).
+/// to the other (sequence numbers being the drive's order; where places are sparse, the chords
+/// are a little shorter than what was driven).
 #[derive(Default)]
 pub struct DrivePaths<'a> {
     drives: HashMap<Drive<'a>, Vec<(u64, f64)>>,
