@@ -375,8 +375,9 @@ impl Engine {
                 if id_j >= id_i || (mj.session == mi.session && mj.sequence.abs_diff(mi.sequence) <= p.min_gap) {
                     continue;
                 }
+                // as a localize prior around the later place bounds its candidates
                 if p.radius_m
-                    .is_some_and(|r| (mi.pose[3] - mj.pose[3]).powi(2) + (mi.pose[7] - mj.pose[7]).powi(2) > r * r)
+                    .is_some_and(|r| !super::Prior { x: mi.pose[3], y: mi.pose[7], radius_m: r }.admits(&mj.pose))
                 {
                     continue;
                 }

@@ -99,6 +99,15 @@ pub struct Prior {
     pub radius_m: f64,
 }
 
+impl Prior {
+    /// Whether a stored pose (4x4 row-major) lies within the radius, horizontally.
+    pub fn admits(&self, pose: &[f64; 16]) -> bool {
+        let d2 = (pose[3] - self.x).powi(2) + (pose[7] - self.y).powi(2);
+        // not farther (stored poses are finite; a NaN would not be refused)
+        d2.partial_cmp(&(self.radius_m * self.radius_m)) != Some(std::cmp::Ordering::Greater)
+    }
+}
+
 /// Loop-closure mode: never the query's own session within `within` sequence numbers.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoopExclusion {
@@ -603,10 +612,8 @@ impl Engine {
         let rows = &st.rows;
         let keep = |r: usize| -> bool {
             let m = &rows[r].1;
-            if let Some(Prior { x, y, radius_m: rad }) = opts.prior {
-                if (m.pose[3] - x).powi(2) + (m.pose[7] - y).powi(2) > rad * rad {
-                    return false;
-                }
+            if opts.prior.is_some_and(|p| !p.admits(&m.pose)) {
+                return false;
             }
             if opts.exclude_session.as_deref().is_some_and(|s| !s.is_empty() && s == m.session) {
                 return false;
