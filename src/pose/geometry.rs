@@ -52,9 +52,20 @@ pub struct Geometry {
     pub normals: Vec<Option<[f32; 3]>>,
 }
 
-/// A coordinate at the stored resolution (what decoding gives back).
-fn stored_coordinate(v: f32) -> f32 {
-    (v * 100.0).round() as i16 as f32 / 100.0
+/// A coordinate as the record stores it: centimetres in an `i16`.
+fn to_cm(v: f32) -> i16 {
+    (v * 100.0).round() as i16
+}
+
+/// A stored coordinate in metres.
+fn from_cm(c: i16) -> f32 {
+    c as f32 / 100.0
+}
+
+/// The octahedron's lower half folded over the upper one (its own inverse on the square's
+/// coordinates).
+fn fold(x: f32, y: f32) -> (f32, f32) {
+    ((1.0 - y.abs()) * x.signum(), (1.0 - x.abs()) * y.signum())
 }
 
 /// A unit normal in two bytes: its octahedral coordinates, 1..=255 each; `[0, 0]` for none.
@@ -66,7 +77,7 @@ fn encode_normal(n: Option<[f32; 3]>) -> [u8; 2] {
     }
     let (mut x, mut y) = (n[0] / s, n[1] / s);
     if n[2] < 0.0 {
-        (x, y) = ((1.0 - y.abs()) * x.signum(), (1.0 - x.abs()) * y.signum());
+        (x, y) = fold(x, y);
     }
     let b = |v: f32| ((v.clamp(-1.0, 1.0) + 1.0) * 127.0).round() as u8 + 1;
     [b(x), b(y)]
@@ -79,7 +90,7 @@ fn decode_normal(b: [u8; 2]) -> Option<[f32; 3]> {
     }
     let (x, y) = ((b[0] - 1) as f32 / 127.0 - 1.0, (b[1] - 1) as f32 / 127.0 - 1.0);
     let z = 1.0 - x.abs() - y.abs();
-    let (x, y) = if z < 0.0 { ((1.0 - y.abs()) * x.signum(), (1.0 - x.abs()) * y.signum()) } else { (x, y) };
+    let (x, y) = if z < 0.0 { fold(x, y) } else { (x, y) };
     let l = (x * x + y * y + z * z).sqrt();
     Some([x / l, y / l, z / l])
 }
@@ -213,7 +224,7 @@ impl Geometry {
     /// geometry exactly and a place prepared from the record is the place prepared from it.
     pub fn with_normals(mut self) -> Geometry {
         for q in &mut self.points {
-            *q = q.map(stored_coordinate);
+            *q = q.map(|v| from_cm(to_cm(v)));
         }
         self.normals =
             super::icp::surface_normals(&self.points).into_iter().map(|n| decode_normal(encode_normal(n))).collect();
@@ -251,8 +262,8 @@ impl Geometry {
         Geometry::from_points(&pts, p)
     }
 
-    /// Whether the encoded form holds normals (one per point).
-    fn has_normals(&self) -> bool {
+    /// Whether it holds its normals (one per point), as a version 2 record does.
+    pub fn has_normals(&self) -> bool {
         self.normals.len() == self.points.len()
     }
 
@@ -269,7 +280,7 @@ impl Geometry {
         out.extend_from_slice(&(self.points.len() as u32).to_le_bytes());
         for q in &self.points {
             for v in q {
-                out.extend_from_slice(&((v * 100.0).round() as i16).to_le_bytes());
+                out.extend_from_slice(&to_cm(*v).to_le_bytes());
             }
         }
         if self.has_normals() {
@@ -310,7 +321,7 @@ impl Geometry {
         let points = xyz
             .chunks_exact(6)
             .map(|c| {
-                let v = |k: usize| i16::from_le_bytes([c[k], c[k + 1]]) as f32 / 100.0;
+                let v = |k: usize| from_cm(i16::from_le_bytes([c[k], c[k + 1]]));
                 [v(0), v(2), v(4)]
             })
             .collect();

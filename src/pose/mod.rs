@@ -164,7 +164,7 @@ pub struct Place {
 impl Place {
     pub fn new(g: &Geometry) -> Place {
         // a stored geometry holds its normals; one made from a scan here has them fitted
-        let target = if g.normals.len() == g.points.len() {
+        let target = if g.has_normals() {
             Target::with_normals(g.points.clone(), g.normals.clone())
         } else {
             Target::new(g.points.clone())
