@@ -176,6 +176,41 @@ fn nudged(d: &mut [f32]) -> Vec<f32> {
     d.iter().map(|v| v / n).collect()
 }
 
+/// A map `fleet` of places uploaded as nearby descriptors, each with a KITTI frame's cloud:
+/// (session, sequence, frame, stored pose) each.
+fn fleet_of_clouds(s: &Server, places: &[(&str, u64, &str, Vec<f64>)]) {
+    let (st, _) = s.json("POST", "/v1/maps", &json!({"name": "fleet", "fingerprint": "onboard"}));
+    assert_eq!(st, 201);
+    let mut d = common::unit(1);
+    let e: Vec<Value> = places
+        .iter()
+        .map(|(session, seq, f, pose)| {
+            json!({"session": session, "sequence": seq, "pose": pose, "descriptor": nudged(&mut d), "cloud": xyz_bytes(f)})
+        })
+        .collect();
+    let (st, r) = s.json("POST", "/v1/maps/fleet/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
+    assert_eq!(st, 201, "{r}");
+}
+
+/// `overlapd closures --server URL --map MAP ARGS...`'s JSON.
+fn closures_cli(url: &str, map: &str, args: &[&str]) -> Value {
+    serde_json::from_str(&run(overlapd().args(["closures", "--server", url, "--map", map]).args(args))).unwrap()
+}
+
+/// KITTI frame 0 at 1 m voxels: a small cloud that registers onto itself.
+fn small_cloud() -> Vec<[f32; 3]> {
+    let p = overlapd::pose::GeometryParams { voxel: 1.0, ..Default::default() };
+    overlapd::pose::Geometry::from_points(&xyz_bytes("000000"), &p).points
+}
+
+/// A unit descriptor at angle `t` on an arc of the first two axes: places nearer on the arc are
+/// nearer descriptors.
+fn on_arc(t: f32) -> Vec<f32> {
+    let mut d = vec![0.0f32; 256];
+    (d[0], d[1]) = (t.cos(), t.sin());
+    d
+}
+
 #[test]
 fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
     let _ = golden_dir();
@@ -246,22 +281,10 @@ fn descriptors_with_clouds_give_loop_closures_as_json_and_g2o() {
         "--g2o",
     ]));
     assert!(out.starts_with(&format!("EDGE_SE3:QUAT {} {} ", ids[0], ids[1])), "{out}");
-    let out = run(overlapd().args([
-        "closures",
-        "--server",
-        &s.grpc_url(),
-        "--map",
-        "fleet",
-        "--min-gap",
-        "0",
-        "--min-support",
-        "0",
-    ]));
-    let j: Value = serde_json::from_str(&out).unwrap();
+    let j = closures_cli(&s.grpc_url(), "fleet", &["--min-gap", "0", "--min-support", "0"]);
     assert_eq!(j["closures"].as_array().unwrap().len(), 1);
     assert_eq!(j["closures"][0]["support"], 0);
-    let out = run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "fleet", "--min-gap", "0"]));
-    let j: Value = serde_json::from_str(&out).unwrap();
+    let j = closures_cli(&s.grpc_url(), "fleet", &["--min-gap", "0"]);
     assert_eq!((j["closures"].as_array().unwrap().len(), j["unsupported"].as_u64()), (0, Some(1)), "{j}");
     let err = fails(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "nope"]));
     assert!(err.contains("map nope"), "{err}");
@@ -275,19 +298,9 @@ fn a_closure_search_radius_leaves_out_places_stored_far_apart() {
     let _ = golden_dir();
     let tmp = common::tempdir();
     let s = Server::start(&tmp.path().join("data"), &[]);
-    let (st, _) = s.json("POST", "/v1/maps", &json!({"name": "fleet", "fingerprint": "onboard"}));
-    assert_eq!(st, 201);
     let mut far = common::identity();
     far[3] = 120.0;
-    let mut d = common::unit(1);
-    let e: Vec<Value> = [("a", "000000", common::identity()), ("b", "000001", far)]
-        .into_iter()
-        .map(|(session, f, pose)| {
-            json!({"session": session, "sequence": 0, "pose": pose, "descriptor": nudged(&mut d), "cloud": xyz_bytes(f)})
-        })
-        .collect();
-    let (st, r) = s.json("POST", "/v1/maps/fleet/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
-    assert_eq!(st, 201, "{r}");
+    fleet_of_clouds(&s, &[("a", 0, "000000", common::identity()), ("b", 0, "000001", far)]);
     let (st, c) = s.json("GET", "/v1/maps/fleet/closures?min_support=0", &Value::Null);
     assert_eq!((st, c["registered"].as_u64(), c["closures"].as_array().unwrap().len()), (200, Some(1), 1), "{c}");
     for radius in ["119.9", "50"] {
@@ -303,10 +316,7 @@ fn a_closure_search_radius_leaves_out_places_stored_far_apart() {
     }
     // the CLI, over gRPC
     let url = s.grpc_url();
-    let cli = |extra: &[&str]| -> Value {
-        let args = ["closures", "--server", &url, "--map", "fleet", "--min-support", "0"];
-        serde_json::from_str(&run(overlapd().args(args).args(extra))).unwrap()
-    };
+    let cli = |extra: &[&str]| closures_cli(&url, "fleet", &[&["--min-support", "0"], extra].concat());
     assert_eq!(cli(&[])["registered"], 1);
     assert_eq!(cli(&["--radius-m", "50"])["registered"], 0);
     let err = fails(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "fleet", "--radius-m", "0"]));
@@ -322,19 +332,9 @@ fn a_closure_within_a_drive_that_its_own_motion_contradicts_is_left_out() {
     let _ = golden_dir();
     let tmp = common::tempdir();
     let s = Server::start(&tmp.path().join("data"), &[]);
-    let (st, _) = s.json("POST", "/v1/maps", &json!({"name": "fleet", "fingerprint": "onboard"}));
-    assert_eq!(st, 201);
     let mut far = common::identity();
     far[3] = 100.0;
-    let mut d = common::unit(1);
-    let e: Vec<Value> = [(0, "000000", common::identity()), (60, "000001", far)]
-        .into_iter()
-        .map(|(seq, f, pose)| {
-            json!({"session": "a", "sequence": seq, "pose": pose, "descriptor": nudged(&mut d), "cloud": xyz_bytes(f)})
-        })
-        .collect();
-    let (st, r) = s.json("POST", "/v1/maps/fleet/descriptors", &json!({"fingerprint": "onboard", "entries": e}));
-    assert_eq!(st, 201, "{r}");
+    fleet_of_clouds(&s, &[("a", 0, "000000", common::identity()), ("a", 60, "000001", far)]);
     let q = "/v1/maps/fleet/closures?min_support=0";
     let (st, c) = s.json("GET", q, &Value::Null);
     assert_eq!(st, 200, "{c}");
@@ -355,10 +355,7 @@ fn a_closure_within_a_drive_that_its_own_motion_contradicts_is_left_out() {
     }
     // the CLI, over gRPC
     let url = s.grpc_url();
-    let cli = |extra: &[&str]| -> Value {
-        let args = ["closures", "--server", &url, "--map", "fleet", "--min-support", "0"];
-        serde_json::from_str(&run(overlapd().args(args).args(extra))).unwrap()
-    };
+    let cli = |extra: &[&str]| closures_cli(&url, "fleet", &[&["--min-support", "0"], extra].concat());
     assert_eq!((cli(&[])["inconsistent"].as_u64(), listed(&cli(&[]))), (Some(1), 0));
     assert_eq!(listed(&cli(&["--max-drift", "inf"])), 1);
     s.stop();
@@ -376,15 +373,12 @@ fn closures_after_a_place_are_those_the_newer_drives_add() {
     assert_eq!(st, 201);
     // three drives past the same spot, 12 places each, interleaved on one arc of descriptors so
     // that each place's nearest are of every drive (frame 0 at 1 m voxels, every pose the identity)
-    let p = overlapd::pose::GeometryParams { voxel: 1.0, ..Default::default() };
-    let cloud = overlapd::pose::Geometry::from_points(&xyz_bytes("000000"), &p).points;
+    let cloud = small_cloud();
     let mut ids = Vec::new();
     for (s_i, session) in ["a", "b", "c"].into_iter().enumerate() {
         let e: Vec<Value> = (0..12)
             .map(|i| {
-                let t = 0.004 * (3 * i + s_i) as f32;
-                let mut d = vec![0.0f32; 256];
-                (d[0], d[1]) = (t.cos(), t.sin());
+                let d = on_arc(0.004 * (3 * i + s_i) as f32);
                 json!({"session": session, "sequence": i, "pose": common::identity(), "descriptor": d, "cloud": cloud})
             })
             .collect();
@@ -437,10 +431,7 @@ fn closures_after_a_place_are_those_the_newer_drives_add() {
     assert!(["searched", "last_place", "inconsistent"].iter().all(|f| out[f].is_object()), "{out}");
     // the CLI, over gRPC
     let url = s.grpc_url();
-    let cli = |extra: &[&str]| -> Value {
-        let args = ["closures", "--server", &url, "--map", "loop", "--k", "4", "--min-gap", "2"];
-        serde_json::from_str(&run(overlapd().args(args).args(extra))).unwrap()
-    };
+    let cli = |extra: &[&str]| closures_cli(&url, "loop", &[&["--k", "4", "--min-gap", "2"], extra].concat());
     let j = cli(&["--after", &last_b.to_string()]);
     assert_eq!(j["closures"].as_array().unwrap().iter().map(key).collect::<Vec<_>>(), newer);
     assert_eq!((j["searched"].as_u64(), j["last_place"].as_u64()), (Some(12), Some(last)));
@@ -460,14 +451,12 @@ fn a_closures_answer_larger_than_the_request_limit_is_sent() {
     assert_eq!(st, 201);
     // one drive past the same spot 120 times (frame 0, at 1 m voxels, every pose the identity);
     // its descriptors lie on an arc, so each place's nearest are its neighbours in the drive
-    let p = overlapd::pose::GeometryParams { voxel: 1.0, ..Default::default() };
-    let cloud = overlapd::pose::Geometry::from_points(&xyz_bytes("000000"), &p).points;
+    let cloud = small_cloud();
     for batch in 0..12 {
         let e: Vec<Value> = (0..10)
             .map(|j| {
                 let i = batch * 10 + j;
-                let mut d = vec![0.0f32; 256];
-                (d[0], d[1]) = ((0.004 * i as f32).cos(), (0.004 * i as f32).sin());
+                let d = on_arc(0.004 * i as f32);
                 json!({"session": "a", "sequence": i, "pose": common::identity(), "descriptor": d, "cloud": cloud})
             })
             .collect();
@@ -498,9 +487,7 @@ fn a_closures_answer_larger_than_the_request_limit_is_sent() {
         r.closures.iter().all(|c| c.relative_pose[3].abs() < 0.01 && c.fitness > 0.99),
         "the same cloud everywhere"
     );
-    let out =
-        run(overlapd().args(["closures", "--server", &s.grpc_url(), "--map", "loop", "--k", "40", "--min-gap", "0"]));
-    let j: Value = serde_json::from_str(&out).unwrap();
+    let j = closures_cli(&s.grpc_url(), "loop", &["--k", "40", "--min-gap", "0"]);
     assert_eq!(j["closures"].as_array().unwrap().len(), r.closures.len());
     s.stop();
 }
